@@ -5,7 +5,7 @@ Layers (imports point down this list only):
 1. ``safemeta.tasks``      task families: task specs, samplers, vectorised environments with costs
 2. ``safemeta.rollouts``   one sampler, one estimator (GAE for reward and every cost), critics
 3. ``safemeta.policies``   Gaussian MLP policies with analytic KL
-4. ``safemeta.adaptation`` one-step adaptation rules (``dual`` = problem (1), ``cpo``, ``crpo``, ...)
+4. ``safemeta.adaptation`` one-step adaptation rules (``dual`` = problem (1), ``cpo``, ...)
 5. ``safemeta.meta``       meta-learners (``safe-meta-dual`` = Algorithm 2, baselines) and the
                            meta-test evaluator
 6. ``safemeta.experiments`` / ``safemeta.cli``  configs, runs, reports, the command line

@@ -32,7 +32,7 @@ def option(
     high_open: bool = False,
     default_factory: Any = dataclasses.MISSING,
 ) -> Any:
-    """A dataclass field with a help text and validation rules (bounds are inclusive unless open)."""
+    """A dataclass field with help text and checks (bounds are inclusive unless open)."""
     meta = {
         "help": help,
         "choices": choices,
@@ -165,7 +165,8 @@ def from_dict(cls: type, data: Mapping[str, Any] | None, prefix: str = "") -> An
     except (TypeError, ValueError) as exc:
         if isinstance(exc, ConfigError):
             raise
-        raise ConfigError(f"invalid configuration{' in ' + prefix[:-1] if prefix else ''}: {exc}")
+        where = f" in {prefix[:-1]}" if prefix else ""
+        raise ConfigError(f"invalid configuration{where}: {exc}") from exc
     check = getattr(obj, "validate", None)
     if callable(check):
         check()

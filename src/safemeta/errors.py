@@ -28,7 +28,7 @@ class InfeasibleError(RuntimeError):
 
 
 def require(module: str, extra: str, purpose: str = ""):
-    """Import ``module`` or raise :class:`MissingExtraError` naming ``pip install 'safemeta[extra]'``."""
+    """Import ``module``, or raise :class:`MissingExtraError` naming the extra to install."""
     import importlib
 
     try:

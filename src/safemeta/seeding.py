@@ -1,4 +1,4 @@
-"""Explicit randomness: every generator is derived from a seed through ``numpy.random.SeedSequence``.
+"""Explicit randomness: every generator derives from a seed via ``numpy.random.SeedSequence``.
 
 There is no global RNG anywhere in safemeta. A component that needs randomness takes a seed or a
 ``numpy.random.Generator``; independent streams are spawned from one ``SeedSequence``.

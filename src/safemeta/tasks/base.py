@@ -94,7 +94,8 @@ class TaskFamily(abc.ABC):
 
         if split not in self.splits:
             raise UserError(
-                f"task family '{self.name}' has no split '{split}'; choose one of {list(self.splits)}"
+                f"task family '{self.name}' has no split '{split}'; "
+                f"choose one of {list(self.splits)}"
             )
         if not isinstance(n, (int, np.integer)) or n < 0:
             raise UserError(f"number of tasks must be a non-negative integer, got {n!r}")
