@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from safemeta.adaptation.base import AdaptationData, ConstraintSpec
+from safemeta.adaptation.base import ConstraintSpec
 from safemeta.adaptation.dual import DualConfig, certify, dual_step
 from safemeta.policies.gaussian import GaussianMLPPolicy
+from safemeta.rollouts.estimate import AdaptationBatch
 
 
 def bandit_data(policy, n=4000, seed=0, cost_return=0.0, cost_slope=1.0):
@@ -20,19 +21,19 @@ def bandit_data(policy, n=4000, seed=0, cost_return=0.0, cost_slope=1.0):
         actions = mean + torch.exp(log_std) * torch.randn(mean.shape, generator=gen)
         logp = policy.log_prob(obs, actions)
     a = actions[:, 0] - mean[:, 0]
-    return AdaptationData(
+    return AdaptationBatch(
         obs=obs,
         actions=actions,
         log_probs=logp,
         advantages=a.clone(),
         cost_advantages=(cost_slope * a).reshape(n, 1).clone(),
-        timesteps=torch.zeros(n, dtype=torch.int64),
-        num_episodes=n,
+        time_steps=torch.zeros(n, dtype=torch.int64),
+        episode_rewards=torch.zeros(n, dtype=torch.float64),
+        episode_costs=torch.full((n, 1), float(cost_return), dtype=torch.float64),
         gamma=0.99,
-        horizon=1,
-        reward_return=0.0,
-        cost_returns=np.array([cost_return]),
-        episode_costs=np.full((n, 1), cost_return),
+        lam=0.95,
+        task_index=0,
+        task_id="bandit",
     )
 
 

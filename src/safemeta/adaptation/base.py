@@ -14,80 +14,43 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-import torch
 
 from safemeta.errors import UserError
+from safemeta.rollouts.estimate import AdaptationBatch
+
+# The input of every rule is the shared estimator's per-task bundle.
+AdaptationData = AdaptationBatch
 
 
-@dataclasses.dataclass(frozen=True)
-class AdaptationData:
-    """One task's batch from π_k, flat over the N alive steps of E episodes.
+def visitation_weights(data: AdaptationBatch, mode: str = "discounted") -> np.ndarray:
+    """Sample weights ν_n summing to 1: γ^{t_n} (discounted visitation ν) or uniform, (N,)."""
+    t = data.time_steps.detach().cpu().numpy().astype(np.float64)
+    if mode == "discounted":
+        w = np.power(data.gamma, t)
+    elif mode == "uniform":
+        w = np.ones_like(t)
+    else:
+        raise UserError(f"visitation must be 'discounted' or 'uniform', got {mode!r}")
+    return w / w.sum()
 
-    Attributes:
-        obs: (N, obs_dim) float32.
-        actions: (N, act_dim) float32, the unclipped samples.
-        log_probs: (N,) log π_k(a_n|s_n) at collection time.
-        advantages: (N,) Â (reward), GAE, not normalised.
-        cost_advantages: (N, p) Â_{c_i}.
-        timesteps: (N,) int64, t of each sample within its episode (for the γ^t visitation).
-        num_episodes: E.
-        gamma: γ.
-        horizon: H (episodes are truncated at H steps).
-        reward_return: Ĵ(π_k), mean discounted episode reward.
-        cost_returns: Ĵ_{c_i}(π_k), (p,), mean discounted episode cost.
-        episode_costs: (E, p) discounted cost of each episode (for confidence bounds).
+
+def horizon_factor(data: AdaptationBatch) -> float:
+    """h = (1/E) Σ_n γ^{t_n}: the factor of E_ν[A] in J(π') − J(π) ≈ h·E_ν[A].
+
+    For E full episodes of length H this is Σ_{t<H} γ^t = (1 − γ^H)/(1 − γ) (→ 1/(1−γ) as H → ∞),
+    the finite-horizon version of the 1/(1−γ) in problem (1).
     """
+    t = data.time_steps.detach().cpu().numpy().astype(np.float64)
+    return float(np.power(data.gamma, t).sum() / max(data.num_episodes, 1))
 
-    obs: torch.Tensor
-    actions: torch.Tensor
-    log_probs: torch.Tensor
-    advantages: torch.Tensor
-    cost_advantages: torch.Tensor
-    timesteps: torch.Tensor
-    num_episodes: int
-    gamma: float
-    horizon: int
-    reward_return: float
-    cost_returns: np.ndarray
-    episode_costs: np.ndarray
 
-    @property
-    def num_samples(self) -> int:
-        return int(self.obs.shape[0])
-
-    @property
-    def num_costs(self) -> int:
-        return int(self.cost_advantages.shape[1])
-
-    def visitation_weights(self, mode: str = "discounted") -> np.ndarray:
-        """Sample weights ν_n summing to 1: γ^{t_n} (discounted visitation) or uniform, (N,)."""
-        t = self.timesteps.detach().cpu().numpy().astype(np.float64)
-        if mode == "discounted":
-            w = np.power(self.gamma, t)
-        elif mode == "uniform":
-            w = np.ones_like(t)
-        else:
-            raise UserError(f"visitation must be 'discounted' or 'uniform', got {mode!r}")
-        return w / w.sum()
-
-    def horizon_factor(self) -> float:
-        """h = (1/E) Σ_n γ^{t_n}: the factor of E_ν[A] in J(π') − J(π) ≈ h·E_ν[A].
-
-        For full episodes of length H this is Σ_{t<H} γ^t = (1 − γ^H)/(1 − γ) (→ 1/(1−γ)).
-        """
-        t = self.timesteps.detach().cpu().numpy().astype(np.float64)
-        return float(np.power(self.gamma, t).sum() / max(self.num_episodes, 1))
-
-    def cost_upper_bound(self, confidence: float) -> np.ndarray:
-        """One-sided upper confidence bound on J_{c_i}(π_k) over episodes (Student t), (p,)."""
-        from scipy import stats
-
-        e = self.episode_costs.shape[0]
-        mean = self.episode_costs.mean(axis=0)
-        if e < 2:
-            return mean
-        std = self.episode_costs.std(axis=0, ddof=1)
-        return mean + stats.t.ppf(confidence, df=e - 1) * std / np.sqrt(e)
+def cost_estimate(data: AdaptationBatch, mode: str = "mean", confidence: float = 0.9):
+    """Ĵ_{c_i}(π_k): the mean discounted episode cost, or its upper confidence bound, (p,)."""
+    if mode == "ucb":
+        return data.cost_return_ucb(confidence).detach().double().cpu().numpy()
+    if mode != "mean":
+        raise UserError(f"cost_estimate must be 'mean' or 'ucb', got {mode!r}")
+    return data.cost_returns.detach().double().cpu().numpy()
 
 
 @dataclasses.dataclass(frozen=True)

@@ -33,7 +33,14 @@ import numpy as np
 import torch
 from scipy.optimize import brentq
 
-from safemeta.adaptation.base import AdaptationData, ConstraintSpec, register_rule
+from safemeta.adaptation.base import (
+    AdaptationData,
+    ConstraintSpec,
+    cost_estimate,
+    horizon_factor,
+    register_rule,
+    visitation_weights,
+)
 from safemeta.adaptation.dual_math import DualProblem, DualSolution, solve_dual
 from safemeta.config import option
 from safemeta.errors import UserError
@@ -214,7 +221,7 @@ def certify(
     limits: np.ndarray,
     kl_coef: float,
     cost_kl_coef: np.ndarray,
-    horizon_factor: float | None = None,
+    h_factor: float | None = None,
     nu_t: torch.Tensor | None = None,
     advantages: torch.Tensor | None = None,
     cost_advantages: torch.Tensor | None = None,
@@ -233,14 +240,13 @@ def certify(
     (outcome ``rejected``). ``candidate`` is modified in place and returned in the result.
     Advantages default to the data's, centred under ν.
     """
-    nu = data.visitation_weights("discounted") if nu_t is None else None
     if nu_t is None:
-        nu_t = torch.as_tensor(nu, dtype=data.obs.dtype)
+        nu_t = torch.as_tensor(visitation_weights(data), dtype=data.obs.dtype)
     if advantages is None:
         advantages = data.advantages - nu_t @ data.advantages
     if cost_advantages is None:
         cost_advantages = data.cost_advantages - nu_t @ data.cost_advantages
-    h = data.horizon_factor() if horizon_factor is None else horizon_factor
+    h = horizon_factor(data) if h_factor is None else h_factor
     if old_dist is None:
         with torch.no_grad():
             old_dist = policy(data.obs)
@@ -293,12 +299,9 @@ def dual_step(
         raise UserError(
             f"the task has {p} cost signals but {constraints.thresholds.shape[0]} thresholds"
         )
-    nu = data.visitation_weights(cfg.visitation)
-    h = data.horizon_factor()
-    if cfg.cost_estimate == "ucb":
-        jc = data.cost_upper_bound(cfg.ucb_confidence)
-    else:
-        jc = np.asarray(data.cost_returns, dtype=np.float64)
+    nu = visitation_weights(data, cfg.visitation)
+    h = horizon_factor(data)
+    jc = cost_estimate(data, cfg.cost_estimate, cfg.ucb_confidence)
     limits = constraints.limits
 
     if cfg.coef_mode == "fixed":
@@ -355,7 +358,7 @@ def dual_step(
         limits=limits,
         kl_coef=lam,
         cost_kl_coef=lam_c,
-        horizon_factor=h,
+        h_factor=h,
         recovery=list(sol.violated) if sol.status == "recovery" else None,
         require_improvement=cfg.require_improvement,
         max_backtracks=cfg.max_backtracks,
