@@ -45,7 +45,8 @@ from safemeta.adaptation.dual_math import DualProblem, DualSolution, solve_dual
 from safemeta.config import option
 from safemeta.errors import UserError
 from safemeta.policies.gaussian import gaussian_kl, gaussian_log_prob
-from safemeta.policies.params import flat_params, set_flat_params
+from safemeta.policies.params import flat_grad, flat_params, set_flat_params
+from safemeta.policies.trust_region import conjugate_gradient, fisher_vector_product
 
 
 @dataclasses.dataclass
@@ -74,13 +75,28 @@ class DualConfig:
     violation_allowance: float = option(
         0.0, "δ: allowed constraint violation during adaptation (0 = anytime safety).", low=0.0
     )
-    projection: str = option(
-        "kl",
-        "Projection of the closed-form policy onto the Gaussian class: `kl` (E_ν KL(π_θ‖π_u*), "
-        "FOCOPS form) or `likelihood` (weighted maximum likelihood).",
-        choices=("kl", "likelihood"),
+    kl_rule: str = option(
+        "tilt",
+        "What the KL target of the tuned modes applies to: `tilt` (the non-parametric π_u*) or "
+        "`policy` (also rescale the projected parameter step so that E_ν KL(π_{k+1}‖π_k) ≈ "
+        "target_kl, at most ×max_step_scale, before certification).",
+        choices=("tilt", "policy"),
     )
-    projection_steps: int = option(25, "Full-batch Adam steps of the projection.", low=1)
+    max_step_scale: float = option(
+        10.0, "Largest factor by which the `policy` KL rule may lengthen the step.", low=1.0
+    )
+    projection: str = option(
+        "natural",
+        "Projection of the closed-form policy onto the Gaussian class: `natural` (one Newton "
+        "step of min_θ E_ν KL(π_θ‖π_u*) at φ: θ = φ + F⁻¹∇E_ν[ρ_θ B/η], conjugate gradient), "
+        "`kl` (Adam on E_ν KL(π_θ‖π_u*), FOCOPS form) or `likelihood` (Adam on the weighted "
+        "negative log-likelihood).",
+        choices=("natural", "kl", "likelihood"),
+    )
+    projection_steps: int = option(
+        25, "Full-batch Adam steps (`kl`, `likelihood`) or CG iterations (`natural`).", low=1
+    )
+    fisher_damping: float = option(0.01, "Damping of the Fisher matrix (`natural`).", low=0.0)
     projection_lr: float = option(
         0.01, "Adam learning rate of the projection.", low=0.0, low_open=True
     )
@@ -324,6 +340,8 @@ def dual_step(
     with torch.no_grad():
         old_mean, old_log_std = policy(data.obs)
     new = policy.clone()
+    if cfg.projection == "natural":
+        _natural_projection(new, data, nu_t, target, cfg)
     opt = torch.optim.Adam(new.parameters(), lr=cfg.projection_lr)
     if cfg.projection == "likelihood":
         weights = torch.as_tensor(
@@ -332,7 +350,7 @@ def dual_step(
             else _recovery_weights(prob, sol),
             dtype=dtype,
         )
-    for _ in range(cfg.projection_steps):
+    for _ in range(cfg.projection_steps if cfg.projection != "natural" else 0):
         opt.zero_grad(set_to_none=True)
         mean, log_std = new(data.obs)
         if cfg.projection == "kl":
@@ -345,6 +363,9 @@ def dual_step(
         loss.backward()
         opt.step()
     t2 = time.perf_counter()
+
+    if cfg.coef_mode != "fixed" and cfg.kl_rule == "policy":
+        _rescale_to_kl(policy, new, data.obs, nu_t, old_mean, old_log_std, cfg)
 
     # --- certification ----------------------------------------------------------------------
     cert = certify(
@@ -387,6 +408,38 @@ def dual_step(
         },
     )
     return new, info
+
+
+def _natural_projection(new, data, nu_t, target, cfg: DualConfig) -> None:
+    """θ = φ + F⁻¹ g: the Newton step of min_θ E_ν KL(π_θ ‖ π_u*) at θ = φ.
+
+    At φ the gradient of the objective is −g with g = ∇_θ E_ν[log π_θ(a|s) B/η], and its Hessian
+    is the Fisher matrix F of E KL(π_φ ‖ π_θ), so the step is the natural gradient of the tilt's
+    log-density ratio (solved by conjugate gradient with Fisher-vector products).
+    """
+    params = list(new.parameters())
+    logp = new.log_prob(data.obs, data.actions)
+    g = flat_grad((nu_t * target) @ logp, params)
+    stride = max(1, data.obs.shape[0] // 5000)
+    fvp = fisher_vector_product(new, data.obs[::stride], damping=cfg.fisher_damping)
+    x = conjugate_gradient(fvp, g, iters=cfg.projection_steps)
+    set_flat_params(new, flat_params(new) + x)
+
+
+def _rescale_to_kl(policy, new, obs, nu_t, old_mean, old_log_std, cfg: DualConfig) -> None:
+    """Scale θ − φ so that E_ν KL(π_θ ‖ π_k) ≈ target_kl (KL ≈ quadratic in the step length)."""
+    phi = flat_params(policy).detach()
+    delta = flat_params(new).detach() - phi
+    scale = 1.0
+    for _ in range(3):
+        set_flat_params(new, phi + scale * delta)
+        with torch.no_grad():
+            mean, log_std = new(obs)
+            kl = float(nu_t @ gaussian_kl(mean, log_std, old_mean, old_log_std))
+        if kl <= 0.0 or abs(kl / cfg.target_kl - 1.0) < 0.1:
+            break
+        scale = min(scale * float(np.sqrt(cfg.target_kl / kl)), cfg.max_step_scale)
+    set_flat_params(new, phi + scale * delta)
 
 
 def _recovery_weights(prob: DualProblem, sol: DualSolution) -> np.ndarray:

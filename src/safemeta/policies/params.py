@@ -34,7 +34,9 @@ def set_flat_params(params: Params, flat: torch.Tensor) -> None:
     plist = _as_list(params)
     total = sum(p.numel() for p in plist)
     if flat.dim() != 1 or flat.numel() != total:
-        raise ValueError(f"expected a 1-D tensor of {total} parameters, got shape {tuple(flat.shape)}")
+        raise ValueError(
+            f"expected a 1-D tensor of {total} parameters, got shape {tuple(flat.shape)}"
+        )
     offset = 0
     with torch.no_grad():
         for p in plist:
@@ -56,7 +58,11 @@ def flat_grad(
     """
     plist = _as_list(params)
     grads = torch.autograd.grad(
-        output, plist, retain_graph=retain_graph, create_graph=create_graph, allow_unused=True
+        output,
+        plist,
+        retain_graph=retain_graph or create_graph,
+        create_graph=create_graph,
+        allow_unused=True,
     )
     return torch.cat(
         [(torch.zeros_like(p) if g is None else g).reshape(-1) for g, p in zip(grads, plist)]

@@ -1,0 +1,316 @@
+"""``safe-meta-dual``: safe meta-policy training, problem (2), by Algorithm 2 (method.md §3).
+
+    max_φ E_τ[ J_τ(A^s(π_φ, Λ, Δ, τ)) ]   s.t.  J_{c_i,τ}(π_φ) ≤ d_i for all training tasks τ.
+
+Each iteration, on K training tasks:
+
+1. D_k: episodes of π_φ on τ_k → Â, Â_c, Ĵ_c(π_φ; τ_k) (shared sampler and estimator);
+2. π_{τ_k} = A^s(π_φ, Λ, Δ, τ_k): the ``dual`` step of problem (1) (method.md §2.3);
+3. D'_k: episodes of π_{τ_k} on τ_k → Â^{π_{τ_k}} (and the realised cost of π_{τ_k}, which
+   calibrates the safety margin of the ``calibrated`` mode);
+4. constraint first (CRPO-style switch): if the meta-policy violates (any task, or the mean, above
+   (1 − meta_cost_margin)·d), a TRPO step that lowers the violated surrogate costs; otherwise a
+   TRPO step along the **Hessian-free meta-gradient** (the paper's eq. 6)
+
+       ĝ = mean_k mean_{n ∈ D'_k} ∇_φ log π_φ(a_n|s_n) · Â^{π_{τ_k}}_n ,
+
+   with B, u*, η treated as constants (only first derivatives: the cost of one policy gradient).
+   The line search of the objective step also keeps the meta-policy's predicted cost on every
+   task below its limit, so that meta-training data keep coming from safe policies.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from safemeta.adaptation.base import (
+    ConstraintSpec,
+    cost_estimate,
+    get_rule,
+    horizon_factor,
+    visitation_weights,
+)
+from safemeta.config import from_dict, to_dict
+from safemeta.errors import InfeasibleError
+from safemeta.meta.base import MetaConfig, register_learner
+from safemeta.meta.calibration import MarginCalibrator
+from safemeta.policies.params import flat_grad
+from safemeta.policies.trust_region import trpo_step
+from safemeta.rollouts.estimate import estimate
+
+
+class SafeMetaDual:
+    """Algorithm 2 with the ``dual`` adaptation rule (see the module docstring).
+
+    Args:
+        family: the task family (thresholds d, γ, horizon).
+        policy: the meta-policy π_φ (a ``GaussianMLPPolicy``), updated in place.
+        sampler: the shared sampler (E episodes per task).
+        adaptation: the ``dual`` rule's config (dict or ``DualConfig``).
+        meta: :class:`MetaConfig`.
+        gae_lambda, critic: the shared estimator's settings.
+    """
+
+    name = "safe-meta-dual"
+    rule_name = "dual"
+
+    def __init__(
+        self,
+        family,
+        policy,
+        sampler,
+        adaptation: Any = None,
+        meta: MetaConfig | None = None,
+        *,
+        gae_lambda: float = 0.95,
+        critic: str = "linear",
+    ):
+        self.family = family
+        self.policy = policy
+        self.sampler = sampler
+        self.rule, rule_cfg_cls = get_rule(self.rule_name)
+        if adaptation is None or isinstance(adaptation, dict):
+            adaptation = from_dict(rule_cfg_cls, adaptation or {}, prefix="adaptation.")
+        self.adaptation = adaptation
+        self.meta = meta or MetaConfig()
+        self.gae_lambda = float(gae_lambda)
+        self.critic = critic
+        self.thresholds = np.asarray(family.thresholds, dtype=np.float64)
+        allowance = getattr(self.adaptation, "violation_allowance", 0.0)
+        self.allowance = np.broadcast_to(np.asarray(allowance, np.float64), self.thresholds.shape)
+        self.calibrator = MarginCalibrator(
+            family.num_costs, self.meta.calibration_miss_rate, self.meta.calibration_window
+        )
+        self._violation_streak = 0
+        self._best_violation = np.inf
+
+    # --- adaptation (used in meta-training and by the meta-test evaluator) -----------------
+    def constraints(self) -> ConstraintSpec:
+        """d, δ and (in the ``calibrated`` mode) the calibrated margin m."""
+        calibrated = getattr(self.adaptation, "coef_mode", "") == "calibrated"
+        margin = self.calibrator.margin() if calibrated else 0.0
+        return ConstraintSpec.make(self.thresholds, self.allowance, margin)
+
+    def adapt(self, policies, datas, state=None):
+        """One adaptation step per task: π_{k+1} = A^s(π_k). Returns (policies, infos, state)."""
+        cons = self.constraints()
+        out, infos = [], []
+        for pol, data in zip(policies, datas):
+            new, info = self.rule(pol, data, cons, self.adaptation)
+            out.append(new)
+            infos.append(info)
+        return out, infos, state
+
+    def observe(self, infos, realised_costs) -> None:
+        """Record predicted vs realised costs of adapted policies (calibration, §2.4)."""
+        pred = np.stack([np.asarray(i.predicted_costs) for i in infos])
+        self.calibrator.update(pred, np.asarray(realised_costs))
+
+    # --- one meta-iteration ----------------------------------------------------------------
+    def _estimate(self, batches):
+        return [estimate(b, lam=self.gae_lambda, critic=self.critic) for b in batches]
+
+    def iteration(self, tasks, iteration: int) -> dict[str, Any]:
+        t_start = time.perf_counter()
+        timings = dict.fromkeys(
+            ("sampling_seconds", "estimation_seconds", "adaptation_seconds", "update_seconds"),
+            0.0,
+        )
+
+        t = time.perf_counter()
+        batches = self.sampler.sample(tasks, self.policy)
+        timings["sampling_seconds"] += time.perf_counter() - t
+        t = time.perf_counter()
+        datas = self._estimate(batches)
+        timings["estimation_seconds"] += time.perf_counter() - t
+
+        t = time.perf_counter()
+        adapted, infos, _ = self.adapt([self.policy] * len(tasks), datas)
+        timings["adaptation_seconds"] += time.perf_counter() - t
+
+        t = time.perf_counter()
+        batches2 = self.sampler.sample(tasks, adapted)
+        timings["sampling_seconds"] += time.perf_counter() - t
+        t = time.perf_counter()
+        datas2 = self._estimate(batches2)
+        timings["estimation_seconds"] += time.perf_counter() - t
+
+        meta_costs = np.stack([d.cost_returns.double().numpy() for d in datas])  # (K, p)
+        adapted_costs = np.stack([d.cost_returns.double().numpy() for d in datas2])
+        self.observe(infos, adapted_costs)
+
+        t = time.perf_counter()
+        limit = (1.0 - self.meta.meta_cost_margin) * self.thresholds
+        excess = meta_costs - limit  # (K, p)
+        if self.meta.violation_rule == "mean":
+            violating = bool(np.any(excess.mean(axis=0) > 0))
+        else:
+            violating = bool(np.any(excess > 0))
+        if violating:
+            branch = "constraint"
+            step = self._constraint_step(datas, meta_costs, limit)
+            worst = float(np.max(excess))
+            if worst < self._best_violation - 1e-9:
+                self._best_violation = worst
+                self._violation_streak = 0
+            else:
+                self._violation_streak += 1
+            if self._violation_streak >= self.meta.infeasible_patience:
+                raise InfeasibleError(
+                    f"the meta-policy stayed above the cost limits for "
+                    f"{self._violation_streak} constraint-branch iterations without progress "
+                    f"(worst excess {worst:.4g}): no common safe policy was found, so the "
+                    "paper's Assumption 1 appears to fail for this task family and thresholds; "
+                    "raise the thresholds or lower meta.meta_cost_margin"
+                )
+        else:
+            branch = "objective"
+            self._violation_streak = 0
+            self._best_violation = np.inf
+            step = self._objective_step(datas, datas2, meta_costs, limit)
+        timings["update_seconds"] += time.perf_counter() - t
+
+        d = self.thresholds
+        unsafe_meta = np.any(meta_costs > d, axis=1)
+        unsafe_adapted = np.any(adapted_costs > d, axis=1)
+        n_meta = np.array([x.num_samples for x in datas])
+        n_adapted = np.array([x.num_samples for x in datas2])
+        unsafe_fraction = float(
+            (n_meta[unsafe_meta].sum() + n_adapted[unsafe_adapted].sum())
+            / max(n_meta.sum() + n_adapted.sum(), 1)
+        )
+        certs = [i.certification for i in infos]
+        metrics = {
+            "iteration": int(iteration),
+            "branch": branch,
+            "meta_reward_mean": float(np.mean([x.reward_return for x in datas])),
+            "meta_cost_per_task": meta_costs.tolist(),
+            "meta_cost_max": meta_costs.max(axis=0).tolist(),
+            "adapted_reward_mean": float(np.mean([x.reward_return for x in datas2])),
+            "adapted_cost_max": adapted_costs.max(axis=0).tolist(),
+            "adaptation_gain": float(
+                np.mean([b.reward_return - a.reward_return for a, b in zip(datas, datas2)])
+            ),
+            "unsafe_sample_fraction": unsafe_fraction,
+            "adaptation_kl_mean": float(np.mean([i.kl for i in infos])),
+            "kl_coef_mean": float(np.mean([i.kl_coef for i in infos])),
+            "certification": {k: certs.count(k) for k in ("accepted", "backtracked", "rejected")},
+            "dual_status": {
+                s: [i.status for i in infos].count(s) for s in ("ok", "unconstrained", "recovery")
+            },
+            "margin": self.calibrator.margin().tolist(),
+            "meta_step": step,
+            **timings,
+            "iteration_seconds": time.perf_counter() - t_start,
+        }
+        return metrics
+
+    # --- the two branches ------------------------------------------------------------------
+    def _meta_cost_surrogate(self, policy, datas, meta_costs):
+        """Predicted J_c(π_φ'; τ_k) = Ĵ_c + h E_ν[ρ Â_c] for every task, (K, p), no grad."""
+        out = []
+        with torch.no_grad():
+            for data, jc in zip(datas, meta_costs):
+                nu = torch.as_tensor(visitation_weights(data), dtype=data.obs.dtype)
+                cadv = data.cost_advantages - nu @ data.cost_advantages
+                ratio = torch.exp(policy.log_prob(data.obs, data.actions) - data.log_probs)
+                out.append(jc + horizon_factor(data) * ((nu * ratio) @ cadv).double().numpy())
+        return np.stack(out)
+
+    def _trpo(self, datas, loss_fn, gradient=None, accept_fn=None):
+        obs = torch.cat([d.obs for d in datas])
+        stride = max(1, obs.shape[0] // 10000)
+        info = trpo_step(
+            self.policy,
+            obs,
+            loss_fn,
+            self.meta.max_kl,
+            gradient=gradient,
+            accept_fn=accept_fn,
+            damping=self.meta.cg_damping,
+            cg_iters=self.meta.cg_iters,
+            max_backtracks=self.meta.line_search_steps,
+            fvp_obs=obs[::stride],
+        )
+        return {
+            k: (v if isinstance(v, (bool, str, int)) else float(v))
+            for k, v in dataclasses.asdict(info).items()
+        }
+
+    def _constraint_step(self, datas, meta_costs, limit):
+        """Lower the violated surrogate costs (normalised by d) of the meta-policy."""
+        pairs = [
+            (k, i)
+            for k in range(len(datas))
+            for i in range(len(limit))
+            if meta_costs[k, i] > limit[i]
+        ]
+        if self.meta.violation_rule == "mean":
+            viol = np.flatnonzero(meta_costs.mean(axis=0) > limit)
+            pairs = [(k, i) for k in range(len(datas)) for i in viol]
+        prepared = []
+        for k, i in pairs:
+            data = datas[k]
+            nu = torch.as_tensor(visitation_weights(data), dtype=data.obs.dtype)
+            cadv = data.cost_advantages[:, i] - nu @ data.cost_advantages[:, i]
+            prepared.append((data, nu * cadv * horizon_factor(data) / self.thresholds[i]))
+
+        def loss_fn(policy):
+            total = 0.0
+            for data, weight in prepared:
+                ratio = torch.exp(policy.log_prob(data.obs, data.actions) - data.log_probs)
+                total = total + weight @ ratio
+            return total / len(prepared)
+
+        return self._trpo(datas, loss_fn)
+
+    def _objective_step(self, datas, datas2, meta_costs, limit):
+        """TRPO along the Hessian-free meta-gradient, keeping predicted meta costs ≤ limit."""
+        params = list(self.policy.parameters())
+        loss = 0.0
+        for data2 in datas2:
+            logp = self.policy.log_prob(data2.obs, data2.actions)
+            loss = loss - (logp * data2.advantages).mean()
+        loss = loss / len(datas2)
+        grad = flat_grad(loss, params)  # gradient of −ĝ (we minimise)
+        with torch.no_grad():
+            base = [self.policy.log_prob(d.obs, d.actions) for d in datas2]
+
+        def loss_fn(policy):
+            total = 0.0
+            for data2, lp0 in zip(datas2, base):
+                lp = policy.log_prob(data2.obs, data2.actions)
+                total = total - ((lp - lp0) * data2.advantages).mean()
+            return total / len(datas2)
+
+        def accept_fn(policy):
+            pred = self._meta_cost_surrogate(policy, datas, meta_costs)
+            return bool(np.all(pred <= np.maximum(limit, meta_costs)))
+
+        return self._trpo(datas, loss_fn, gradient=grad, accept_fn=accept_fn)
+
+    # --- checkpoints -------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "policy": self.policy.state_dict(),
+            "calibrator": self.calibrator.state_dict(),
+            "violation_streak": self._violation_streak,
+            "best_violation": float(self._best_violation),
+            "adaptation": to_dict(self.adaptation),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.policy.load_state_dict(state["policy"])
+        self.calibrator.load_state_dict(state["calibrator"])
+        self._violation_streak = int(state["violation_streak"])
+        self._best_violation = float(state["best_violation"])
+
+
+register_learner("safe-meta-dual", SafeMetaDual)
+
+__all__ = ["SafeMetaDual", "cost_estimate"]
