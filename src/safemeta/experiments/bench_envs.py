@@ -1,0 +1,102 @@
+"""Environment throughput: agent-steps per second of a registered task family's vectorised env.
+
+``safemeta bench`` reports these numbers (issue 3's target: ≥ 1 M agent-steps/s with 1,024
+copies for ``point-circle``; Safety-Gymnasium's PointCircle1 runs ≈ 300 steps/s).
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from typing import Any
+
+import numpy as np
+
+from safemeta.errors import UserError
+
+
+def measure_env_throughput(
+    family_name: str,
+    num_envs: int = 1024,
+    steps: int = 500,
+    seed: int = 0,
+    repeats: int = 3,
+    num_tasks: int = 8,
+    **overrides: Any,
+) -> dict[str, Any]:
+    """Median throughput of ``env.step`` under uniform random actions.
+
+    One native batch environment runs ``num_tasks`` training tasks with ``num_envs / num_tasks``
+    copies each (``num_tasks = 1``: ``make_env`` with ``num_envs`` copies). Each repeat resets
+    the environment (not timed) and times ``steps`` calls of ``step``; when an episode ends the
+    environment is reset, and that reset is timed too, as a sampler would pay it. Actions are
+    drawn beforehand from ``numpy.random.default_rng(seed)`` (a bank of 64 action arrays used in
+    turn), so drawing them is not timed.
+
+    Args:
+        family_name: a registered task family (``safemeta.tasks.registered()``).
+        num_envs: total copies N (a multiple of ``num_tasks``).
+        steps: timed ``step`` calls per repeat.
+        seed: seed of the tasks, the environment and the actions.
+        repeats: timed repeats; the median is reported.
+        num_tasks: tasks in the batch environment.
+        overrides: keyword overrides of the family (e.g. ``horizon``).
+
+    Returns:
+        ``{"family", "num_envs", "num_tasks", "steps", "repeats", "agent_steps_per_s"`` (median
+        over repeats), ``"step_us"`` (median wall time of one ``step`` call for all N copies
+        [µs]), ``"agent_steps_per_s_all"`` (every repeat), ``"obs_dim"``, ``"act_dim"``,
+        ``"num_costs"}``.
+    """
+    from safemeta.tasks import make
+
+    for name, value, low in (("num_envs", num_envs, 1), ("steps", steps, 1), ("repeats", repeats, 1),
+                             ("num_tasks", num_tasks, 1)):  # fmt: skip
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+            raise UserError(f"{name} must be an integer >= {low}, got {value!r}")
+    if num_envs % num_tasks:
+        raise UserError(
+            f"num_envs ({num_envs}) must be a multiple of num_tasks ({num_tasks}); "
+            "change one of them"
+        )
+    family = make(family_name, **overrides)
+    tasks = family.sample_train(num_tasks, seed)
+    if num_tasks == 1:
+        env = family.make_env(tasks[0], num_envs, seed)
+    else:
+        env = family.make_batch_env(tasks, num_envs // num_tasks, seed)
+    gen = np.random.default_rng(seed)
+    bank = gen.uniform(-1.0, 1.0, size=(64, env.num_envs, env.act_dim))
+    rates: list[float] = []
+    per_step: list[float] = []
+    for rep in range(repeats):
+        env.reset(seed + rep)
+        start = time.perf_counter()
+        for i in range(steps):
+            out = env.step(bank[i % 64])
+            if out[4].all() or out[3].all():
+                env.reset()
+        elapsed = time.perf_counter() - start
+        rates.append(steps * env.num_envs / elapsed)
+        per_step.append(elapsed / steps * 1e6)
+    env.close()
+    return {
+        "family": family_name,
+        "num_envs": int(env.num_envs),
+        "num_tasks": int(num_tasks),
+        "steps": int(steps),
+        "repeats": int(repeats),
+        "agent_steps_per_s": float(statistics.median(rates)),
+        "step_us": float(statistics.median(per_step)),
+        "agent_steps_per_s_all": [float(r) for r in rates],
+        "obs_dim": int(env.obs_dim),
+        "act_dim": int(env.act_dim),
+        "num_costs": int(env.num_costs),
+    }
+
+
+if __name__ == "__main__":
+    import json
+
+    for fam in ("point-circle", "car-circle-hazard", "point-button"):
+        print(json.dumps(measure_env_throughput(fam)))

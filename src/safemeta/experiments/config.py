@@ -1,0 +1,91 @@
+"""The configuration of a run (``config.yaml``): typed, documented, validated.
+
+``safemeta train --config FILE`` reads a YAML mapping with these keys; unknown keys, wrong types
+and out-of-range values stop with a message naming the key (exit code 2). The reference table in
+the docs is generated from these dataclasses (:func:`safemeta.config.reference_markdown`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from safemeta.config import option
+from safemeta.errors import ConfigError
+from safemeta.meta.base import MetaConfig
+
+
+@dataclasses.dataclass
+class PolicyConfig:
+    """The Gaussian MLP policy π_θ."""
+
+    hidden_sizes: list[int] = option(default_factory=lambda: [64, 64], help="Hidden widths.")
+    activation: str = option("tanh", "Hidden activation.", choices=("tanh", "relu", "elu", "gelu"))
+    init_log_std: float = option(-0.5, "Initial log σ of every action dimension.")
+
+
+@dataclasses.dataclass
+class EstimationConfig:
+    """The shared estimator (critics and GAE for reward and every cost)."""
+
+    gae_lambda: float = option(0.95, "GAE λ.", low=0.0, high=1.0)
+    critic: str = option(
+        "linear", "Value critics: `linear` features or `mlp`.", choices=("linear", "mlp")
+    )
+
+
+@dataclasses.dataclass
+class TestConfig:
+    """The meta-test run after training (and by `safemeta test`)."""
+
+    num_tasks: int = option(10, "Held-out test tasks.", low=1)
+    steps: int = option(5, "Adaptation steps K.", low=0)
+    explore_episodes: int = option(10, "Episodes of π_k used to adapt (few-shot batch).", low=1)
+    eval_episodes: int = option(50, "Episodes that measure every π_k (stochastic policy).", low=1)
+    seed: int = option(1000, "Seed of the test tasks and of the test sampler.", low=0)
+
+
+@dataclasses.dataclass
+class CheckpointConfig:
+    """Checkpoints of the run directory."""
+
+    every: int = option(10, "Write a checkpoint every this many iterations.", low=1)
+    keep: int = option(3, "Most recent checkpoints kept.", low=1)
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    """A meta-training run: algorithm, task family, budget, and every hyperparameter."""
+
+    algo: str = option("safe-meta-dual", "Meta-learner (`safemeta train --help` lists them).")
+    tasks: str = option("point-circle", "Task family name (`safemeta list`).")
+    task_overrides: dict = option(
+        default_factory=dict, help="Keyword overrides of the task family (e.g. horizon: 200)."
+    )
+    seed: int = option(0, "Seed of everything random in the run.", low=0)
+    iterations: int = option(100, "Meta-iterations T.", low=0)
+    tasks_per_iteration: int = option(10, "Training tasks sampled per meta-iteration K.", low=1)
+    episodes_per_task: int = option(10, "Episodes per task batch (D and D').", low=1)
+    torch_threads: int = option(1, "torch intra-op threads (1 is fastest for small MLPs).", low=1)
+    policy: PolicyConfig = option(default_factory=PolicyConfig, help="")
+    estimation: EstimationConfig = option(default_factory=EstimationConfig, help="")
+    adaptation: dict = option(
+        default_factory=dict,
+        help="Options of the algorithm's adaptation rule (for `dual`: see the DualConfig table).",
+    )
+    meta: MetaConfig = option(default_factory=MetaConfig, help="")
+    test: TestConfig = option(default_factory=TestConfig, help="")
+    checkpoint: CheckpointConfig = option(default_factory=CheckpointConfig, help="")
+
+    def validate(self) -> None:
+        from safemeta.meta.base import learners
+
+        if self.algo not in learners():
+            raise ConfigError(
+                f"config key 'algo' is '{self.algo}'; choose one of {', '.join(learners())}"
+            )
+
+
+def quick_overrides() -> dict[str, Any]:
+    """The budget of ``safemeta demo --quick``."""
+    return {"iterations": 15, "test": {"steps": 5, "eval_episodes": 50}}

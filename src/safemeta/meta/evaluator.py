@@ -1,0 +1,115 @@
+"""The meta-test evaluator, shared by every algorithm: explore → adapt → evaluate, K times.
+
+For each held-out test task, π_0 = π_φ (the meta-policy). At every step k = 0..K the evaluator
+runs π_k for ``eval_episodes`` episodes (the *stochastic* policy, as it explores), measures its
+mean discounted reward and costs on the task, and — for k < K — adapts π_k to π_{k+1} from the
+first ``explore_episodes`` of those episodes (the few-shot batch) with the algorithm's rule.
+All test tasks run at once through the shared sampler.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from safemeta.rollouts.estimate import estimate
+from safemeta.rollouts.sampler import Sampler
+
+
+def _subset(batch, episodes: int):
+    """The first ``episodes`` episodes of an EpisodeBatch (the exploration batch)."""
+    import dataclasses
+
+    fields = {}
+    for f in dataclasses.fields(batch):
+        v = getattr(batch, f.name)
+        if hasattr(v, "shape") and getattr(v, "dim", lambda: 0)() >= 2:
+            fields[f.name] = v[:, :episodes]
+        else:
+            fields[f.name] = v
+    return type(batch)(**fields)
+
+
+def meta_test(
+    learner,
+    family,
+    tasks,
+    *,
+    steps: int,
+    explore_episodes: int,
+    eval_episodes: int,
+    seed: int,
+    gae_lambda: float = 0.95,
+    critic: str = "linear",
+    progress=None,
+) -> dict[str, Any]:
+    """Run K adaptation steps on ``tasks`` and measure every π_k. Returns ``meta_test.json``'s dict.
+
+    ``steps[k]`` has ``reward_mean`` / ``reward_std`` (over tasks), ``cost_mean`` / ``cost_max``
+    (p, over tasks), ``violations`` (tasks whose measured cost exceeds a threshold), ``kl`` (mean
+    over tasks of E KL(π_k ‖ π_{k−1}), 0 at k = 0), plus per-task values and diagnostics.
+    """
+    episodes = max(eval_episodes, explore_episodes)
+    sampler = Sampler(family, episodes, seed=seed)
+    d = np.asarray(family.thresholds, dtype=np.float64)
+    policies = [learner.policy.clone() for _ in tasks]
+    state = None
+    out_steps = []
+    kls = np.zeros(len(tasks))
+    adapt_info: list = []
+    sampling_seconds = adapt_seconds = 0.0
+    for k in range(steps + 1):
+        t = time.perf_counter()
+        batches = sampler.sample(tasks, policies)
+        sampling_seconds += time.perf_counter() - t
+        rewards = np.array([float(b.episode_rewards(family.gamma).mean()) for b in batches])
+        costs = np.stack([b.episode_costs(family.gamma).mean(0).double().numpy() for b in batches])
+        violations = int(np.sum(np.any(costs > d, axis=1)))
+        entry = {
+            "step": k,
+            "reward_mean": float(rewards.mean()),
+            "reward_std": float(rewards.std()),
+            "cost_mean": costs.mean(axis=0).tolist(),
+            "cost_max": costs.max(axis=0).tolist(),
+            "violations": violations,
+            "kl": float(kls.mean()) if k > 0 else 0.0,
+            "task_rewards": rewards.tolist(),
+            "task_costs": costs.tolist(),
+        }
+        if adapt_info and hasattr(learner, "observe"):
+            # §2.4: the margin is re-checked as new batches arrive (predicted vs measured cost).
+            learner.observe(adapt_info, costs)
+        if adapt_info:
+            entry["certification"] = {
+                c: sum(1 for i in adapt_info if getattr(i, "certification", None) == c)
+                for c in ("accepted", "backtracked", "rejected")
+            }
+            entry["predicted_costs"] = [
+                np.asarray(getattr(i, "predicted_costs", [np.nan] * len(d))).tolist()
+                for i in adapt_info
+            ]
+        out_steps.append(entry)
+        if progress is not None:
+            progress(k, entry)
+        if k == steps:
+            break
+        t = time.perf_counter()
+        datas = [
+            estimate(_subset(b, explore_episodes), lam=gae_lambda, critic=critic) for b in batches
+        ]
+        new_policies, adapt_info, state = learner.adapt(policies, datas, state)
+        kls = np.array([float(getattr(i, "kl", np.nan)) for i in adapt_info])
+        policies = new_policies
+        adapt_seconds += time.perf_counter() - t
+    return {
+        "algo": getattr(learner, "name", type(learner).__name__),
+        "tasks": [getattr(t, "task_id", str(i)) for i, t in enumerate(tasks)],
+        "thresholds": d.tolist(),
+        "steps": out_steps,
+        "explore_episodes": explore_episodes,
+        "eval_episodes": eval_episodes,
+        "sampling_seconds": sampling_seconds,
+        "adaptation_seconds": adapt_seconds,
+    }
