@@ -54,7 +54,7 @@ class DualConfig:
     """Hyperparameters of the ``dual`` adaptation step (problem (1), method.md §2.3)."""
 
     coef_mode: str = option(
-        "tuned",
+        "calibrated",
         "How λ, λ_c are set: `tuned` (λ = λ_c chosen per step so the KL ≈ target_kl, the "
         "paper's rule), `calibrated` (tuned, plus constraints tightened by the calibrated "
         "margin m), `fixed` (kl_coef and cost_kl_coef as given, e.g. certified bounds).",
@@ -94,7 +94,10 @@ class DualConfig:
         choices=("natural", "kl", "likelihood"),
     )
     projection_steps: int = option(
-        25, "Full-batch Adam steps (`kl`, `likelihood`) or CG iterations (`natural`).", low=1
+        10, "Full-batch Adam steps (`kl`, `likelihood`) or CG iterations (`natural`).", low=1
+    )
+    fisher_samples: int = option(
+        1024, "States (evenly spaced) on which the Fisher matrix is estimated (`natural`).", low=1
     )
     fisher_damping: float = option(0.01, "Damping of the Fisher matrix (`natural`).", low=0.0)
     projection_lr: float = option(
@@ -342,7 +345,8 @@ def dual_step(
     new = policy.clone()
     if cfg.projection == "natural":
         _natural_projection(new, data, nu_t, target, cfg)
-    opt = torch.optim.Adam(new.parameters(), lr=cfg.projection_lr)
+    else:
+        opt = torch.optim.Adam(new.parameters(), lr=cfg.projection_lr)
     if cfg.projection == "likelihood":
         weights = torch.as_tensor(
             prob.sample_weights(sol.multipliers)
@@ -420,7 +424,7 @@ def _natural_projection(new, data, nu_t, target, cfg: DualConfig) -> None:
     params = list(new.parameters())
     logp = new.log_prob(data.obs, data.actions)
     g = flat_grad((nu_t * target) @ logp, params)
-    stride = max(1, data.obs.shape[0] // 5000)
+    stride = max(1, data.obs.shape[0] // cfg.fisher_samples)
     fvp = fisher_vector_product(new, data.obs[::stride], damping=cfg.fisher_damping)
     x = conjugate_gradient(fvp, g, iters=cfg.projection_steps)
     set_flat_params(new, flat_params(new) + x)

@@ -44,16 +44,16 @@ def measure_env_throughput(
 
     Returns:
         ``{"family", "num_envs", "num_tasks", "steps", "repeats", "agent_steps_per_s"`` (median
-        over repeats), ``"step_us"`` (median wall time of one ``step`` call for all N copies
-        [µs]), ``"agent_steps_per_s_all"`` (every repeat), ``"obs_dim"``, ``"act_dim"``,
+        over repeats), ``"step_us"`` (the matching wall time of one ``step`` call for all N
+        copies [µs]), ``"agent_steps_per_s_all"`` (every repeat), ``"obs_dim"``, ``"act_dim"``,
         ``"num_costs"}``.
     """
     from safemeta.tasks import make
 
-    for name, value, low in (("num_envs", num_envs, 1), ("steps", steps, 1), ("repeats", repeats, 1),
-                             ("num_tasks", num_tasks, 1)):  # fmt: skip
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-            raise UserError(f"{name} must be an integer >= {low}, got {value!r}")
+    sizes = {"num_envs": num_envs, "steps": steps, "repeats": repeats, "num_tasks": num_tasks}
+    for name, value in sizes.items():
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+            raise UserError(f"{name} must be a positive integer, got {value!r}")
     if num_envs % num_tasks:
         raise UserError(
             f"num_envs ({num_envs}) must be a multiple of num_tasks ({num_tasks}); "
@@ -68,7 +68,6 @@ def measure_env_throughput(
     gen = np.random.default_rng(seed)
     bank = gen.uniform(-1.0, 1.0, size=(64, env.num_envs, env.act_dim))
     rates: list[float] = []
-    per_step: list[float] = []
     for rep in range(repeats):
         env.reset(seed + rep)
         start = time.perf_counter()
@@ -78,16 +77,16 @@ def measure_env_throughput(
                 env.reset()
         elapsed = time.perf_counter() - start
         rates.append(steps * env.num_envs / elapsed)
-        per_step.append(elapsed / steps * 1e6)
     env.close()
+    rate = float(statistics.median(rates))
     return {
         "family": family_name,
         "num_envs": int(env.num_envs),
         "num_tasks": int(num_tasks),
         "steps": int(steps),
         "repeats": int(repeats),
-        "agent_steps_per_s": float(statistics.median(rates)),
-        "step_us": float(statistics.median(per_step)),
+        "agent_steps_per_s": rate,
+        "step_us": env.num_envs / rate * 1e6,
         "agent_steps_per_s_all": [float(r) for r in rates],
         "obs_dim": int(env.obs_dim),
         "act_dim": int(env.act_dim),

@@ -84,6 +84,19 @@ class TrainConfig:
             raise ConfigError(
                 f"config key 'algo' is '{self.algo}'; choose one of {', '.join(learners())}"
             )
+        self.rule_config()
+
+    def rule_config(self):
+        """The adaptation rule's config object, validated (keys prefixed ``adaptation.``)."""
+        from safemeta.adaptation.base import get_rule
+        from safemeta.config import from_dict
+        from safemeta.meta.base import get_learner
+
+        rule_name = getattr(get_learner(self.algo), "rule_name", None)
+        if rule_name is None:
+            return dict(self.adaptation)
+        _, cls = get_rule(rule_name)
+        return from_dict(cls, self.adaptation, prefix="adaptation.") if cls else self.adaptation
 
 
 def quick_overrides() -> dict[str, Any]:

@@ -33,7 +33,7 @@ class MetaConfig:
         choices=("any", "mean"),
     )
     meta_cost_margin: float = option(
-        0.1,
+        0.3,
         "The meta-policy is kept below (1 − margin)·d on training tasks, so that it stays safe "
         "on held-out tasks (π_0 of the anytime-safety claim).",
         low=0.0,

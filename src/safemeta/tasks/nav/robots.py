@@ -1,4 +1,4 @@
-"""Planar robot kinematics for the navigation tasks: Point (push + turn) and Car (differential drive).
+"""Planar robot kinematics for the navigation tasks: Point (push + turn) and Car (two wheels).
 
 Both robots are non-holonomic bodies with pose ``(x, y, θ)`` (metres, radians) and a
 two-dimensional internal velocity state ``q`` of shape (N, 2) that follows the command with
@@ -77,7 +77,7 @@ class Robot:
         return float(abs(self.scale[0] * m[0, 1]) + abs(self.scale[1] * m[1, 1]))
 
     def velocity_state(self, speed: np.ndarray, turn_rate: np.ndarray) -> np.ndarray:
-        """The velocity state ``q`` (N, 2) that gives forward ``speed`` (N,) and ``turn_rate`` (N,)."""
+        """The velocity state ``q`` (N, 2) giving forward ``speed`` (N,) and ``turn_rate`` (N,)."""
         vw = np.stack([np.asarray(speed, float), np.asarray(turn_rate, float)], axis=-1)
         return vw @ np.linalg.inv(self.mix_array)
 

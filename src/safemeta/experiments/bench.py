@@ -1,0 +1,150 @@
+"""Benchmarks (``safemeta bench``): throughput, the adaptation step's time split, demo wall time.
+
+Speed targets are checked here, never by timed unit tests. Every figure is a median over
+repeats, measured in the same process, and returned as a JSON-ready dict.
+
+Suites:
+- ``envs``: navigation env throughput with 1,024 copies (target ≥ 1 M agent-steps/s for
+  ``point-circle``), and the MuJoCo wrapper overhead when the ``mujoco`` extra is installed;
+- ``adaptation``: one meta-test adaptation step on 10 tasks, split into sampling, estimation and
+  the ``dual`` rule (dual / projection / certification), with the share outside sampling;
+- ``demo``: wall time of ``safemeta demo --quick`` (and of the full demo unless ``quick``);
+- ``core``: ``envs`` + ``adaptation``.
+"""
+
+from __future__ import annotations
+
+import platform
+import statistics
+import tempfile
+import time
+from typing import Any
+
+
+def _machine() -> dict[str, Any]:
+    import os
+
+    import numpy as np
+
+    info = {
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+        "cpus": os.cpu_count(),
+        "numpy": np.__version__,
+    }
+    try:
+        import torch
+
+        info["torch"] = torch.__version__
+        info["torch_threads"] = torch.get_num_threads()
+    except ImportError:
+        pass
+    return info
+
+
+def bench_envs(quick: bool = False) -> dict[str, Any]:
+    from safemeta.experiments.bench_envs import measure_env_throughput
+
+    out: dict[str, Any] = {}
+    for name in ("point-circle", "car-circle-hazard", "point-button"):
+        out[name] = measure_env_throughput(name, num_envs=1024, repeats=2 if quick else 3)
+    try:
+        from safemeta.experiments.bench_envs_mujoco import measure_wrapper_overhead
+
+        out["half-cheetah-vel_wrapper"] = measure_wrapper_overhead(
+            steps=2000 if quick else 5000, repeats=3 if quick else 5
+        )
+    except ImportError as exc:  # the mujoco extra is not installed
+        out["half-cheetah-vel_wrapper"] = {"skipped": str(exc)}
+    pc = out["point-circle"]
+    rate = pc.get("agent_steps_per_second") or pc.get("median_agent_steps_per_second")
+    out["targets"] = {"point-circle_agent_steps_per_second>=1e6": bool(rate and rate >= 1e6)}
+    return out
+
+
+def bench_adaptation(tasks: str = "point-circle", quick: bool = False) -> dict[str, Any]:
+    """Time one meta-test adaptation step (10 tasks, 10 episodes each) and split it."""
+    import numpy as np
+    import torch
+
+    from safemeta import tasks as task_api
+    from safemeta.adaptation.base import ConstraintSpec
+    from safemeta.adaptation.dual import DualConfig, dual_step
+    from safemeta.policies.gaussian import GaussianMLPPolicy
+    from safemeta.rollouts.estimate import estimate
+    from safemeta.rollouts.sampler import Sampler
+
+    torch.set_num_threads(1)
+    family = task_api.make(tasks)
+    policy = GaussianMLPPolicy(family.obs_dim, family.act_dim, seed=0)
+    task_list = family.sample_test(10, seed=0)
+    sampler = Sampler(family, 10, seed=0)
+    cons = ConstraintSpec.make(family.thresholds)
+    rows = []
+    for rep in range(2 if quick else 5):
+        t0 = time.perf_counter()
+        batches = sampler.sample(task_list, policy)
+        t1 = time.perf_counter()
+        datas = [estimate(b) for b in batches]
+        t2 = time.perf_counter()
+        parts = {"dual_seconds": 0.0, "projection_seconds": 0.0, "certification_seconds": 0.0}
+        for d in datas:
+            _, info = dual_step(policy, d, cons, DualConfig())
+            for k in parts:
+                parts[k] += info.seconds[k]
+        t3 = time.perf_counter()
+        rows.append(
+            {
+                "sampling_seconds": t1 - t0,
+                "estimation_seconds": t2 - t1,
+                "rule_seconds": t3 - t2,
+                **parts,
+                "total_seconds": t3 - t0,
+            }
+        )
+        del rep
+    med = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
+    outside = (med["estimation_seconds"] + med["rule_seconds"]) / med["total_seconds"]
+    rule_only = med["rule_seconds"] / med["total_seconds"]
+    sampler.close()
+    return {
+        "tasks": tasks,
+        "num_tasks": 10,
+        "episodes_per_task": 10,
+        "horizon": family.horizon,
+        "median": med,
+        "fraction_outside_sampling": outside,
+        "fraction_in_adaptation_rule": rule_only,
+        "targets": {"fraction_outside_sampling<=0.10": bool(outside <= 0.10)},
+        "repeats": len(rows),
+        "agent_steps": int(np.sum([b.num_steps for b in batches])),
+    }
+
+
+def bench_demo(quick: bool = False, tasks: str = "point-circle") -> dict[str, Any]:
+    from safemeta.cli import main
+
+    out = {}
+    for variant in ["--quick"] if quick else ["--quick", ""]:
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            args = ["demo", "--tasks", tasks, "--out", f"{tmp}/demo"] + (
+                [variant] if variant else []
+            )
+            rc = main(args)
+            seconds = time.perf_counter() - t0
+        key = "demo_quick" if variant else "demo"
+        limit = 180 if variant else 600
+        out[key] = {"seconds": seconds, "exit_code": rc, f"under_{limit}_seconds": seconds < limit}
+    return out
+
+
+def run_bench(suite: str = "core", tasks: str = "point-circle", quick: bool = False):
+    result: dict[str, Any] = {"suite": suite, "machine": _machine(), "date": time.strftime("%F")}
+    if suite in ("core", "envs"):
+        result["envs"] = bench_envs(quick)
+    if suite in ("core", "adaptation"):
+        result["adaptation"] = bench_adaptation(tasks, quick)
+    if suite == "demo":
+        result["demo"] = bench_demo(quick, tasks)
+    return result

@@ -1,0 +1,8 @@
+"""Building blocks of the navigation task families (``safemeta.tasks.navigation``).
+
+- :mod:`~safemeta.tasks.nav.robots`: Point and Car kinematics with damping;
+- :mod:`~safemeta.tasks.nav.lidar`: lidar-like observations in the robot frame;
+- :mod:`~safemeta.tasks.nav.env`: the vectorised environments (one or many tasks per env);
+- :mod:`~safemeta.tasks.nav.reference`: scripted reference controllers (privileged: they read the
+  task parameters) used to calibrate the cost thresholds and in the tests.
+"""
