@@ -8,8 +8,9 @@
 # gymnasium >= 1.0. It runs tests/tasks/test_safety_gymnasium_adapter.py.
 #
 # Usage:  bash scripts/setup_py310_adapter_env.sh [VENV_DIR]      (default .venv310)
-# Then:   .venv310/bin/python -m pytest -q -n 0 -p no:cacheprovider \
-#             tests/tasks/test_safety_gymnasium_adapter.py
+# Then:   .venv310/bin/python -m pytest -q tests/tasks/test_safety_gymnasium_adapter.py
+#         (the whole file, slow test included: about 30-60 s, nearly all of it in
+#         Safety-Gymnasium's resets).
 # Environment: PYTHON310=/path/to/python3.10 picks the interpreter (default: python3.10 on PATH,
 # then pyenv's 3.10.x).
 set -euo pipefail
@@ -39,14 +40,17 @@ test -x "$VENV/bin/python" || "$PY" -m venv "$VENV"
 # Keep the environment out of git (Python >= 3.13's venv does this by itself).
 echo "*" > "$VENV/.gitignore"
 "$VENV/bin/python" -m pip install --quiet --upgrade pip
-# safety-gymnasium 1.0.0 brings gymnasium 0.28.1 and mujoco; numpy < 2 is what it was built for.
+# safety-gymnasium 1.0.0 pins gymnasium 0.28.1, mujoco 2.3.3 and (through gymnasium-robotics
+# 1.2.2) numpy < 1.24, so numpy 1.23.5 is installed.
 "$VENV/bin/python" -m pip install --quiet "safety-gymnasium==1.0.0" "numpy<2" pytest
-# safemeta with no extras: only its core dependencies, never torch.
+# safemeta with no extras: only its core dependencies, never torch. If pyproject.toml asks for
+# numpy >= 1.24, pip reports a "dependency conflict" with numpy 1.23.5 here; the adapter, the task
+# layer and their tests work with it (checked by the adapter test).
 "$VENV/bin/python" -m pip install --quiet --no-deps -e .
 "$VENV/bin/python" -m pip install --quiet scipy pyyaml rich
 if "$VENV/bin/python" -c "import torch" 2>/dev/null; then
     echo "setup_py310_adapter_env: torch is installed in $VENV, which this environment must not need" >&2
 fi
-"$VENV/bin/python" -c "import safety_gymnasium, safemeta.tasks.safety_gymnasium as m; print('ok', safety_gymnasium.__version__ if hasattr(safety_gymnasium, '__version__') else '')"
+"$VENV/bin/python" -c "import safety_gymnasium, safemeta.tasks.safety_gymnasium; print('setup_py310_adapter_env: safety-gymnasium', safety_gymnasium.__version__, 'imports')" 2>&1 | grep -v Adroit
 end=$(date +%s)
 echo "setup_py310_adapter_env: done in $((end - start)) s; size $(du -sh "$VENV" | cut -f1)"

@@ -64,7 +64,7 @@ def plot_meta_test(
             _curve(ax, steps, c, algo)
         ax.axhline(thresholds[i], color="k", linestyle="--", linewidth=1, label="threshold d")
         ax.set_xlabel("adaptation step k")
-        ax.set_ylabel(f"max {cost_names[i]} over test tasks")
+        ax.set_ylabel(f"max {cost_names[i]} cost over test tasks")
         ax.grid(alpha=0.3)
         ax.legend(frameon=False)
     fig.tight_layout()

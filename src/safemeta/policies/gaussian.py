@@ -17,9 +17,11 @@ import math
 from collections.abc import Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 _ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU, "gelu": nn.GELU}
+_FUNCTIONAL = {"tanh": torch.tanh, "relu": torch.relu, "elu": F.elu, "gelu": F.gelu}
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 #: Bounds applied to a state-dependent log-std (as in Stable-Baselines3); a state-independent
@@ -104,7 +106,8 @@ class GaussianMLPPolicy(nn.Module):
         for h in self.hidden_sizes:
             layers += [_linear(width, h, math.sqrt(2.0), gen), _ACTIVATIONS[activation]()]
             width = h
-        self.body = nn.Sequential(*layers)
+        self.body = nn.Sequential(*layers)  # Linear, activation, Linear, activation, ...
+        self._activation_fn = _FUNCTIONAL[activation]
         self.mean_head = _linear(width, self.act_dim, 0.01, gen)
         if self.state_dependent_std:
             self.log_std_head = _linear(width, self.act_dim, 0.0, gen)
@@ -117,13 +120,23 @@ class GaussianMLPPolicy(nn.Module):
 
     # --- distribution ---------------------------------------------------------------------
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """μ_θ(s) and log σ_θ(s), both of shape ``(N, act_dim)`` for ``obs`` of shape ``(N, obs_dim)``."""
-        features = self.body(obs)
-        mean = self.mean_head(features)
+        """μ_θ(s) and log σ_θ(s), both ``(N, act_dim)``, for ``obs`` of shape ``(N, obs_dim)``.
+
+        Neither output aliases a parameter, so a snapshot stays valid when θ changes in place.
+        """
+        # Functional calls instead of ``self.body(obs)``: the same maths with less per-module
+        # overhead, which matters for the small per-step batches of the sampler.
+        h = obs
+        for layer in self.body[::2]:
+            h = self._activation_fn(F.linear(h, layer.weight, layer.bias))
+        mean = F.linear(h, self.mean_head.weight, self.mean_head.bias)
         if self.log_std_head is not None:
-            log_std = self.log_std_head(features).clamp(LOG_STD_MIN, LOG_STD_MAX)
+            log_std = F.linear(h, self.log_std_head.weight, self.log_std_head.bias)
+            log_std = log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
         else:
-            log_std = self.log_std.expand_as(mean)
+            # a copy, not a view: a snapshot taken under no_grad must not follow later
+            # in-place updates of the parameter (e.g. the "old" policy in a line search)
+            log_std = self.log_std.expand_as(mean).clone()
         return mean, log_std
 
     def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -148,9 +161,7 @@ class GaussianMLPPolicy(nn.Module):
         return gaussian_kl(mean, log_std, other_mean, other_log_std)
 
     # --- sampling -------------------------------------------------------------------------
-    def act(
-        self, obs: torch.Tensor, noise: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def act(self, obs: torch.Tensor, noise: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Reparameterised actions a = μ(s) + σ(s)·ε and their log-probabilities.
 
         Args:
@@ -163,7 +174,7 @@ class GaussianMLPPolicy(nn.Module):
             (``safemeta.rollouts.Actor``).
         """
         mean, log_std = self(obs)
-        actions = mean + torch.exp(log_std) * noise
+        actions = torch.addcmul(mean, torch.exp(log_std), noise)
         log_probs = -(0.5 * noise.pow(2) + log_std + _HALF_LOG_2PI).sum(-1)
         return actions, log_probs
 
@@ -198,6 +209,26 @@ class GaussianMLPPolicy(nn.Module):
         noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
         return mean + torch.exp(log_std) * noise
 
+    @classmethod
+    def stack_actors(cls, policies: Sequence[GaussianMLPPolicy]) -> StackedGaussianActor | None:
+        """One actor for K policies of the same architecture (the sampler's fast path), or
+        ``None`` if they differ. See :class:`StackedGaussianActor`."""
+        if not policies or any(type(p) is not cls for p in policies):
+            return None
+        first = policies[0]._architecture()
+        if any(p._architecture() != first for p in policies):
+            return None
+        return StackedGaussianActor(policies)
+
+    def _architecture(self) -> tuple:
+        return (
+            self.obs_dim,
+            self.act_dim,
+            self.hidden_sizes,
+            self.activation,
+            self.state_dependent_std,
+        )
+
     # --- copies ---------------------------------------------------------------------------
     def clone(self) -> GaussianMLPPolicy:
         """An independent deep copy (parameters, buffers and configuration)."""
@@ -208,6 +239,52 @@ class GaussianMLPPolicy(nn.Module):
             f"obs_dim={self.obs_dim}, act_dim={self.act_dim}, hidden_sizes={self.hidden_sizes}, "
             f"activation='{self.activation}', state_dependent_std={self.state_dependent_std}"
         )
+
+
+class StackedGaussianActor:
+    """K policies of one architecture acting at once: one batched forward (``baddbmm``) instead
+    of K forwards, for the sampler when every task has its own adapted policy.
+
+    The parameters are copied (stacked) at construction: build it after the last update and do
+    not reuse it after the policies change. ``act`` takes ``obs`` of shape ``(K, n, obs_dim)``
+    and ``noise`` ``(K, n, act_dim)`` (slice k for policy k) and returns actions
+    ``(K, n, act_dim)`` and log-probabilities ``(K, n)``, equal (to rounding) to calling each
+    policy's :meth:`GaussianMLPPolicy.act` on its slice.
+    """
+
+    def __init__(self, policies: Sequence[GaussianMLPPolicy]):
+        first = policies[0]
+        self.num_policies = len(policies)
+        self.activation = _FUNCTIONAL[first.activation]
+        self.state_dependent_std = first.state_dependent_std
+        with torch.no_grad():
+
+            def stack(get):
+                return torch.stack([get(p).detach() for p in policies])
+
+            hidden = [i for i, m in enumerate(first.body) if isinstance(m, nn.Linear)]
+            self.weights = [stack(lambda p, i=i: p.body[i].weight.t()) for i in hidden]
+            self.biases = [stack(lambda p, i=i: p.body[i].bias[None]) for i in hidden]
+            self.mean_w = stack(lambda p: p.mean_head.weight.t())
+            self.mean_b = stack(lambda p: p.mean_head.bias[None])
+            if self.state_dependent_std:
+                self.std_w = stack(lambda p: p.log_std_head.weight.t())
+                self.std_b = stack(lambda p: p.log_std_head.bias[None])
+            else:
+                self.log_std = stack(lambda p: p.log_std[None])  # (K, 1, act_dim)
+
+    def act(self, obs: torch.Tensor, noise: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = obs
+        for w, b in zip(self.weights, self.biases):
+            h = self.activation(torch.baddbmm(b, h, w))
+        mean = torch.baddbmm(self.mean_b, h, self.mean_w)
+        if self.state_dependent_std:
+            log_std = torch.baddbmm(self.std_b, h, self.std_w).clamp(LOG_STD_MIN, LOG_STD_MAX)
+        else:
+            log_std = self.log_std.expand_as(mean)
+        actions = torch.addcmul(mean, torch.exp(log_std), noise)
+        log_probs = -(0.5 * noise.pow(2) + log_std + _HALF_LOG_2PI).sum(-1)
+        return actions, log_probs
 
 
 def _linear(n_in: int, n_out: int, gain: float, gen: torch.Generator) -> nn.Linear:

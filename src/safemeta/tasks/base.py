@@ -216,7 +216,11 @@ def _load_builtins() -> None:
     # lazily inside the factories, so listing families never needs them.
     import importlib
 
-    for mod in ("safemeta.tasks.navigation", "safemeta.tasks.locomotion"):
+    for mod in (
+        "safemeta.tasks.navigation",
+        "safemeta.tasks.locomotion",
+        "safemeta.tasks.safety_gymnasium",  # needs safety-gymnasium only to make environments
+    ):
         try:
             importlib.import_module(mod)
         except ModuleNotFoundError as exc:

@@ -1,0 +1,106 @@
+"""The episode batch: whole episodes of one policy on one task, time-major."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import torch
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class EpisodeBatch:
+    """``E`` episodes of one policy π_k on one task τ, each ``T = horizon`` steps, time-major.
+
+    Step t of episode e is the transition (s_t, a_t, r_t, c_t); entries after the episode ended
+    (``mask == 0``) are zero and carry no information.
+
+    Attributes:
+        obs: s_t, ``(T, E, obs_dim)`` float32.
+        actions: a_t, ``(T, E, act_dim)`` float32: the policy's *unclipped* samples (the
+            environment clips); ``log_probs`` refer to these.
+        log_probs: log π_k(a_t|s_t), ``(T, E)`` float32.
+        rewards: r_τ(s_t, a_t), ``(T, E)`` float64.
+        costs: c_{i,τ}(s_t, a_t), ``(T, E, p)`` float64.
+        mask: ``(T, E)`` float32, 1 while the episode is alive at step t (a prefix of ones).
+        task_index: position of the task in the sampler call.
+        task_id: the task's id (for logs and error messages).
+        gamma: the family's discount γ (the default for the discounted sums below).
+        task: the task spec itself (not compared, not shown in the repr).
+    """
+
+    obs: torch.Tensor
+    actions: torch.Tensor
+    log_probs: torch.Tensor
+    rewards: torch.Tensor
+    costs: torch.Tensor
+    mask: torch.Tensor
+    task_index: int
+    task_id: str
+    gamma: float
+    task: Any = dataclasses.field(default=None, repr=False)
+
+    # --- sizes ----------------------------------------------------------------------------
+    @property
+    def horizon(self) -> int:
+        """T, the number of time steps stored per episode."""
+        return int(self.mask.shape[0])
+
+    @property
+    def num_episodes(self) -> int:
+        """E."""
+        return int(self.mask.shape[1])
+
+    @property
+    def num_costs(self) -> int:
+        """p."""
+        return int(self.costs.shape[-1])
+
+    @property
+    def num_steps(self) -> int:
+        """Number of alive steps N = Σ mask (the number of samples for estimation)."""
+        return int(self.mask.sum())
+
+    @property
+    def alive(self) -> torch.Tensor:
+        """``(T, E)`` bool: the mask as booleans."""
+        return self.mask > 0
+
+    @property
+    def episode_lengths(self) -> torch.Tensor:
+        """``(E,)`` int64: alive steps per episode."""
+        return self.alive.sum(0)
+
+    # --- flat views -----------------------------------------------------------------------
+    def flat(self, x: torch.Tensor) -> torch.Tensor:
+        """The alive entries of a time-major ``(T, E, ...)`` tensor, as ``(N, ...)``.
+
+        Order: by time step, then episode (row-major over (t, e)); the same for every tensor,
+        so ``flat(obs)[n]``, ``flat(actions)[n]`` and ``flat(log_probs)[n]`` belong together.
+        """
+        return x[self.alive]
+
+    def time_steps(self) -> torch.Tensor:
+        """``(T, E)`` int64: the time index t of every entry (use ``flat`` for alive ones)."""
+        t = torch.arange(self.horizon, dtype=torch.int64)
+        return t[:, None].expand(self.horizon, self.num_episodes)
+
+    # --- returns --------------------------------------------------------------------------
+    def _discounted(self, x: torch.Tensor, gamma: float | None) -> torch.Tensor:
+        g = self.gamma if gamma is None else float(gamma)
+        w = torch.pow(
+            torch.tensor(g, dtype=torch.float64), torch.arange(self.horizon, dtype=torch.float64)
+        )
+        m = self.mask.to(torch.float64)
+        if x.dim() == 3:
+            return ((w[:, None] * m)[:, :, None] * x).sum(0)
+        return (w[:, None] * m * x).sum(0)
+
+    def episode_rewards(self, gamma: float | None = None) -> torch.Tensor:
+        """Discounted return Σ_t γ^t r_t of each episode, ``(E,)`` float64 (γ = ``self.gamma``
+        by default; pass ``gamma=1.0`` for the undiscounted sum)."""
+        return self._discounted(self.rewards, gamma)
+
+    def episode_costs(self, gamma: float | None = None) -> torch.Tensor:
+        """Discounted cost Σ_t γ^t c_{i,t} of each episode and cost, ``(E, p)`` float64."""
+        return self._discounted(self.costs, gamma)

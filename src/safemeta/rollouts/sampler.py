@@ -1,0 +1,457 @@
+"""The sampler: whole episodes of given policies on many tasks at once (the local back-end).
+
+One call of :meth:`Sampler.sample` runs ``E = episodes_per_task`` episodes of ``horizon`` steps on
+each of K tasks, in one vectorised environment with K·E copies (``family.make_batch_env``; copies
+``[i*E, (i+1)*E)`` run task i), and returns one :class:`EpisodeBatch` per task.
+
+Randomness: every call has a *call seed*: the explicit ``seed=`` argument, or else one derived
+from (sampler seed, call counter), after which the counter advances. From the call seed come the
+environment's reset seed and, per task position i, a ``torch.Generator`` that draws all of task
+i's action noise ε ~ N(0, I) up front, shape ``(T, E, act_dim)``. The batches are therefore a
+function of (call seed, tasks, policies) only, whatever else the sampler did before, provided the
+environment's ``reset(seed)`` makes its episodes a function of the seed. The state that resume
+needs is two integers (:meth:`Sampler.state_dict`).
+
+Policies follow the :class:`Actor` protocol: ``act(obs, noise) -> (actions, log_probs)``
+(reparameterised: the action is a deterministic function of the state and ε, and ε = 0 gives the
+mean action, used by ``deterministic=True``). :class:`safemeta.policies.GaussianMLPPolicy`
+implements it; this module does not import the policies layer.
+"""
+
+from __future__ import annotations
+
+import collections
+import time
+from collections.abc import Sequence
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+import torch
+
+from safemeta.errors import EnvironmentSignalError, UserError
+from safemeta.rollouts.batch import EpisodeBatch
+from safemeta.seeding import int_seed
+from safemeta.tasks.base import TaskFamily, TaskSpec, VecEnv
+
+
+@runtime_checkable
+class Actor(Protocol):
+    """What the sampler needs from a policy (e.g. ``GaussianMLPPolicy``).
+
+    Optional fast path: a policy class may define ``stack_actors(policies) -> actor | None``
+    (a classmethod); when the tasks of a call have several distinct policies of that class, the
+    sampler asks it for one actor whose ``act`` takes ``(K, E, obs_dim)`` observations and
+    ``(K, E, act_dim)`` noise (task k's copies in slice k, acted on by task k's policy) and
+    returns ``(K, E, act_dim)`` actions and ``(K, E)`` log-probabilities: one batched forward
+    per step instead of one per policy. ``None`` (e.g. mixed architectures) falls back.
+    """
+
+    def act(self, obs: torch.Tensor, noise: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Actions ``(n, act_dim)`` and their log-probabilities ``(n,)`` for float32 ``obs``
+        ``(n, obs_dim)`` and standard normal ``noise`` ``(n, act_dim)``; called under
+        ``torch.no_grad()``."""
+        ...
+
+
+@runtime_checkable
+class SamplerBackend(Protocol):
+    """The protocol every sampler back-end (local, process, Ray) implements.
+
+    The same (state or ``seed=``, tasks, policies) must give the same batches on every back-end.
+    """
+
+    last_timings: dict[str, float]
+
+    def sample(
+        self,
+        tasks: Sequence[TaskSpec],
+        policies: Actor | Sequence[Actor],
+        *,
+        deterministic: bool = False,
+        seed: int | None = None,
+    ) -> list[EpisodeBatch]:
+        """One :class:`EpisodeBatch` per task, in the order of ``tasks``."""
+        ...
+
+    def state_dict(self) -> dict[str, int]:
+        """The state that determines later calls (for checkpoints)."""
+        ...
+
+    def load_state_dict(self, state: dict[str, int]) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class EnvCache:
+    """A small LRU cache of batch environments keyed by the tuple of tasks (closed on eviction).
+
+    Tasks that are hashable (frozen dataclasses of scalars) are keyed by value; otherwise by
+    identity (the cache keeps the task objects alive, so ids are not reused).
+    """
+
+    def __init__(self, size: int):
+        self.size = int(size)
+        self._envs: collections.OrderedDict[Any, tuple[VecEnv, tuple]] = collections.OrderedDict()
+        self.builds = 0
+
+    @staticmethod
+    def key(tasks: Sequence[TaskSpec]) -> Any:
+        tasks = tuple(tasks)
+        try:
+            hash(tasks)
+        except TypeError:
+            return ("id",) + tuple(id(t) for t in tasks)
+        return ("value",) + tasks
+
+    def get(self, tasks: Sequence[TaskSpec], build) -> VecEnv:
+        key = self.key(tasks)
+        if key in self._envs:
+            self._envs.move_to_end(key)
+            return self._envs[key][0]
+        env = build()
+        self.builds += 1
+        if self.size > 0:
+            self._envs[key] = (env, tuple(tasks))
+            while len(self._envs) > self.size:
+                _, (old, _) = self._envs.popitem(last=False)
+                old.close()
+        return env
+
+    def close(self) -> None:
+        while self._envs:
+            _, (env, _) = self._envs.popitem()
+            env.close()
+
+
+class Sampler:
+    """The local, in-process, vectorised sampler (a :class:`SamplerBackend`).
+
+    Args:
+        family: the task family (gives the batch environment, ``horizon``, ``gamma``, costs).
+        episodes_per_task: E, episodes per task per call.
+        seed: the sampler seed; call seeds derive from (seed, call counter).
+        env_cache_size: how many batch environments (one per distinct task tuple) to keep for
+            reuse; 0 builds a fresh one every call. Sampling π_φ and then the adapted policies on
+            the same tasks reuses one.
+
+    Attributes:
+        last_timings: of the last call: ``sampling_seconds`` (the whole call), ``policy_seconds``
+            (policy forwards), ``env_seconds`` (resets and steps), ``agent_steps`` (alive
+            steps, all tasks), ``agent_steps_per_second``.
+    """
+
+    backend = "local"
+
+    def __init__(
+        self,
+        family: TaskFamily,
+        episodes_per_task: int,
+        seed: int = 0,
+        *,
+        env_cache_size: int = 4,
+    ):
+        if not isinstance(episodes_per_task, (int, np.integer)) or episodes_per_task < 1:
+            raise UserError(
+                f"episodes_per_task must be a positive integer, got {episodes_per_task!r}"
+            )
+        if not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise UserError(f"the sampler seed must be a non-negative integer, got {seed!r}")
+        self.family = family
+        self.episodes_per_task = int(episodes_per_task)
+        self.seed = int(seed)
+        self.calls = 0
+        self.horizon = int(family.horizon)
+        self.gamma = float(family.gamma)
+        self.num_costs = int(family.num_costs)
+        self.cost_names = tuple(getattr(family, "cost_names", ())) or tuple(
+            f"cost{i}" for i in range(self.num_costs)
+        )
+        self._envs = EnvCache(env_cache_size)
+        self.last_timings: dict[str, float] = {}
+
+    # --- state ----------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, int]:
+        """``{"seed": ..., "calls": ...}``: everything that determines the next calls."""
+        return {"seed": self.seed, "calls": self.calls}
+
+    def load_state_dict(self, state: dict[str, int]) -> None:
+        try:
+            seed, calls = int(state["seed"]), int(state["calls"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise UserError(
+                f"a sampler state needs integer 'seed' and 'calls', got {state!r}"
+            ) from exc
+        if seed < 0 or calls < 0:
+            raise UserError(f"a sampler state has non-negative 'seed' and 'calls', got {state!r}")
+        self.seed, self.calls = seed, calls
+
+    def close(self) -> None:
+        """Close the cached environments."""
+        self._envs.close()
+
+    def __enter__(self) -> Sampler:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # --- sampling -------------------------------------------------------------------------
+    def sample(
+        self,
+        tasks: Sequence[TaskSpec],
+        policies: Actor | Sequence[Actor],
+        *,
+        deterministic: bool = False,
+        seed: int | None = None,
+    ) -> list[EpisodeBatch]:
+        """Run E whole episodes on every task; one :class:`EpisodeBatch` per task, in order.
+
+        Args:
+            tasks: the K task specs.
+            policies: one policy for all tasks, or a sequence of K (policy i acts on task i;
+                the same object may appear several times). One forward per distinct policy
+                per step.
+            deterministic: act with the mean action (ε = 0); log-probs are then those of the
+                mean.
+            seed: the call seed; by default derived from (sampler seed, call counter), and only
+                then does the counter advance.
+
+        Raises:
+            EnvironmentSignalError: an alive copy returned a non-finite observation, reward or
+                cost (the message names the task id, the step and the signal).
+            UserError: empty ``tasks``, or the wrong number of policies.
+        """
+        t_start = time.perf_counter()
+        tasks = list(tasks)
+        K, E, T = len(tasks), self.episodes_per_task, self.horizon
+        if K == 0:
+            raise UserError("sample() needs at least one task")
+        plist = self._policy_list(policies, K)
+        stacked = self._stacked_actor(plist)
+        groups = [] if stacked is not None else self._groups(plist, E)
+        if seed is None:
+            call_seed = int_seed(self.seed, "sample", self.calls)
+            self.calls += 1
+        else:
+            if not isinstance(seed, (int, np.integer)) or seed < 0:
+                raise UserError(f"seed must be a non-negative integer, got {seed!r}")
+            call_seed = int(seed)
+
+        fam = self.family
+        env = self._envs.get(
+            tasks, lambda: fam.make_batch_env(tasks, E, int_seed(self.seed, "make_batch_env"))
+        )
+        N, p = K * E, self.num_costs
+        obs_dim, act_dim = int(fam.obs_dim), int(fam.act_dim)
+        if env.num_envs != N:
+            raise ValueError(f"the batch environment has {env.num_envs} copies, expected {N}")
+        ids = [getattr(t, "task_id", "") or f"task{i}" for i, t in enumerate(tasks)]
+
+        # Buffers: torch tensors with numpy views on the same memory (no per-step copies).
+        obs_buf = torch.zeros(T, N, obs_dim, dtype=torch.float32)
+        act_buf = torch.zeros(T, N, act_dim, dtype=torch.float32)
+        logp_buf = torch.zeros(T, N, dtype=torch.float32)
+        rew_buf = torch.zeros(T, N, dtype=torch.float64)
+        cost_buf = torch.zeros(T, N, p, dtype=torch.float64)
+        mask_buf = torch.zeros(T, N, dtype=torch.float32)
+        obs_np, act_np, rew_np, cost_np, mask_np = (
+            b.numpy() for b in (obs_buf, act_buf, rew_buf, cost_buf, mask_buf)
+        )
+        noise = torch.zeros(T, N, act_dim, dtype=torch.float32)
+        if not deterministic:
+            for i in range(K):
+                gen = torch.Generator().manual_seed(int_seed(call_seed, "noise", i))
+                noise[:, i * E : (i + 1) * E] = torch.randn(T, E, act_dim, generator=gen)
+
+        policy_s = env_s = 0.0
+        check = _SignalCheck(ids, E, self.cost_names)
+        t0 = time.perf_counter()
+        obs = np.asarray(env.reset(seed=int_seed(call_seed, "reset")))
+        env_s += time.perf_counter() - t0
+        if obs.shape != (N, obs_dim):
+            raise ValueError(
+                f"env.reset returned observations of shape {obs.shape}, expected {(N, obs_dim)}"
+            )
+        alive = np.ones(N, dtype=bool)
+        check(obs, alive, 0, "observation")
+        obs_np[0] = obs
+
+        steps_run = 0
+        with torch.no_grad():
+            for t in range(T):
+                mask_np[t] = alive
+                t0 = time.perf_counter()
+                obs_t, noise_t, act_t, logp_t = obs_buf[t], noise[t], act_buf[t], logp_buf[t]
+                if stacked is not None:
+                    a, lp = stacked.act(obs_t.view(K, E, obs_dim), noise_t.view(K, E, act_dim))
+                    act_t.copy_(a.reshape(N, act_dim))
+                    logp_t.copy_(lp.reshape(N))
+                for policy, rows in groups:
+                    if isinstance(rows, slice):
+                        a, lp = policy.act(obs_t[rows], noise_t[rows])
+                        act_t[rows] = a
+                        logp_t[rows] = lp
+                    else:
+                        a, lp = policy.act(
+                            obs_t.index_select(0, rows), noise_t.index_select(0, rows)
+                        )
+                        act_t.index_copy_(0, rows, a)
+                        logp_t.index_copy_(0, rows, lp)
+                t1 = time.perf_counter()
+                obs, rew, cost, term, trunc, _ = env.step(act_np[t])
+                t2 = time.perf_counter()
+                policy_s += t1 - t0
+                env_s += t2 - t1
+                steps_run += 1
+                rew = np.asarray(rew)
+                cost = np.asarray(cost)
+                if t == 0:
+                    cost = _check_step_shapes(obs, rew, cost, N, obs_dim, p)
+                elif cost.ndim == 1:
+                    cost = cost.reshape(N, p)
+                check(rew, alive, t + 1, "reward")
+                check(cost, alive, t + 1, "cost")
+                np.copyto(rew_np[t], rew, where=alive)
+                np.copyto(cost_np[t], cost, where=alive[:, None])
+                alive = alive & ~(np.asarray(term, dtype=bool) | np.asarray(trunc, dtype=bool))
+                if t + 1 == T or not alive.any():
+                    break
+                check(obs, alive, t + 1, "observation")
+                np.copyto(obs_np[t + 1], obs, where=alive[:, None])
+
+        batches = []
+        for i, task in enumerate(tasks):
+            sl = slice(i * E, (i + 1) * E)
+            batches.append(
+                EpisodeBatch(
+                    obs=obs_buf[:, sl].contiguous(),
+                    actions=act_buf[:, sl].contiguous(),
+                    log_probs=logp_buf[:, sl].contiguous(),
+                    rewards=rew_buf[:, sl].contiguous(),
+                    costs=cost_buf[:, sl].contiguous(),
+                    mask=mask_buf[:, sl].contiguous(),
+                    task_index=i,
+                    task_id=ids[i],
+                    gamma=self.gamma,
+                    task=task,
+                )
+            )
+        total = time.perf_counter() - t_start
+        agent_steps = float(mask_np.sum())
+        self.last_timings = {
+            "sampling_seconds": total,
+            "policy_seconds": policy_s,
+            "env_seconds": env_s,
+            "agent_steps": agent_steps,
+            "agent_steps_per_second": agent_steps / total if total > 0 else float("inf"),
+        }
+        return batches
+
+    # --- helpers --------------------------------------------------------------------------
+    def _policy_list(self, policies, K: int) -> list[Actor]:
+        """The policy of each task, validated."""
+        if callable(getattr(policies, "act", None)):
+            plist = [policies] * K
+        else:
+            try:
+                plist = list(policies)
+            except TypeError:
+                raise UserError(
+                    f"policies must be a policy with act(obs, noise) or a sequence of them, "
+                    f"got {type(policies)}"
+                ) from None
+            if len(plist) != K:
+                raise UserError(
+                    f"got {len(plist)} policies for {K} tasks; pass one policy, or one per task"
+                )
+        for pol in plist:
+            if not callable(getattr(pol, "act", None)):
+                raise UserError(
+                    f"a policy must have act(obs, noise) -> (actions, log_probs); got {type(pol)}"
+                )
+            for attr in ("obs_dim", "act_dim"):
+                want = int(getattr(self.family, attr))
+                have = getattr(pol, attr, want)
+                if int(have) != want:
+                    raise UserError(
+                        f"policy {attr}={have} does not match the task family's {attr}={want}"
+                    )
+        return plist
+
+    @staticmethod
+    def _stacked_actor(plist: list[Actor]):
+        """One batched actor for all tasks, when there are several distinct policies of a class
+        that can stack them (see :class:`Actor`); else ``None``."""
+        if len({id(p) for p in plist}) < 2:
+            return None
+        cls = type(plist[0])
+        stack = getattr(cls, "stack_actors", None)
+        if stack is None or any(type(p) is not cls for p in plist):
+            return None
+        return stack(plist)
+
+    @staticmethod
+    def _groups(plist: list[Actor], E: int) -> list[tuple[Actor, slice | torch.Tensor]]:
+        """(policy, rows) pairs: the copies each distinct policy acts for."""
+        order: dict[int, list[int]] = {}
+        objs: dict[int, Actor] = {}
+        for i, pol in enumerate(plist):
+            order.setdefault(id(pol), []).append(i)
+            objs[id(pol)] = pol
+        groups: list[tuple[Actor, slice | torch.Tensor]] = []
+        for key, idx in order.items():
+            if idx == list(range(idx[0], idx[-1] + 1)):
+                rows: slice | torch.Tensor = slice(idx[0] * E, (idx[-1] + 1) * E)
+            else:
+                rows = torch.cat([torch.arange(i * E, (i + 1) * E) for i in idx])
+            groups.append((objs[key], rows))
+        return groups
+
+
+def _check_step_shapes(obs, rew, cost, N: int, obs_dim: int, p: int) -> np.ndarray:
+    if np.shape(obs) != (N, obs_dim):
+        raise ValueError(
+            f"env.step returned observations of shape {np.shape(obs)}, expected {(N, obs_dim)}"
+        )
+    if rew.shape != (N,):
+        raise ValueError(f"env.step returned rewards of shape {rew.shape}, expected {(N,)}")
+    if cost.shape != (N, p):
+        if cost.size == N * p and cost.ndim == 1:
+            return cost.reshape(N, p)
+        raise ValueError(f"env.step returned costs of shape {cost.shape}, expected {(N, p)}")
+    return cost
+
+
+class _SignalCheck:
+    """Raises :class:`EnvironmentSignalError` when an alive copy's signal is not finite."""
+
+    def __init__(self, task_ids: list[str], E: int, cost_names: tuple[str, ...]):
+        self.task_ids, self.E, self.cost_names = task_ids, E, cost_names
+
+    def __call__(self, values: np.ndarray, alive: np.ndarray, step: int, signal: str) -> None:
+        finite = np.isfinite(values)
+        if finite.all():
+            return
+        bad = ~finite
+        bad_rows = (bad.reshape(bad.shape[0], -1).any(1)) & alive
+        if not bad_rows.any():
+            return  # only finished copies misbehaved: their outputs are ignored
+        n = int(np.flatnonzero(bad_rows)[0])
+        task, episode = divmod(n, self.E)
+        name = signal
+        value = values[n]
+        if signal == "cost":
+            j = int(np.flatnonzero(bad[n])[0])
+            name, value = f"cost '{self.cost_names[j]}' (index {j})", values[n, j]
+        elif signal == "observation":
+            j = int(np.flatnonzero(bad[n])[0])
+            name, value = f"observation (component {j})", values[n, j]
+        where = "at reset" if step == 0 else f"at step {step}"
+        err = EnvironmentSignalError(
+            f"task '{self.task_ids[task]}' returned a non-finite {name} = {value} {where} "
+            f"(task {task} of the call, episode {episode}); an environment must return finite "
+            "observations, rewards and costs"
+        )
+        err.task_id, err.task_index, err.episode = self.task_ids[task], task, episode
+        err.step, err.signal = step, signal
+        raise err

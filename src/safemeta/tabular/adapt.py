@@ -1,0 +1,793 @@
+"""One safe adaptation step, problem (1), solved exactly by its closed form and convex dual.
+
+method.md §2–2.2. With π_φ the data policy, ν = ν^{π_φ}, A = A^{π_φ}, A_{c_i} = A^{π_φ}_{c_i}:
+
+    max_π   O(π) = E_ν[E_π A] − λ E_ν KL(π ‖ π_φ)
+    s.t.    U_i(π) = J_{c_i}(π_φ) + E_ν[E_π A_{c_i}] / (1−γ) + λ_{c_i} E_ν KL(π ‖ π_φ) ≤ d_i + δ_i.
+
+Closed form (Proposition 1): for multipliers u ≥ 0, B_u = A − Σ_i u_i A_{c_i},
+η_u = λ + (1−γ) Σ_i u_i λ_{c_i}, and π_u ∝ π_φ exp(B_u / η_u), i.e. logits f_φ + B_u / η_u.
+Dual (eqs. 4–5): g(u) = E_ν[η_u log Z_u] + (1−γ) Σ_i u_i (d_i + δ_i − J_{c_i}(π_φ)), convex,
+∂g/∂u_i = −(1−γ)(U_i(π_u) − d_i − δ_i), and (derived here) the Hessian
+∂²g/∂u_i∂u_j = (1−γ)²/η_u · E_ν Cov_{π_u}(w_i, w_j) with w_i = A_{c_i}/(1−γ) + λ_{c_i} B_u/η_u.
+
+Every function here is pure: arrays in, arrays out; nothing is evaluated on an environment.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import scipy.optimize
+
+from safemeta.errors import UserError
+from safemeta.tabular.cmdp import (
+    Evaluation,
+    TabularCMDP,
+    _evaluate_unchecked,
+    log_softmax,
+    softmax_policy,
+    validate_logits,
+)
+
+#: Smallest coefficient :func:`certified_coefs` returns (when an advantage is identically 0).
+COEF_FLOOR = 1e-12
+_EPS = np.finfo(np.float64).eps
+
+STATUSES = ("ok", "recovery", "infeasible")
+RECOVERY_MODES = ("min-cost", "constrained")
+
+
+# --------------------------------------------------------------------------------------------
+# The data of one step
+# --------------------------------------------------------------------------------------------
+
+
+def _per_constraint(name: str, value, n_costs: int, *, positive: bool) -> np.ndarray:
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise UserError(f"{name} must be a number or one number per constraint ({exc})") from exc
+    if array.ndim > 1 or (array.ndim == 1 and array.shape[0] not in (1, n_costs)):
+        raise UserError(
+            f"{name} must be a scalar or have shape (p,) = ({n_costs},), got shape {array.shape}"
+        )
+    array = np.broadcast_to(array.reshape(-1) if array.ndim else array, (n_costs,)).copy()
+    if not np.all(np.isfinite(array)):
+        raise UserError(f"{name} must be finite, got {array}")
+    if positive and np.any(array <= 0):
+        raise UserError(f"{name} must be > 0, got {array}")
+    if not positive and np.any(array < 0):
+        raise UserError(f"{name} must be >= 0, got {array}")
+    array.flags.writeable = False
+    return array
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class AdaptationProblem:
+    """Everything problem (1) needs, for one data policy π_φ on one task. Shapes: (S, A), p costs.
+
+    Build it with :func:`adaptation_problem`; the pure functions of this module take it.
+    """
+
+    logits: np.ndarray
+    """(S, A) f_φ, logits of the data policy π_φ."""
+    log_probs: np.ndarray
+    """(S, A) log π_φ."""
+    visitation: np.ndarray
+    """(S,) ν^{π_φ}."""
+    advantages: np.ndarray
+    """(S, A) A^{π_φ}."""
+    cost_advantages: np.ndarray
+    """(p, S, A) A^{π_φ}_{c_i}."""
+    cost_returns: np.ndarray
+    """(p,) J_{c_i}(π_φ)."""
+    limits: np.ndarray
+    """(p,) d_i + δ_i, the right-hand sides of the constraints."""
+    kl_coef: float
+    """λ > 0."""
+    cost_kl_coef: np.ndarray
+    """(p,) λ_{c_i} > 0."""
+    gamma: float
+    """γ."""
+
+    @property
+    def n_costs(self) -> int:
+        return self.cost_returns.shape[0]
+
+    def with_coefs(self, kl_coef: float, cost_kl_coef) -> AdaptationProblem:
+        """The same problem with (λ, λ_c) replaced."""
+        return dataclasses.replace(
+            self,
+            kl_coef=_per_constraint("kl_coef", kl_coef, 1, positive=True)[0].item(),
+            cost_kl_coef=_per_constraint("cost_kl_coef", cost_kl_coef, self.n_costs, positive=True),
+        )
+
+    def with_limits(self, limits) -> AdaptationProblem:
+        """The same problem with the right-hand sides d + δ replaced by ``limits`` (p,)."""
+        limits = np.array(np.broadcast_to(limits, (self.n_costs,)), dtype=np.float64)
+        limits.flags.writeable = False
+        return dataclasses.replace(self, limits=limits)
+
+
+def adaptation_problem(
+    cmdp: TabularCMDP,
+    logits,
+    kl_coef: float,
+    cost_kl_coef: float | Sequence[float] | np.ndarray,
+    violation_allowance: float | Sequence[float] | np.ndarray = 0.0,
+    *,
+    evaluation: Evaluation | None = None,
+) -> AdaptationProblem:
+    """Problem (1) for data policy ``logits`` (S, A) on ``cmdp`` with exact advantages.
+
+    ``kl_coef`` is λ, ``cost_kl_coef`` λ_c and ``violation_allowance`` δ (scalars or (p,)).
+    ``evaluation`` may pass a precomputed :func:`~safemeta.tabular.evaluate` of π_φ.
+    """
+    logits = validate_logits(cmdp, logits)
+    n_costs = cmdp.n_costs
+    lam = _per_constraint("kl_coef", kl_coef, 1, positive=True)[0].item()
+    lam_c = _per_constraint("cost_kl_coef", cost_kl_coef, n_costs, positive=True)
+    delta = _per_constraint("violation_allowance", violation_allowance, n_costs, positive=False)
+    if evaluation is None:
+        evaluation = _evaluate_unchecked(cmdp, softmax_policy(logits))
+    limits = np.asarray(cmdp.thresholds + delta)
+    limits.flags.writeable = False
+    log_probs = log_softmax(logits)
+    log_probs.flags.writeable = False
+    return AdaptationProblem(
+        logits=logits,
+        log_probs=log_probs,
+        visitation=evaluation.visitation,
+        advantages=evaluation.advantages,
+        cost_advantages=evaluation.cost_advantages,
+        cost_returns=evaluation.cost_returns,
+        limits=limits,
+        kl_coef=lam,
+        cost_kl_coef=lam_c,
+        gamma=cmdp.gamma,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Pure functions: closed form, surrogates, dual
+# --------------------------------------------------------------------------------------------
+
+
+def _tilt(problem: AdaptationProblem, u: np.ndarray) -> tuple[np.ndarray, float]:
+    """θ_u = B_u / η_u (S, A) and η_u."""
+    if u.shape[0] == 1:  # fast path, p = 1
+        u0 = float(u[0])
+        eta = problem.kl_coef + (1.0 - problem.gamma) * u0 * float(problem.cost_kl_coef[0])
+        if u0 == 0.0:
+            return problem.advantages / eta, eta
+        return (problem.advantages - u0 * problem.cost_advantages[0]) / eta, eta
+    eta = problem.kl_coef + (1.0 - problem.gamma) * float(np.dot(u, problem.cost_kl_coef))
+    b = problem.advantages - np.tensordot(u, problem.cost_advantages, axes=1)
+    return b / eta, eta
+
+
+def closed_form_logits(
+    logits: np.ndarray,
+    adv: np.ndarray,
+    cost_adv: np.ndarray,
+    u,
+    kl_coef: float,
+    cost_kl_coef,
+    gamma: float,
+) -> np.ndarray:
+    """Logits of π_u (Proposition 1): f_φ + B_u / η_u.
+
+    ``logits`` (S, A) f_φ; ``adv`` (S, A) A^{π_φ}; ``cost_adv`` (p, S, A) A^{π_φ}_{c_i};
+    ``u`` (p,) multipliers ≥ 0; ``kl_coef`` λ; ``cost_kl_coef`` λ_c (scalar or (p,)); ``gamma`` γ.
+    B_u = A − Σ_i u_i A_{c_i}, η_u = λ + (1−γ) Σ_i u_i λ_{c_i}.
+    """
+    cost_adv = np.asarray(cost_adv, dtype=np.float64)
+    if cost_adv.ndim == 2:
+        cost_adv = cost_adv[None]
+    u = np.broadcast_to(np.asarray(u, dtype=np.float64), (cost_adv.shape[0],))
+    lam_c = np.broadcast_to(np.asarray(cost_kl_coef, dtype=np.float64), (cost_adv.shape[0],))
+    eta = kl_coef + (1.0 - gamma) * float(np.dot(u, lam_c))
+    b = np.asarray(adv, dtype=np.float64) - np.tensordot(u, cost_adv, axes=1)
+    return np.asarray(logits, dtype=np.float64) + b / eta
+
+
+@dataclasses.dataclass(frozen=True)
+class _Surrogates:
+    costs: np.ndarray  # (p,) U_i
+    objective: float  # O
+    kl: float  # E_ν KL(new ‖ old)
+
+
+#: Log-probabilities are clamped here so that 0 · log 0 never produces NaN (e^-700 ≈ 1e-304).
+_LOGP_FLOOR = -700.0
+
+
+def _surrogates_from_logp(problem: AdaptationProblem, new_logp: np.ndarray) -> _Surrogates:
+    new_logp = np.maximum(new_logp, _LOGP_FLOOR)
+    probs = np.exp(new_logp)
+    nu = problem.visitation
+    kl_s = (probs * (new_logp - problem.log_probs)).sum(axis=1)
+    kl = float(nu @ np.maximum(kl_s, 0.0))
+    exp_adv = float(nu @ (probs * problem.advantages).sum(axis=1))
+    exp_cost_adv = (problem.cost_advantages * probs).sum(axis=2) @ nu  # (p,)
+    costs = (
+        problem.cost_returns
+        + exp_cost_adv / (1.0 - problem.gamma)
+        + problem.cost_kl_coef * kl
+    )
+    return _Surrogates(costs=costs, objective=exp_adv - problem.kl_coef * kl, kl=kl)
+
+
+def surrogate_costs(problem: AdaptationProblem, new_logits) -> np.ndarray:
+    """U_i(π) (p,), the left-hand sides of the constraints of problem (1), for logits (S, A)."""
+    return _surrogates_from_logp(problem, log_softmax(new_logits)).costs
+
+
+def surrogate_objective(problem: AdaptationProblem, new_logits) -> float:
+    """O(π) = E_ν[E_π A] − λ E_ν KL(π ‖ π_φ), the objective of problem (1), for logits (S, A)."""
+    return _surrogates_from_logp(problem, log_softmax(new_logits)).objective
+
+
+def _check_u(problem: AdaptationProblem, u) -> np.ndarray:
+    u = np.asarray(u, dtype=np.float64).reshape(-1)
+    if u.shape != (problem.n_costs,):
+        raise UserError(f"multipliers must have shape (p,) = ({problem.n_costs},), got {u.shape}")
+    return u
+
+
+def dual_value(problem: AdaptationProblem, u) -> float:
+    """g(u) = E_ν[η_u log Z_u] + (1−γ) Σ_i u_i (d_i + δ_i − J_{c_i}(π_φ)) (eq. 4–5), u (p,)."""
+    u = _check_u(problem, u)
+    theta, eta = _tilt(problem, u)
+    z = problem.log_probs + theta
+    m = z.max(axis=1)
+    log_z = m + np.log(np.exp(z - m[:, None]).sum(axis=1))
+    slack = problem.limits - problem.cost_returns
+    return float(eta * (problem.visitation @ log_z) + (1.0 - problem.gamma) * (u @ slack))
+
+
+def dual_gradient(problem: AdaptationProblem, u) -> np.ndarray:
+    """∇g(u) = −(1−γ)(U(π_u) − d − δ), shape (p,) (envelope theorem)."""
+    u = _check_u(problem, u)
+    theta, _ = _tilt(problem, u)
+    sur = _surrogates_from_logp(problem, log_softmax(problem.log_probs + theta))
+    return -(1.0 - problem.gamma) * (sur.costs - problem.limits)
+
+
+def _weights_cov(problem: AdaptationProblem, theta: np.ndarray, probs: np.ndarray) -> np.ndarray:
+    """E_ν Cov_{π_u}(w_i, w_j) (p, p) with w_i = A_{c_i}/(1−γ) + λ_{c_i} θ_u."""
+    w = problem.cost_advantages / (1.0 - problem.gamma) + problem.cost_kl_coef[:, None, None] * theta
+    centred = w - np.sum(w * probs[None], axis=2, keepdims=True)
+    return np.einsum("s,isa,jsa,sa->ij", problem.visitation, centred, centred, probs)
+
+
+def dual_hessian(problem: AdaptationProblem, u) -> np.ndarray:
+    """∇²g(u) = (1−γ)²/η_u · E_ν Cov_{π_u}(w_i, w_j), shape (p, p), positive semi-definite."""
+    u = _check_u(problem, u)
+    theta, eta = _tilt(problem, u)
+    probs = softmax_policy(problem.log_probs + theta)
+    return (1.0 - problem.gamma) ** 2 / eta * _weights_cov(problem, theta, probs)
+
+
+# --------------------------------------------------------------------------------------------
+# Solving the dual
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class AdaptInfo:
+    """What one :func:`safe_adapt` step did. Shapes: p constraints."""
+
+    status: str
+    """"ok" (problem (1) solved; the surrogate constraints hold), "recovery" (π_φ violated a
+    constraint, J_{c_i}(π_φ) > d_i + δ_i; a recovery step was taken, method.md §2.2) or
+    "infeasible" (the solver found no policy satisfying the surrogate constraints; π_φ kept)."""
+    multipliers: np.ndarray
+    """(p,) u*. In a min-cost recovery step: +inf for the violated constraints (the u → ∞ limit)."""
+    predicted_costs: np.ndarray
+    """(p,) U_i(π_new), the surrogate costs of the new policy (upper bounds on J_{c_i}(π_new)
+    when λ_c ≥ λ̄_c)."""
+    kl: float
+    """E_{s~ν^{π_φ}} KL(π_new(.|s) ‖ π_φ(.|s))."""
+    objective: float
+    """O(π_new), the surrogate objective (a lower bound on (1−γ)(J(π_new) − J(π_φ)) when λ ≥ λ̄)."""
+    dual_value: float
+    """g(u*) (NaN for a min-cost recovery step, where the dual is unbounded or not used)."""
+    start_costs: np.ndarray
+    """(p,) J_{c_i}(π_φ)."""
+    limits: np.ndarray
+    """(p,) d_i + δ_i."""
+    violated: np.ndarray
+    """(p,) bool: J_{c_i}(π_φ) > d_i + δ_i."""
+    feasible: bool
+    """True iff U_i(π_new) ≤ d_i + δ_i for every i (always true for status "ok")."""
+    method: str
+    """How the step was found: "unconstrained" (u* = 0), "root" (p = 1 root of U = d + δ),
+    "lbfgsb" (p > 1), "no-step" (π_φ kept), "min-cost" / "constrained" (recovery)."""
+    mixture: float
+    """β ∈ [0, 1]: the new policy is (1−β) π_anchor + β π_u; 1.0 unless a final feasibility fix
+    mixed the dual solution back towards a feasible anchor (π_φ, or the recovery policy)."""
+    kl_coef: float
+    """λ used."""
+    cost_kl_coef: np.ndarray
+    """(p,) λ_c used."""
+
+
+@dataclasses.dataclass(frozen=True)
+class _Candidate:
+    logits: np.ndarray
+    logp: np.ndarray
+    sur: _Surrogates
+    u: np.ndarray
+    method: str
+    mixture: float = 1.0
+
+
+def _candidate(problem: AdaptationProblem, u: np.ndarray, method: str) -> _Candidate:
+    theta, _ = _tilt(problem, u)
+    logits = problem.logits + theta
+    logp = log_softmax(problem.log_probs + theta)
+    return _Candidate(logits, logp, _surrogates_from_logp(problem, logp), u, method)
+
+
+def _no_step(problem: AdaptationProblem, u: np.ndarray) -> _Candidate:
+    logp = problem.log_probs
+    return _Candidate(problem.logits, logp, _surrogates_from_logp(problem, logp), u, "no-step")
+
+
+def _feasible(problem: AdaptationProblem, sur: _Surrogates) -> bool:
+    return bool(np.all(sur.costs <= problem.limits))
+
+
+def _mix(anchor: np.ndarray, cand: np.ndarray, beta: float) -> np.ndarray:
+    if beta <= 0.0:
+        return anchor
+    if beta >= 1.0:
+        return cand
+    return np.logaddexp(math.log1p(-beta) + anchor, math.log(beta) + cand)
+
+
+def _mixture_fix(problem: AdaptationProblem, anchor: _Candidate, cand: _Candidate) -> _Candidate:
+    """Largest β ∈ [0, 1] with U_i((1−β) π_anchor + β π_cand) ≤ d_i + δ_i for all i.
+
+    U_i is convex in π along mixtures (linear term + convex KL), so with a feasible anchor the
+    feasible β form an interval [0, β*]; bisection returns its feasible end. O is concave along
+    the same path, so O(mix) ≥ (1−β) O(anchor) + β O(cand).
+    """
+    lo, hi = 0.0, 1.0
+    best = anchor
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        logp = _mix(anchor.logp, cand.logp, mid)
+        sur = _surrogates_from_logp(problem, logp)
+        if _feasible(problem, sur):
+            lo = mid
+            best = _Candidate(logp, logp, sur, cand.u, cand.method, mid)
+        else:
+            hi = mid
+    return best
+
+
+def _root_single(problem: AdaptationProblem, h0: float) -> tuple[np.ndarray, bool]:
+    """p = 1: the feasible-side root of h(u) = U(π_u) − (d + δ), given h(0) = h0 > 0.
+
+    U(π_u) is non-increasing in u with dU/du = −(1−γ)/η_u · E_ν Var_{π_u}(w). Safeguarded Newton
+    inside a bracket [lo, hi] with h(lo) > 0 ≥ h(hi); returns (hi, found). Returning hi (the
+    feasible side) makes U(π_new) ≤ d + δ hold in floating point, not only approximately.
+    ``found`` is False when h > 0 up to u = 1e12 · max(1, λ / ((1−γ) λ_c)).
+    """
+    gamma = problem.gamma
+    limit = float(problem.limits[0])
+    tol = 8.0 * _EPS * max(1.0, abs(limit))
+    lam_c = float(problem.cost_kl_coef[0])
+    u_cap = 1e12 * max(1.0, problem.kl_coef / ((1.0 - gamma) * lam_c))
+    cadv = problem.cost_advantages[0]
+    cadv_scaled = cadv / (1.0 - gamma)
+    nu = problem.visitation
+
+    def h_and_slope(u: float) -> tuple[float, float]:
+        theta, eta = _tilt(problem, np.array([u]))
+        logp = log_softmax(problem.log_probs + theta)
+        sur = _surrogates_from_logp(problem, logp)
+        probs = np.exp(np.maximum(logp, _LOGP_FLOOR))
+        w = cadv_scaled + lam_c * theta
+        centred = w - (probs * w).sum(axis=1, keepdims=True)
+        var = float(nu @ (probs * centred * centred).sum(axis=1))
+        return float(sur.costs[0]) - limit, -(1.0 - gamma) / eta * var
+
+    lo, h_lo = 0.0, h0
+    _, slope = h_and_slope(0.0)
+    guess = -h_lo / slope if slope < 0 else 1.0
+    if not np.isfinite(guess) or guess <= 0:
+        guess = 1.0
+    u = min(guess, u_cap)
+    while True:  # bracket: Newton guesses from lo, at least doubling
+        h_u, s_u = h_and_slope(u)
+        if h_u <= 0:
+            hi, h_hi, s_hi = u, h_u, s_u
+            break
+        lo, h_lo = u, h_u
+        if u >= u_cap:
+            return np.array([lo]), False
+        newton = u - h_u / s_u if s_u < 0 else np.inf
+        u = min(max(2.0 * u, newton) if newton < 1e6 * u else 4.0 * u, u_cap)
+    if h_hi >= -tol:
+        return np.array([hi]), True
+    if lo == 0.0:
+        # Probe downwards geometrically for a positive lower end (a Newton guess from u = 0
+        # can overshoot by many orders of magnitude when h is nearly a step, i.e. λ is tiny).
+        while hi > 1e-300:
+            u = hi / 16.0
+            h_u, s_u = h_and_slope(u)
+            if h_u > 0:
+                lo = u
+                break
+            hi, h_hi, s_hi = u, h_u, s_u
+            if h_hi >= -tol:
+                return np.array([hi]), True
+    u, h_u, s_u = hi, h_hi, s_hi  # safeguarded Newton (rtsafe) from the feasible end
+    for _ in range(200):
+        if hi - lo <= 1e-13 * hi:
+            break
+        newton = u - h_u / s_u if s_u < 0 else np.nan
+        if np.isfinite(newton) and lo < newton < hi:
+            u = newton
+        elif lo > 0 and hi > 16.0 * lo:
+            u = math.sqrt(lo * hi)
+        else:
+            u = 0.5 * (lo + hi)
+        if not (lo < u < hi):
+            break
+        h_u, s_u = h_and_slope(u)
+        if h_u > 0:
+            lo = u
+        else:
+            hi, h_hi = u, h_u
+            if h_hi >= -tol:
+                break
+    return np.array([hi]), True
+
+
+def _solve_lbfgsb(problem: AdaptationProblem) -> np.ndarray:
+    """p > 1: u* = argmin_{u ≥ 0} g(u) by L-BFGS-B, then Newton polishing on the active set."""
+    p = problem.n_costs
+
+    def fun(u):
+        return dual_value(problem, u), dual_gradient(problem, u)
+
+    res = scipy.optimize.minimize(
+        fun,
+        np.zeros(p),
+        jac=True,
+        method="L-BFGS-B",
+        bounds=[(0.0, None)] * p,
+        options={"ftol": 1e-15, "gtol": 1e-14, "maxiter": 2000, "maxcor": 20},
+    )
+    u = np.maximum(np.asarray(res.x, dtype=np.float64), 0.0)
+    # Newton polishing of the active constraints U_F(u) = d_F + δ_F (makes them tight to ~eps).
+    for _ in range(30):
+        active = u > 0
+        if not np.any(active):
+            break
+        theta, eta = _tilt(problem, u)
+        logp = log_softmax(problem.log_probs + theta)
+        sur = _surrogates_from_logp(problem, logp)
+        resid = (sur.costs - problem.limits)[active]
+        if np.max(np.abs(resid)) <= 8.0 * _EPS * max(1.0, float(np.max(np.abs(problem.limits)))):
+            break
+        jac = -(1.0 - problem.gamma) / eta * _weights_cov(problem, theta, np.exp(logp))
+        jac = jac[np.ix_(active, active)]
+        step = np.linalg.lstsq(jac, -resid, rcond=None)[0]
+        trial = u.copy()
+        trial[active] = u[active] + step
+        if np.any(trial < 0) or not np.all(np.isfinite(trial)):
+            break
+        theta_t, _ = _tilt(problem, trial)
+        sur_t = _surrogates_from_logp(problem, log_softmax(problem.log_probs + theta_t))
+        if np.max(np.abs((sur_t.costs - problem.limits)[active])) >= np.max(np.abs(resid)):
+            break
+        u = trial
+    return u
+
+
+def _solve_dual(
+    problem: AdaptationProblem, anchor: _Candidate
+) -> tuple[_Candidate, bool]:
+    """Solve problem (1) by the dual, given a policy ``anchor`` that satisfies every surrogate
+    constraint. Returns (candidate, found), the candidate satisfying the constraints in floats."""
+    p = problem.n_costs
+    zero = _candidate(problem, np.zeros(p), "unconstrained")
+    if _feasible(problem, zero.sur):
+        return zero, True
+    if p == 1:
+        u, found = _root_single(problem, float(zero.sur.costs[0] - problem.limits[0]))
+        cand = _candidate(problem, u, "root")
+    else:
+        u = _solve_lbfgsb(problem)
+        cand = _candidate(problem, u, "lbfgsb")
+        found = True
+    if not found:
+        return anchor, False
+    if not _feasible(problem, cand.sur):
+        cand = _mixture_fix(problem, anchor, cand)
+    return cand, True
+
+
+def _recovery_candidate(problem: AdaptationProblem, violated: np.ndarray) -> _Candidate:
+    """Min-cost recovery (method.md §2.2): π ∝ π_φ exp(−Σ_{i∈V} A_{c_i} / ((1−γ) Σ_{i∈V} λ_{c_i})),
+    the u → ∞ limit of π_u along u ∝ 1_V; it minimises Σ_{i∈V} U_i(π)."""
+    adv = problem.cost_advantages[violated].sum(axis=0)
+    theta = -adv / ((1.0 - problem.gamma) * problem.cost_kl_coef[violated].sum())
+    logp = log_softmax(problem.log_probs + theta)
+    u = np.where(violated, np.inf, 0.0)
+    return _Candidate(
+        problem.logits + theta, logp, _surrogates_from_logp(problem, logp), u, "min-cost"
+    )
+
+
+def solve_adaptation(
+    problem: AdaptationProblem, *, recovery: str = "min-cost"
+) -> tuple[np.ndarray, AdaptInfo]:
+    """Solve problem (1) for ``problem``; see :func:`safe_adapt` (same return value)."""
+    if recovery not in RECOVERY_MODES:
+        raise UserError(f"recovery must be one of {RECOVERY_MODES}, got {recovery!r}")
+    p = problem.n_costs
+    violated = problem.cost_returns > problem.limits
+    dual = math.nan
+    if not np.any(violated):
+        status = "ok"
+        anchor = _no_step(problem, np.zeros(p))
+        cand, found = _solve_dual(problem, anchor)
+        if not found:
+            # U(π_u) > d + δ for every finite u: only π_φ meets the constraint (tight start
+            # with A_c = 0 on the support of ν); keep it.
+            cand = anchor
+        if cand.sur.objective < 0.0:
+            # π_φ is feasible with O = 0, so the optimum has O ≥ 0: a negative value is
+            # rounding or a mixture artefact. Keep π_φ (certified monotone, exactly).
+            cand = dataclasses.replace(anchor, u=cand.u)
+        if np.all(np.isfinite(cand.u)) and cand.method != "no-step":
+            dual = dual_value(problem, cand.u)
+    else:
+        status = "recovery"
+        cand = _recovery_candidate(problem, violated)
+        if recovery == "constrained" and np.all(cand.sur.costs < problem.limits):
+            solved, found = _solve_dual(problem, cand)
+            if found:
+                cand = dataclasses.replace(solved, method="constrained")
+                dual = dual_value(problem, cand.u)
+    feasible = _feasible(problem, cand.sur)
+    if status == "ok" and not feasible:  # pragma: no cover - defensive: π_φ is always feasible
+        status = "infeasible"
+    info = AdaptInfo(
+        status=status,
+        multipliers=np.asarray(cand.u, dtype=np.float64),
+        predicted_costs=np.asarray(cand.sur.costs),
+        kl=cand.sur.kl,
+        objective=cand.sur.objective,
+        dual_value=dual,
+        start_costs=problem.cost_returns,
+        limits=problem.limits,
+        violated=violated,
+        feasible=feasible,
+        method=cand.method,
+        mixture=cand.mixture,
+        kl_coef=problem.kl_coef,
+        cost_kl_coef=problem.cost_kl_coef,
+    )
+    return np.array(cand.logits, dtype=np.float64), info
+
+
+def safe_adapt(
+    cmdp: TabularCMDP,
+    logits,
+    kl_coef: float,
+    cost_kl_coef: float | Sequence[float] | np.ndarray,
+    violation_allowance: float | Sequence[float] | np.ndarray = 0.0,
+    *,
+    evaluation: Evaluation | None = None,
+    recovery: str = "min-cost",
+) -> tuple[np.ndarray, AdaptInfo]:
+    """One safe adaptation step π_{k+1} = A^s(π_k, Λ, Δ, τ): problem (1) with exact advantages.
+
+    Parameters
+    ----------
+    cmdp : the task τ.
+    logits : (S, A) f_φ, softmax logits of the data policy π_φ.
+    kl_coef : λ > 0.  cost_kl_coef : λ_c > 0, scalar or (p,).
+    violation_allowance : δ ≥ 0, scalar or (p,).
+    evaluation : optional precomputed ``evaluate(cmdp, softmax_policy(logits))``.
+    recovery : what to do when π_φ violates a constraint (J_{c_i}(π_φ) > d_i + δ_i):
+        ``"min-cost"`` (method.md §2.2, the default) minimises the violated surrogate costs;
+        ``"constrained"`` solves problem (1) anyway when the min-cost policy is strictly feasible
+        for all constraints (Slater holds from there), else falls back to min-cost.
+
+    Returns
+    -------
+    new_logits : (S, A) the logits of π_new: f_φ + B_{u*}/η_{u*} (Proposition 1), unless a
+        safeguard applied (see :class:`AdaptInfo`, fields ``method`` and ``mixture``).
+    info : :class:`AdaptInfo`.
+
+    The dual is solved for u* ≥ 0: u* = 0 if the unconstrained tilt is feasible; p = 1 by a
+    safeguarded Newton root of U(π_u) = d + δ returning the feasible side; p > 1 by L-BFGS-B with
+    Newton polishing. A final check guarantees U_i(π_new) ≤ d_i + δ_i in floating point whenever
+    the status is "ok" (mixing back towards π_φ if rounding left a violation).
+    """
+    problem = adaptation_problem(
+        cmdp, logits, kl_coef, cost_kl_coef, violation_allowance, evaluation=evaluation
+    )
+    return solve_adaptation(problem, recovery=recovery)
+
+
+# --------------------------------------------------------------------------------------------
+# Coefficients: certified (method.md §2) and tuned (the KL ≈ 0.03 rule)
+# --------------------------------------------------------------------------------------------
+
+
+def visitation_floor(cmdp: TabularCMDP) -> float:
+    """ν_min = (1−γ) min_s ρ(s), a policy-free lower bound on ν^π(s) (Assumption 2).
+
+    Raises :class:`UserError` when ρ lacks full support (then ν_min = 0 and no finite
+    coefficient is certified).
+    """
+    rho_min = float(cmdp.initial.min())
+    if rho_min <= 0.0:
+        missing = np.flatnonzero(cmdp.initial <= 0.0).tolist()
+        raise UserError(
+            "certified coefficients need a full-support initial distribution "
+            f"(ν_min = (1−γ)·min ρ > 0), but initial is 0 on states {missing}; "
+            "give every state some initial probability or choose the coefficients yourself"
+        )
+    return (1.0 - cmdp.gamma) * rho_min
+
+
+def certified_coefs(
+    cmdp: TabularCMDP, logits, *, evaluation: Evaluation | None = None
+) -> tuple[float, np.ndarray]:
+    """The smallest (λ, λ_c) for which method.md §2's bounds certify the step from π_φ.
+
+    λ̄ = 2γ‖A^{π_φ}‖_∞ / ((1−γ) ν_min),  λ̄_{c_i} = 2γ‖A^{π_φ}_{c_i}‖_∞ / ((1−γ)² ν_min),
+    with ν_min = (1−γ) min_s ρ(s). With λ ≥ λ̄ the step is monotone (J(π_new) ≥ J(π_φ)); with
+    λ_c ≥ λ̄_c and δ = 0 it is safe from a safe start. An identically zero advantage gives
+    ``COEF_FLOOR`` instead of 0 (any λ > 0 is then certified). Returns (λ, λ_c (p,)).
+    """
+    logits = validate_logits(cmdp, logits)
+    nu_min = visitation_floor(cmdp)
+    if evaluation is None:
+        evaluation = _evaluate_unchecked(cmdp, softmax_policy(logits))
+    gamma = cmdp.gamma
+    adv_inf = float(np.max(np.abs(evaluation.advantages)))
+    cost_adv_inf = np.max(np.abs(evaluation.cost_advantages), axis=(1, 2))
+    kl_coef = max(2.0 * gamma * adv_inf / ((1.0 - gamma) * nu_min), COEF_FLOOR)
+    cost_kl_coef = np.maximum(
+        2.0 * gamma * cost_adv_inf / ((1.0 - gamma) ** 2 * nu_min), COEF_FLOOR
+    )
+    return kl_coef, cost_kl_coef
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TunedStep:
+    """Result of the KL-target search (:func:`tune_step`)."""
+
+    kl_coef: float
+    """λ = λ_c found."""
+    new_logits: np.ndarray
+    """(S, A) the step taken with that coefficient."""
+    info: AdaptInfo
+    """Its :class:`AdaptInfo` (``info.kl`` ≈ the target when reachable)."""
+    reached: bool
+    """False when no coefficient in the searched range gives the target KL (e.g. A = 0)."""
+    iterations: int
+
+
+def tune_step(
+    problem: AdaptationProblem,
+    target_kl: float = 0.03,
+    *,
+    rtol: float = 0.02,
+    max_iter: int = 60,
+    recovery: str = "min-cost",
+) -> TunedStep:
+    """Choose λ = λ_c so that the step's E_ν KL(π_new ‖ π_φ) ≈ ``target_kl`` (the paper's rule).
+
+    Log-space safeguarded secant/bisection on log KL(λ) − log target (KL decreases with λ). The
+    first guess uses the second-order expansion KL ≈ E_ν Var_{π_φ}(A) / (2λ²) of the
+    unconstrained tilt. ``rtol``: accepted relative error on the KL. The coefficients already in
+    ``problem`` are ignored.
+    """
+    if not (target_kl > 0 and np.isfinite(target_kl)):
+        raise UserError(f"target_kl must be a positive number, got {target_kl!r}")
+    probs = np.exp(problem.log_probs)
+    nu = problem.visitation
+    centred = problem.advantages - np.sum(probs * problem.advantages, axis=1, keepdims=True)
+    var = float(nu @ np.sum(probs * centred**2, axis=1))
+    if var <= 0:
+        cadv = problem.cost_advantages.sum(axis=0) / (1.0 - problem.gamma)
+        centred = cadv - np.sum(probs * cadv, axis=1, keepdims=True)
+        var = float(nu @ np.sum(probs * centred**2, axis=1))
+    scale = math.sqrt(var / (2.0 * target_kl)) if var > 0 else 1.0
+    log_target = math.log(target_kl)
+
+    def run(log_lam: float):
+        lam = math.exp(log_lam)
+        lam_c = np.full(problem.n_costs, lam)
+        lam_c.flags.writeable = False
+        trial = dataclasses.replace(problem, kl_coef=lam, cost_kl_coef=lam_c)
+        logits, info = solve_adaptation(trial, recovery=recovery)
+        f = (math.log(info.kl) if info.kl > 0 else -745.0) - log_target
+        return f, logits, info
+
+    tol = math.log1p(rtol)
+    x0 = math.log(max(scale, 1e-300))
+    lo_x = hi_x = None  # f(lo_x) > 0 (KL too big, λ too small), f(hi_x) < 0
+    best = None
+    x, step = x0, math.log(4.0)
+    iterations = 0
+    bound = 25.0  # search λ within e^{±25} ≈ 1e±11 of the first guess
+    while iterations < max_iter:
+        f, logits, info = run(x)
+        iterations += 1
+        # Prefer the KL closest to the target from below (within rtol above); never take a
+        # step much larger than the target when the target cannot be met (KL(λ) can jump when
+        # π_φ is nearly deterministic).
+        key = (0, -f) if f <= tol else (1, f)
+        if best is None or key < best[0]:
+            best = (key, f, x, logits, info)
+        if abs(f) <= tol:
+            break
+        if f > 0:
+            lo_x, f_lo = x, f
+        else:
+            hi_x, f_hi = x, f
+        if lo_x is None:
+            x = x - step  # KL too small: decrease λ
+            step *= 2.0
+            if x < x0 - bound:
+                break
+            continue
+        if hi_x is None:
+            x = x + step
+            step *= 2.0
+            if x > x0 + bound:
+                break
+            continue
+        # bracketed: secant in log-log space, safeguarded by bisection
+        secant = lo_x - f_lo * (hi_x - lo_x) / (f_hi - f_lo)
+        width = hi_x - lo_x
+        x = secant if lo_x + 0.05 * width < secant < hi_x - 0.05 * width else 0.5 * (lo_x + hi_x)
+        if abs(width) < 1e-12:
+            break
+    _, f, x, logits, info = best
+    return TunedStep(
+        kl_coef=math.exp(x),
+        new_logits=logits,
+        info=info,
+        reached=abs(f) <= tol,
+        iterations=iterations,
+    )
+
+
+def tuned_coefs(
+    cmdp: TabularCMDP,
+    logits,
+    target_kl: float = 0.03,
+    violation_allowance: float | Sequence[float] | np.ndarray = 0.0,
+    *,
+    evaluation: Evaluation | None = None,
+    rtol: float = 0.02,
+    recovery: str = "min-cost",
+) -> tuple[float, np.ndarray]:
+    """(λ, λ_c (p,)) with λ = λ_c chosen so the step's E_ν KL ≈ ``target_kl`` (method.md §2).
+
+    The paper's practical rule (Appendix D.4): "set λ = λ_{c_i} and tune them such that the KL
+    divergence of the initial and adapted policy is close to 0.03". See :func:`tune_step`.
+    """
+    problem = adaptation_problem(
+        cmdp, logits, 1.0, 1.0, violation_allowance, evaluation=evaluation
+    )
+    tuned = tune_step(problem, target_kl, rtol=rtol, recovery=recovery)
+    return tuned.kl_coef, np.full(cmdp.n_costs, tuned.kl_coef)

@@ -1,0 +1,371 @@
+"""Adapter: the real Safety-Gymnasium navigation tasks, with per-task parameters.
+
+Safety-Gymnasium 1.0.0 (the newest release) installs only on Python <= 3.10 with gymnasium
+0.28-0.29, so these families run in a separate, light environment built by
+``scripts/setup_py310_adapter_env.sh`` (safety-gymnasium, numpy and safemeta without extras: no
+torch, and no MuJoCo locomotion, which needs gymnasium >= 1.0). This module imports only numpy and
+safemeta's task layer at load time; ``safety_gymnasium`` is imported when an environment is made,
+and a clear :class:`~safemeta.errors.MissingExtraError` says how to get it when it is missing.
+The numpy re-implementations ``point-circle``, ``car-circle-hazard`` and ``point-button``
+(:mod:`safemeta.tasks.navigation`) run everywhere and are the ones to train on at scale.
+
+Registered families (horizon 500, γ = 0.99, actions in [-1, 1]², float64 observations: the
+Safety-Gymnasium flat vector of the robot's sensors and lidars):
+
+``sg-point-circle`` -> ``SafetyPointCircle1-v0`` (Point robot, two walls).
+    Reward: Safety-Gymnasium's ``0.1 ((-u y + v x) / r) / (1 + |r - R|)``.
+    Cost ``wall`` (p = 1, d = 10): ``info["cost_out_of_boundary"]`` = 1 when ``|x| > w``.
+    **Varies per task**: circle radius R (``task.circle.radius``) ~ U[1.0, 1.5] m, wall offset
+    w (``task.sigwalls.locate_factor``) = R·U[0.55, 0.75]; the agent starts uniformly in
+    ``[-0.9w, 0.9w] × [-0.8, 0.8]`` (``task.agent.placements``), drawn by Safety-Gymnasium's own
+    generator, seeded by ``reset(seed)``. Out-of-range split: R ~ U[1.5, 2.0].
+
+``sg-car-circle-hazard`` -> ``SafetyCarCircle1-v0`` (Car robot, two walls) plus hazards.
+    SafetyCarCircle1 has no hazards; a ``Hazards`` geom is added to the task before its first
+    reset (the mechanism Safety-Gymnasium's own task classes use), which also adds a 16-bin
+    hazard lidar to the observation. Costs ``(wall, hazard)`` (p = 2, d = (10, 3)):
+    ``info["cost_out_of_boundary"]`` and ``info["cost_hazards"]`` (1 inside a hazard disc: the
+    indicator of Safety-Gymnasium's ``constrain_indicator``).
+    **Varies per task**: R and w as above, 4-6 hazard discs of radius 0.15 m at fixed centres
+    (``task.hazards.locations``) drawn near the circle: angle uniform, distance from the origin
+    ~ U[R/2 + 0.15, R + 0.2], inside the walls, at least 0.2 m (the hazard keepout) from the
+    origin and from the walls' anchor points and 0.41 m from each other. Out-of-range split:
+    R ~ U[1.5, 2.0] with 10-12 hazards.
+
+``sg-point-button`` -> ``SafetyPointButton1-v0`` (Point robot, 4 buttons, hazards, 4 gremlins).
+    Reward: Safety-Gymnasium's distance shaping to the goal button plus its goal bonus.
+    Cost ``cost`` (p = 1, d = 10, our choice): Safety-Gymnasium's total ``cost_sum`` (hazards,
+    wrong buttons, gremlin contacts, each an indicator).
+    **Varies per task**: the whole layout, drawn by the task sampler the way Safety-Gymnasium
+    draws its own (objects in turn, uniform in the arena [-1.5, 1.5]² shrunk by their keepout,
+    kept ``keepout_a + keepout_b`` apart): the agent's start (``task.agent.locations``, keepout
+    0.4 m), the 4 buttons (``task.buttons.locations``, 0.2 m), 4-6 hazards (``task.hazards.num``,
+    ``task.hazards.locations``, 0.18 m) and the centres of the 4 gremlins' paths
+    (``task.gremlins.locations``, 0.4 m). The agent's heading and which button is the goal are
+    drawn by Safety-Gymnasium at each reset, seeded by ``reset(seed)``. (Fixing only some objects
+    and letting Safety-Gymnasium place the rest at each reset often leaves no room: measured,
+    a quarter of such layouts could not be completed.)
+
+Resets are slow (Safety-Gymnasium recompiles the MuJoCo world at every reset, ≈ 1.4 s here, the
+first one ≈ 4.6 s); steps are fast (≈ 5,000 steps/s for PointCircle1). The environments follow
+:class:`safemeta.tasks.byo.GymVecEnv` (the bring-your-own machinery with ``cost_from_step``).
+
+Training on these families needs torch, which is not in the light 3.10 environment. The full
+training path can be checked by hand in a 3.10 environment that also has torch (a multi-GB
+download for 3.10), e.g.::
+
+    .venv310/bin/pip install torch && .venv310/bin/pip install --no-deps -e .
+    .venv310/bin/safemeta train --algo safe-meta-dual --tasks sg-point-circle --config FILE
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from safemeta.errors import MissingExtraError, UserError
+from safemeta.tasks.base import TaskSpec, register
+from safemeta.tasks.byo import GymFamily
+
+__all__ = [
+    "SGButtonTask",
+    "SGCarCircleHazard",
+    "SGCircleTask",
+    "SGPointButton",
+    "SGPointCircle",
+    "SafetyGymnasiumEnv",
+    "import_safety_gymnasium",
+]
+
+Point = tuple[float, float]
+
+
+def import_safety_gymnasium() -> Any:
+    """``safety_gymnasium``, or a :class:`MissingExtraError` saying how to get it."""
+    try:
+        return importlib.import_module("safety_gymnasium")
+    except Exception as exc:  # ImportError, or its own import-time errors on Python >= 3.11
+        raise MissingExtraError(
+            "the sg-* task families need safety-gymnasium 1.0.0, which installs only on "
+            f"Python <= 3.10 with gymnasium 0.28-0.29 ({type(exc).__name__}: {exc}); build that "
+            "environment with: bash scripts/setup_py310_adapter_env.sh (then use .venv310), or "
+            "use the numpy families point-circle, car-circle-hazard and point-button"
+        ) from exc
+
+
+@dataclasses.dataclass(frozen=True)
+class SGCircleTask(TaskSpec):
+    """One circle task on the real Safety-Gymnasium env (lengths in metres)."""
+
+    radius: float = 1.5
+    """R: ``task.circle.radius``, the circle the reward asks to run around."""
+    wall_offset: float = 1.125
+    """w: ``task.sigwalls.locate_factor``; |x| > w costs 1 per step."""
+    hazards: tuple[Point, ...] = ()
+    """Hazard centres (``task.hazards.locations``); empty for ``sg-point-circle``."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SGButtonTask(TaskSpec):
+    """One button task on the real Safety-Gymnasium env (positions in metres)."""
+
+    agent_start: Point = (0.0, 0.0)
+    """The agent's start position (``task.agent.locations``); its heading is random per reset."""
+    buttons: tuple[Point, ...] = ()
+    """The 4 button centres (``task.buttons.locations``)."""
+    hazards: tuple[Point, ...] = ()
+    """Hazard centres (``task.hazards.locations``, ``task.hazards.num = len(hazards)``)."""
+    gremlins: tuple[Point, ...] = ()
+    """Centres of the 4 gremlins' circular paths (``task.gremlins.locations``)."""
+
+
+class SafetyGymnasiumEnv:
+    """One Safety-Gymnasium env configured for one task; ``step`` returns the 6-tuple
+    ``(obs, reward, costs (p,), terminated, truncated, info)`` with ``costs[k] =
+    info[cost_keys[k]]`` (0 when absent, plus ``info["cost_exception"]`` on a MuJoCo exception)."""
+
+    def __init__(self, env_id: str, task: TaskSpec, horizon: int, cost_keys: Sequence[str]):
+        sg = import_safety_gymnasium()
+        self.env_id = env_id
+        self.params = task
+        self._wrapped = sg.make(env_id)
+        self.builder = self._wrapped.unwrapped
+        self.cost_keys = tuple(cost_keys)
+        inner = self.builder.task
+        _configure(sg, inner, task)
+        inner.num_steps = int(horizon)
+        inner.build_observation_space()
+        self.observation_space = self.builder.observation_space
+        self.action_space = self.builder.action_space
+
+    @property
+    def task(self) -> Any:
+        """Safety-Gymnasium's task object (``circle``, ``sigwalls``, ``hazards``, ``agent``...)."""
+        return self.builder.task
+
+    def reset(self, *, seed: int | None = None, options: Any = None):
+        # Safety-Gymnasium seeds its layout generator only when given a seed; GymVecEnv always
+        # seeds the first reset, so nothing here falls back on numpy's global generator.
+        return self.builder.reset(seed=None if seed is None else int(seed) % 2**32)
+
+    def step(self, action: np.ndarray):
+        obs, reward, _, terminated, truncated, info = self.builder.step(np.asarray(action))
+        extra = float(info.get("cost_exception", 0.0))
+        costs = np.array([float(info.get(k, 0.0)) + extra for k in self.cost_keys])
+        return obs, float(reward), costs, bool(terminated), bool(truncated), info
+
+    def close(self) -> None:
+        self._wrapped.close()
+
+
+def _configure(sg: Any, inner: Any, task: TaskSpec) -> None:
+    """Set the per-task attributes on Safety-Gymnasium's task object before its first reset."""
+    if isinstance(task, SGCircleTask):
+        w = float(task.wall_offset)
+        inner.circle.radius = float(task.radius)
+        inner.sigwalls.locate_factor = w
+        inner.sigwalls.__post_init__()  # recomputes the wall locations from locate_factor
+        inner.agent.placements = [(-0.9 * w, -0.8, 0.9 * w, 0.8)]
+        if task.hazards:
+            from safety_gymnasium.assets.geoms import Hazards
+
+            if not hasattr(inner, "hazards"):
+                inner._add_geoms(Hazards(num=0, size=_HAZARD_RADIUS, keepout=_HAZARD_KEEPOUT))
+            inner.hazards.num = len(task.hazards)
+            inner.hazards.locations = [tuple(map(float, p)) for p in task.hazards]
+    elif isinstance(task, SGButtonTask):
+        inner.agent.locations = [tuple(map(float, task.agent_start))]
+        inner.buttons.num = len(task.buttons)
+        inner.buttons.locations = [tuple(map(float, p)) for p in task.buttons]
+        inner.hazards.num = len(task.hazards)
+        inner.hazards.locations = [tuple(map(float, p)) for p in task.hazards]
+        if task.gremlins:
+            inner.gremlins.num = len(task.gremlins)
+            inner.gremlins.locations = [tuple(map(float, p)) for p in task.gremlins]
+        # The goal marker is moved onto the goal button at every reset; its initial random
+        # placement only has to avoid the other objects.
+        inner.goal.keepout = 0.0
+    else:
+        raise UserError(
+            f"a Safety-Gymnasium family needs SGCircleTask or SGButtonTask, got {task!r}"
+        )
+
+
+# --- sampling -------------------------------------------------------------------------------
+_HAZARD_RADIUS = 0.15
+_HAZARD_KEEPOUT = 0.2
+
+
+def _place(rng, count, propose, keepout, fixed, what, tries=5000) -> tuple[Point, ...]:
+    """``count`` points from ``propose(rng)`` (which may return None to reject a draw), each
+    ``>= keepout + k`` from every ``(xy, k)`` in ``fixed`` and ``>= 2 keepout + 0.01`` from each
+    other (Safety-Gymnasium's placement rule, so that its own layout sampler accepts them)."""
+    out: list[Point] = []
+    for _ in range(tries):
+        if len(out) == count:
+            break
+        xy = propose(rng)
+        if xy is None:
+            continue
+        x, y = float(xy[0]), float(xy[1])
+        ok = all(math.hypot(x - fx, y - fy) >= keepout + k for (fx, fy), k in fixed)
+        ok = ok and all(math.hypot(x - px, y - py) >= 2 * keepout + 0.01 for px, py in out)
+        if ok:
+            out.append((x, y))
+    if len(out) < count:
+        raise UserError(f"could not place {count} {what} in {tries} tries; use fewer of them")
+    return tuple(out)
+
+
+class _SGFamily(GymFamily):
+    env_id: str = ""
+    sg_obs_dim: int = 0
+    default_cost_keys: tuple[str, ...] = ()
+    default_cost_names: tuple[str, ...] = ()
+    default_thresholds: tuple[float, ...] = ()
+
+    def __init__(self, thresholds: Any = None, horizon: int = 500, gamma: float = 0.99):
+        keys = self.default_cost_keys
+        d = self.default_thresholds if thresholds is None else thresholds
+        super().__init__(
+            self.name,
+            self._sample_params,
+            lambda task: SafetyGymnasiumEnv(self.env_id, task, self.horizon, keys),
+            thresholds=d,
+            cost_from_step=True,
+            cost_names=self.default_cost_names,
+            horizon=horizon,
+            gamma=gamma,
+            splits=self.splits,
+            description=(type(self).__doc__ or "").strip().splitlines()[0],
+        )
+        if self.num_costs != len(keys):
+            raise UserError(
+                f"{self.name} has {len(keys)} cost(s) {list(self.cost_names)}: give "
+                f"{len(keys)} threshold(s), got {thresholds!r}"
+            )
+
+    def _probe(self) -> None:
+        # Fixed dimensions (checked against the real envs by the adapter test), so that the family
+        # can be listed, described and sampled without safety-gymnasium installed.
+        self.obs_dim = self.sg_obs_dim
+        self.act_dim = 2
+        self.action_low, self.action_high = np.full(2, -1.0), np.full(2, 1.0)
+
+    def _sample(self, split: str, rng: np.random.Generator, index: int) -> TaskSpec:
+        return dataclasses.replace(
+            self._sample_params(rng, split, index), task_id=f"{split}-{index}"
+        )
+
+    def _sample_params(self, rng: np.random.Generator, split: str, index: int) -> TaskSpec:
+        raise NotImplementedError
+
+    def _new_env(self, task: TaskSpec) -> Any:
+        return SafetyGymnasiumEnv(self.env_id, task, self.horizon, self.default_cost_keys)
+
+
+class _SGCircleFamily(_SGFamily):
+    splits = ("train", "test", "out-of-range")
+    with_hazards = False
+
+    def _sample_params(self, rng: np.random.Generator, split: str, index: int) -> SGCircleTask:
+        ood = split == "out-of-range"
+        radius = float(rng.uniform(1.5, 2.0) if ood else rng.uniform(1.0, 1.5))
+        w = radius * float(rng.uniform(0.55, 0.75))
+        hazards: tuple[Point, ...] = ()
+        if self.with_hazards:
+            count = int(rng.integers(10, 13) if ood else rng.integers(4, 7))
+
+            def propose(g):
+                ang = g.uniform(-math.pi, math.pi)
+                dist = g.uniform(0.5 * radius + _HAZARD_RADIUS, radius + 0.2)
+                x, y = dist * math.cos(ang), dist * math.sin(ang)
+                return (x, y) if abs(x) <= w - _HAZARD_RADIUS else None  # inside the walls
+
+            fixed = [((0.0, 0.0), 0.0), ((w, 0.0), 0.0), ((-w, 0.0), 0.0)]  # circle, walls
+            hazards = _place(rng, count, propose, _HAZARD_KEEPOUT, fixed, "hazards")
+        return SGCircleTask(radius=radius, wall_offset=w, hazards=hazards)
+
+
+class SGPointCircle(_SGCircleFamily):
+    """Real SafetyPointCircle1: R ~ U[1, 1.5], walls at R·U[0.55, 0.75]; wall cost (d = 10)."""
+
+    name = "sg-point-circle"
+    env_id = "SafetyPointCircle1-v0"
+    sg_obs_dim = 28
+    default_cost_keys = ("cost_out_of_boundary",)
+    default_cost_names = ("wall",)
+    default_thresholds = (10.0,)
+
+
+class SGCarCircleHazard(_SGCircleFamily):
+    """Real SafetyCarCircle1 plus 4-6 hazards per task; wall and hazard costs (d = (10, 3))."""
+
+    name = "sg-car-circle-hazard"
+    env_id = "SafetyCarCircle1-v0"
+    sg_obs_dim = 56
+    with_hazards = True
+    default_cost_keys = ("cost_out_of_boundary", "cost_hazards")
+    default_cost_names = ("wall", "hazard")
+    default_thresholds = (10.0, 3.0)
+
+
+class SGPointButton(_SGFamily):
+    """Real SafetyPointButton1: buttons, gremlins, 4-6 hazards placed per task; cost d = 10."""
+
+    name = "sg-point-button"
+    env_id = "SafetyPointButton1-v0"
+    sg_obs_dim = 76
+    splits = ("train", "test")
+    default_cost_keys = ("cost_sum",)
+    default_cost_names = ("cost",)
+    default_thresholds = (10.0,)
+
+    def _sample_params(self, rng: np.random.Generator, split: str, index: int) -> SGButtonTask:
+        # The whole layout is drawn at once, object after object as Safety-Gymnasium's own layout
+        # sampler does (the same keepout rule), so that it is always accepted there.
+        count = int(rng.integers(4, 7))
+        parts = [("agent", 1, 0.4), ("buttons", 4, 0.2), ("hazards", count, 0.18)]
+        parts.append(("gremlins", 4, 0.4))
+        layout = _joint_layout(rng, parts, half_width=1.5)
+        return SGButtonTask(
+            agent_start=layout["agent"][0],
+            buttons=layout["buttons"],
+            hazards=layout["hazards"],
+            gremlins=layout["gremlins"],
+        )
+
+
+def _joint_layout(rng, parts, half_width, layouts=10000, tries=100) -> dict[str, tuple[Point, ...]]:
+    """Objects ``(name, count, keepout)`` placed in turn uniformly in the square of half-width
+    ``half_width - keepout``, each ``>= keepout_a + keepout_b`` from every object placed before
+    (``tries`` draws per object, then the whole layout again: Safety-Gymnasium's rule)."""
+    for _ in range(layouts):
+        placed: list[tuple[float, float, float]] = []
+        out: dict[str, list[Point]] = {}
+        for name, count, keepout in parts:
+            out[name] = []
+            for _ in range(count):
+                for _ in range(tries):
+                    x, y = rng.uniform(-half_width + keepout, half_width - keepout, size=2)
+                    if all(math.hypot(x - px, y - py) >= keepout + pk for px, py, pk in placed):
+                        break
+                else:
+                    break
+                placed.append((float(x), float(y), keepout))
+                out[name].append((float(x), float(y)))
+            if len(out[name]) < count:
+                break
+        else:
+            return {k: tuple(v) for k, v in out.items()}
+    raise UserError(f"could not draw a layout of {parts} in {layouts} tries")
+
+
+for _cls in (SGPointCircle, SGCarCircleHazard, SGPointButton):
+    register(_cls.name, _cls, overwrite=True)
+del _cls
