@@ -117,7 +117,9 @@ def test_closed_form_logits_is_proposition_1():
 def test_dual_gradient_and_hessian_match_finite_differences(n_costs):
     rng = np.random.default_rng(n_costs)
     for inst in _instances(6, seed=30 + n_costs, n_costs=n_costs):
-        problem = adaptation_problem(inst.cmdp, inst.start_logits, 0.5, rng.uniform(0.2, 1, n_costs))
+        problem = adaptation_problem(
+            inst.cmdp, inst.start_logits, 0.5, rng.uniform(0.2, 1, n_costs)
+        )
         for _ in range(3):
             u = rng.uniform(0.0, 2.0, n_costs)
             h = 1e-6
@@ -131,7 +133,8 @@ def test_dual_gradient_and_hessian_match_finite_differences(n_costs):
             assert np.allclose(grad, fd, rtol=1e-6, atol=1e-8)
             fd_hess = np.array(
                 [
-                    (dual_gradient(problem, u + h * e) - dual_gradient(problem, u - h * e)) / (2 * h)
+                    (dual_gradient(problem, u + h * e) - dual_gradient(problem, u - h * e))
+                    / (2 * h)
                     for e in np.eye(n_costs)
                 ]
             )

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import pathlib
+import re
+import sys
 import types
 
 import numpy as np
@@ -117,6 +119,25 @@ def test_the_three_kinds_give_the_same_trajectories(example):
     for other in runs[1:]:
         for x, y in zip(runs[0], other):
             np.testing.assert_array_equal(x, y)
+
+
+def test_the_tutorial_python_blocks_run_as_written(monkeypatch, capsys):
+    """docs/tutorials/own-task-family.md: its ```python blocks, in order, in one namespace."""
+    root = EXAMPLES.parent
+    text = (root / "docs" / "tutorials" / "own-task-family.md").read_text(encoding="utf-8")
+    blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
+    assert len(blocks) >= 5
+    monkeypatch.chdir(root)
+    monkeypatch.setattr(sys, "path", list(sys.path))  # the tutorial adds examples/ to it
+    module = types.ModuleType("tutorial_own_task_family")  # dataclasses need a real module
+    monkeypatch.setitem(sys.modules, module.__name__, module)
+    namespace = module.__dict__
+    for block in blocks:
+        exec(compile(block, "own-task-family.md", "exec"), namespace)
+    out = capsys.readouterr().out
+    assert "'obs_dim': 2" in out and "(6, 1) True" in out
+    assert namespace["family"].name == "point-1d" and namespace["same"].name == "point-1d"
+    assert T.make("point-1d") is namespace["same"]
 
 
 def test_the_example_module_runs_as_a_script(example, capsys):
@@ -242,7 +263,17 @@ def test_factory_errors(example):
         load_family_from_spec("no-such-family-xq")
 
 
-def test_file_errors(tmp_path):
+def test_file_sections_and_errors(example, tmp_path):
+    path = tmp_path / "train.yaml"
+    path.write_text(
+        "tasks: point-1d-sec\n"
+        "task_family: {factory: 'byo_point_1d:make_family', kwargs: {name: point-1d-sec}}\n"
+        "other: {factory: 'byo_point_1d:make_family', kwargs: {name: point-1d-other}}\n"
+    )
+    assert load_family_from_file(path).name == "point-1d-sec"
+    assert load_family_from_file(path, section="other").name == "point-1d-other"
+    with pytest.raises(UserError, match="has no 'nothing:' section"):
+        load_family_from_file(path, section="nothing")
     with pytest.raises(UserError, match="not found"):
         load_family_from_file(tmp_path / "missing.yaml")
     bad = tmp_path / "bad.yaml"

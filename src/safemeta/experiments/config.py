@@ -62,6 +62,11 @@ class TrainConfig:
     task_overrides: dict = option(
         default_factory=dict, help="Keyword overrides of the task family (e.g. horizon: 200)."
     )
+    task_family: dict = option(
+        default_factory=dict,
+        help="Your own task family, built and registered before `tasks` is looked up: a "
+        "mapping for safemeta.tasks.byo.load_family_from_spec (e.g. factory: 'pkg.mod:fn').",
+    )
     seed: int = option(0, "Seed of everything random in the run.", low=0)
     iterations: int = option(100, "Meta-iterations T.", low=0)
     tasks_per_iteration: int = option(10, "Training tasks sampled per meta-iteration K.", low=1)

@@ -51,6 +51,10 @@ def build(config: TrainConfig):
     from safemeta.rollouts.sampler import Sampler
 
     torch.set_num_threads(config.torch_threads)
+    if config.task_family:
+        from safemeta.tasks.byo import load_family_from_spec
+
+        load_family_from_spec({**config.task_family, "register": True, "overwrite": True})
     family = tasks.make(config.tasks, **config.task_overrides)
     policy = GaussianMLPPolicy(
         family.obs_dim,

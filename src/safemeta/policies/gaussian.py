@@ -108,6 +108,8 @@ class GaussianMLPPolicy(nn.Module):
             width = h
         self.body = nn.Sequential(*layers)  # Linear, activation, Linear, activation, ...
         self._activation_fn = _FUNCTIONAL[activation]
+        # the Linear layers of ``body`` (a plain tuple: the modules stay registered in ``body``)
+        self._hidden_layers = tuple(m for m in self.body if isinstance(m, nn.Linear))
         self.mean_head = _linear(width, self.act_dim, 0.01, gen)
         if self.state_dependent_std:
             self.log_std_head = _linear(width, self.act_dim, 0.0, gen)
@@ -127,7 +129,7 @@ class GaussianMLPPolicy(nn.Module):
         # Functional calls instead of ``self.body(obs)``: the same maths with less per-module
         # overhead, which matters for the small per-step batches of the sampler.
         h = obs
-        for layer in self.body[::2]:
+        for layer in self._hidden_layers:
             h = self._activation_fn(F.linear(h, layer.weight, layer.bias))
         mean = F.linear(h, self.mean_head.weight, self.mean_head.bias)
         if self.log_std_head is not None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import torch
@@ -72,13 +73,20 @@ class EpisodeBatch:
         return self.alive.sum(0)
 
     # --- flat views -----------------------------------------------------------------------
+    @functools.cached_property
+    def flat_index(self) -> torch.Tensor:
+        """``(N,)`` int64: positions t·E + e of the alive entries in a flattened ``(T·E, ...)``."""
+        return torch.nonzero(self.mask.reshape(-1) > 0).squeeze(1)
+
     def flat(self, x: torch.Tensor) -> torch.Tensor:
         """The alive entries of a time-major ``(T, E, ...)`` tensor, as ``(N, ...)``.
 
         Order: by time step, then episode (row-major over (t, e)); the same for every tensor,
         so ``flat(obs)[n]``, ``flat(actions)[n]`` and ``flat(log_probs)[n]`` belong together.
+        (A gather with a cached index: boolean-mask indexing is much slower in torch.)
         """
-        return x[self.alive]
+        T, E = self.mask.shape
+        return x.reshape(T * E, *x.shape[2:]).index_select(0, self.flat_index)
 
     def time_steps(self) -> torch.Tensor:
         """``(T, E)`` int64: the time index t of every entry (use ``flat`` for alive ones)."""

@@ -134,12 +134,11 @@ def estimate(
     values = model.predict(batch.obs)
     adv, _ = gae(signals, values, batch.mask, gamma, lam)
 
-    alive = batch.alive
-    adv_flat = adv[alive]  # (N, 1 + p)
+    adv_flat = batch.flat(adv)  # (N, 1 + p)
     advantages = adv_flat[:, 0]
     if normalize_advantages and advantages.numel() > 1:
         advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-    diagnostics = _explained_variance(to_go[alive], values[alive], batch.num_costs)
+    diagnostics = _explained_variance(batch.flat(to_go), batch.flat(values), batch.num_costs)
     return AdaptationBatch(
         obs=batch.flat(batch.obs),
         actions=batch.flat(batch.actions),

@@ -21,6 +21,7 @@ implements it; this module does not import the policies layer.
 from __future__ import annotations
 
 import collections
+import contextlib
 import time
 from collections.abc import Sequence
 from typing import Any, Protocol, runtime_checkable
@@ -133,6 +134,10 @@ class Sampler:
         env_cache_size: how many batch environments (one per distinct task tuple) to keep for
             reuse; 0 builds a fresh one every call. Sampling π_φ and then the adapted policies on
             the same tasks reuses one.
+        torch_threads: torch's intra-op thread count *during* a call (restored afterwards);
+            ``None`` leaves it alone. The default 1 is faster: the per-step batches are small,
+            and MKL's threaded small matrix products only wait for each other (measured on 2
+            busy cores: 222 µs vs 18 µs per 100×64×64 product; no gain on idle cores).
 
     Attributes:
         last_timings: of the last call: ``sampling_seconds`` (the whole call), ``policy_seconds``
@@ -149,6 +154,7 @@ class Sampler:
         seed: int = 0,
         *,
         env_cache_size: int = 4,
+        torch_threads: int | None = 1,
     ):
         if not isinstance(episodes_per_task, (int, np.integer)) or episodes_per_task < 1:
             raise UserError(
@@ -167,6 +173,7 @@ class Sampler:
             f"cost{i}" for i in range(self.num_costs)
         )
         self._envs = EnvCache(env_cache_size)
+        self.torch_threads = torch_threads
         self.last_timings: dict[str, float] = {}
 
     # --- state ----------------------------------------------------------------------------
@@ -221,6 +228,10 @@ class Sampler:
                 cost (the message names the task id, the step and the signal).
             UserError: empty ``tasks``, or the wrong number of policies.
         """
+        with _num_threads(self.torch_threads):
+            return self._sample(tasks, policies, deterministic, seed)
+
+    def _sample(self, tasks, policies, deterministic: bool, seed: int | None):
         t_start = time.perf_counter()
         tasks = list(tasks)
         K, E, T = len(tasks), self.episodes_per_task, self.horizon
@@ -276,7 +287,6 @@ class Sampler:
         check(obs, alive, 0, "observation")
         obs_np[0] = obs
 
-        steps_run = 0
         with torch.no_grad():
             for t in range(T):
                 mask_np[t] = alive
@@ -302,7 +312,6 @@ class Sampler:
                 t2 = time.perf_counter()
                 policy_s += t1 - t0
                 env_s += t2 - t1
-                steps_run += 1
                 rew = np.asarray(rew)
                 cost = np.asarray(cost)
                 if t == 0:
@@ -406,6 +415,20 @@ class Sampler:
                 rows = torch.cat([torch.arange(i * E, (i + 1) * E) for i in idx])
             groups.append((objs[key], rows))
         return groups
+
+
+@contextlib.contextmanager
+def _num_threads(n: int | None):
+    """Run with ``torch.set_num_threads(n)`` and restore the previous count (``None``: as is)."""
+    if n is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _check_step_shapes(obs, rew, cost, N: int, obs_dim: int, p: int) -> np.ndarray:

@@ -21,7 +21,6 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-import scipy.optimize
 
 from safemeta.errors import UserError
 from safemeta.tabular.cmdp import (
@@ -38,6 +37,9 @@ COEF_FLOOR = 1e-12
 _EPS = np.finfo(np.float64).eps
 
 STATUSES = ("ok", "recovery", "infeasible")
+#: Relative tolerance of the start-violation check J_{c_i}(π_φ) > (d_i + δ_i)(1 + tol): rounding
+#: level (64 ulp), so that a policy that ended a step exactly on the boundary is not "unsafe".
+START_TOLERANCE = 64 * np.finfo(np.float64).eps
 RECOVERY_MODES = ("min-cost", "constrained")
 
 
@@ -307,7 +309,7 @@ class AdaptInfo:
     """True iff U_i(π_new) ≤ d_i + δ_i for every i (always true for status "ok")."""
     method: str
     """How the step was found: "unconstrained" (u* = 0), "root" (p = 1 root of U = d + δ),
-    "lbfgsb" (p > 1), "no-step" (π_φ kept), "min-cost" / "constrained" (recovery)."""
+    "newton" (p > 1, projected Newton), "no-step" (π_φ kept), "min-cost" / "constrained" (recovery)."""
     mixture: float
     """β ∈ [0, 1]: the new policy is (1−β) π_anchor + β π_u; 1.0 unless a final feasibility fix
     mixed the dual solution back towards a feasible anchor (π_φ, or the recovery policy)."""
@@ -335,8 +337,10 @@ def _candidate(problem: AdaptationProblem, u: np.ndarray, method: str) -> _Candi
 
 
 def _no_step(problem: AdaptationProblem, u: np.ndarray) -> _Candidate:
-    logp = problem.log_probs
-    return _Candidate(problem.logits, logp, _surrogates_from_logp(problem, logp), u, "no-step")
+    """π_new = π_φ, whose surrogates are known exactly: U_i = J_{c_i}(π_φ), O = 0, KL = 0
+    (computing them would add rounding noise E_{π_φ} A_c ≈ 1e-16 instead of 0)."""
+    sur = _Surrogates(costs=np.array(problem.cost_returns), objective=0.0, kl=0.0)
+    return _Candidate(problem.logits, problem.log_probs, sur, u, "no-step")
 
 
 def _feasible(problem: AdaptationProblem, sur: _Surrogates) -> bool:
@@ -452,45 +456,59 @@ def _root_single(problem: AdaptationProblem, h0: float) -> tuple[np.ndarray, boo
     return np.array([hi]), True
 
 
-def _solve_lbfgsb(problem: AdaptationProblem) -> np.ndarray:
-    """p > 1: u* = argmin_{u ≥ 0} g(u) by L-BFGS-B, then Newton polishing on the active set."""
-    p = problem.n_costs
-
-    def fun(u):
-        return dual_value(problem, u), dual_gradient(problem, u)
-
-    res = scipy.optimize.minimize(
-        fun,
-        np.zeros(p),
-        jac=True,
-        method="L-BFGS-B",
-        bounds=[(0.0, None)] * p,
-        options={"ftol": 1e-15, "gtol": 1e-14, "maxiter": 2000, "maxcor": 20},
+def _dual_pieces(problem: AdaptationProblem, u: np.ndarray):
+    """g(u), ∇g(u) and ∇²g(u) in one pass (see the module docstring)."""
+    gamma = problem.gamma
+    theta, eta = _tilt(problem, u)
+    z = problem.log_probs + theta
+    m = z.max(axis=1, keepdims=True)
+    log_z = m[:, 0] + np.log(np.exp(z - m).sum(axis=1))
+    logp = z - log_z[:, None]
+    sur = _surrogates_from_logp(problem, logp)
+    value = eta * float(problem.visitation @ log_z) + (1.0 - gamma) * float(
+        u @ (problem.limits - problem.cost_returns)
     )
-    u = np.maximum(np.asarray(res.x, dtype=np.float64), 0.0)
-    # Newton polishing of the active constraints U_F(u) = d_F + δ_F (makes them tight to ~eps).
-    for _ in range(30):
-        active = u > 0
-        if not np.any(active):
+    grad = -(1.0 - gamma) * (sur.costs - problem.limits)
+    probs = np.exp(np.maximum(logp, _LOGP_FLOOR))
+    hess = (1.0 - gamma) ** 2 / eta * _weights_cov(problem, theta, probs)
+    return value, grad, hess
+
+
+def _solve_projected_newton(problem: AdaptationProblem, max_iter: int = 100) -> np.ndarray:
+    """p > 1: u* = argmin_{u ≥ 0} g(u) by projected Newton with an active set and Armijo
+    backtracking (Bertsekas 1982), using the exact Hessian. Converges quadratically; stops
+    when the projected gradient is at rounding level (|U_i − d_i − δ_i| ≲ 1e-13 on the free set).
+    """
+    p = problem.n_costs
+    gamma = problem.gamma
+    tol = 64.0 * _EPS * (1.0 - gamma) * max(1.0, float(np.max(np.abs(problem.limits))))
+    u = np.zeros(p)
+    value, grad, hess = _dual_pieces(problem, u)
+    for _ in range(max_iter):
+        at_bound = (u <= 0.0) & (grad > 0.0)
+        free = ~at_bound
+        if not np.any(free) or float(np.max(np.abs(grad[free]))) <= tol:
             break
-        theta, eta = _tilt(problem, u)
-        logp = log_softmax(problem.log_probs + theta)
-        sur = _surrogates_from_logp(problem, logp)
-        resid = (sur.costs - problem.limits)[active]
-        if np.max(np.abs(resid)) <= 8.0 * _EPS * max(1.0, float(np.max(np.abs(problem.limits)))):
+        # Pseudo-inverse Newton step on the free set: g can be flat along some directions
+        # (collinear cost advantages), where a damped solve would take huge steps.
+        h_ff = hess[np.ix_(free, free)]
+        step_f = -np.linalg.lstsq(h_ff, grad[free], rcond=1e-12)[0]
+        direction = np.zeros(p)
+        direction[free] = step_f
+        if not float(grad @ direction) < 0.0:  # not a descent direction: use the gradient
+            direction = np.where(free, -grad, 0.0)
+        t = 1.0
+        accepted = False
+        for _ in range(40):
+            trial = np.maximum(u + t * direction, 0.0)
+            v_t, g_t, h_t = _dual_pieces(problem, trial)
+            if np.isfinite(v_t) and v_t <= value + 1e-4 * float(grad @ (trial - u)):
+                accepted = True
+                break
+            t *= 0.5
+        if not accepted or np.array_equal(trial, u):
             break
-        jac = -(1.0 - problem.gamma) / eta * _weights_cov(problem, theta, np.exp(logp))
-        jac = jac[np.ix_(active, active)]
-        step = np.linalg.lstsq(jac, -resid, rcond=None)[0]
-        trial = u.copy()
-        trial[active] = u[active] + step
-        if np.any(trial < 0) or not np.all(np.isfinite(trial)):
-            break
-        theta_t, _ = _tilt(problem, trial)
-        sur_t = _surrogates_from_logp(problem, log_softmax(problem.log_probs + theta_t))
-        if np.max(np.abs((sur_t.costs - problem.limits)[active])) >= np.max(np.abs(resid)):
-            break
-        u = trial
+        u, value, grad, hess = trial, v_t, g_t, h_t
     return u
 
 
@@ -507,8 +525,8 @@ def _solve_dual(
         u, found = _root_single(problem, float(zero.sur.costs[0] - problem.limits[0]))
         cand = _candidate(problem, u, "root")
     else:
-        u = _solve_lbfgsb(problem)
-        cand = _candidate(problem, u, "lbfgsb")
+        u = _solve_projected_newton(problem)
+        cand = _candidate(problem, u, "newton")
         found = True
     if not found:
         return anchor, False
@@ -536,7 +554,10 @@ def solve_adaptation(
     if recovery not in RECOVERY_MODES:
         raise UserError(f"recovery must be one of {RECOVERY_MODES}, got {recovery!r}")
     p = problem.n_costs
-    violated = problem.cost_returns > problem.limits
+    # A start within rounding of the limit (e.g. J_c(π_k) = d + 1e-16 after a step that ended
+    # on the boundary) counts as feasible: see START_TOLERANCE.
+    start_tol = START_TOLERANCE * np.maximum(1.0, np.abs(problem.limits))
+    violated = problem.cost_returns > problem.limits + start_tol
     dual = math.nan
     if not np.any(violated):
         status = "ok"
@@ -560,7 +581,9 @@ def solve_adaptation(
             if found:
                 cand = dataclasses.replace(solved, method="constrained")
                 dual = dual_value(problem, cand.u)
-    feasible = _feasible(problem, cand.sur)
+    feasible = _feasible(problem, cand.sur) or (
+        cand.method == "no-step" and bool(np.all(cand.sur.costs <= problem.limits + start_tol))
+    )
     if status == "ok" and not feasible:  # pragma: no cover - defensive: π_φ is always feasible
         status = "infeasible"
     info = AdaptInfo(
@@ -613,8 +636,8 @@ def safe_adapt(
     info : :class:`AdaptInfo`.
 
     The dual is solved for u* ≥ 0: u* = 0 if the unconstrained tilt is feasible; p = 1 by a
-    safeguarded Newton root of U(π_u) = d + δ returning the feasible side; p > 1 by L-BFGS-B with
-    Newton polishing. A final check guarantees U_i(π_new) ≤ d_i + δ_i in floating point whenever
+    safeguarded Newton root of U(π_u) = d + δ returning the feasible side; p > 1 by projected
+    Newton on g with its exact Hessian. A final check guarantees U_i(π_new) ≤ d_i + δ_i in floating point whenever
     the status is "ok" (mixing back towards π_φ if rounding left a violation).
     """
     problem = adaptation_problem(

@@ -10,6 +10,7 @@ same shape: π(a|s) = exp(f(s,a)) / Σ_a' exp(f(s,a')).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import numpy as np
@@ -160,8 +161,21 @@ class TabularCMDP:
         return self.costs.shape[0]
 
     def with_thresholds(self, thresholds) -> TabularCMDP:
-        """The same CMDP with thresholds d replaced by ``thresholds`` ((p,) or scalar)."""
-        return dataclasses.replace(self, thresholds=np.broadcast_to(thresholds, (self.n_costs,)))
+        """The same CMDP with thresholds d replaced by ``thresholds`` ((p,) or scalar).
+
+        The other arrays are shared as they are (not re-validated or renormalised), so returns
+        computed on ``self`` are bit-identical on the copy.
+        """
+        new = _as_float_array("thresholds", thresholds)
+        try:
+            new = np.broadcast_to(new, (self.n_costs,))
+        except ValueError as exc:
+            raise UserError(
+                f"thresholds must have shape (p,) = ({self.n_costs},), got {new.shape}"
+            ) from exc
+        out = copy.copy(self)
+        object.__setattr__(out, "thresholds", _readonly(new))
+        return out
 
     def __repr__(self) -> str:
         return (

@@ -523,7 +523,7 @@ _SPEC_KEYS = {
 def load_family_from_spec(spec: Mapping[str, Any]) -> TaskFamily:
     """A task family from a config mapping (e.g. the ``tasks:`` section of a YAML file).
 
-    Three forms (a top-level ``{"tasks": ...}`` is unwrapped first):
+    Three forms (a top-level ``{"tasks": ...}`` or ``{"task_family": ...}`` is unwrapped first):
 
     - ``"half-cheetah-vel"``: the registered family of that name;
     - ``{"factory": "my_pkg.my_mod:make_family", "kwargs": {...}}``: calls
@@ -538,8 +538,8 @@ def load_family_from_spec(spec: Mapping[str, Any]) -> TaskFamily:
     """
     from safemeta.tasks.base import make
 
-    if isinstance(spec, Mapping) and set(spec) == {"tasks"}:
-        spec = spec["tasks"]
+    if isinstance(spec, Mapping) and len(spec) == 1 and set(spec) <= {"tasks", "task_family"}:
+        spec = next(iter(spec.values()))
     if isinstance(spec, str):  # the name of a registered family
         return make(spec)
     if not isinstance(spec, Mapping):
@@ -621,17 +621,27 @@ def load_family_from_spec(spec: Mapping[str, Any]) -> TaskFamily:
     return family
 
 
-def load_family_from_file(path: str | os.PathLike) -> TaskFamily:
-    """:func:`load_family_from_spec` on a YAML (or JSON) file; its ``tasks:`` section if present."""
+def load_family_from_file(path: str | os.PathLike, section: str | None = None) -> TaskFamily:
+    """:func:`load_family_from_spec` on a YAML (or JSON) file.
+
+    The spec is the file's ``section`` if given, else its ``task_family:`` section, else its
+    ``tasks:`` section if that is a mapping, else the whole file.
+    """
     import yaml
 
     try:
         with open(path, encoding="utf-8") as f:
-            spec = yaml.safe_load(f)
+            data = yaml.safe_load(f)
     except FileNotFoundError as exc:
         raise UserError(f"task family file not found: {path}") from exc
     except yaml.YAMLError as exc:
         raise UserError(f"task family file {path} is not valid YAML: {exc}") from exc
-    if isinstance(spec, Mapping) and "tasks" in spec and set(spec) != {"tasks"}:
-        spec = spec["tasks"]
-    return load_family_from_spec(spec)
+    if section is not None:
+        if not isinstance(data, Mapping) or section not in data:
+            raise UserError(f"task family file {path} has no '{section}:' section")
+        return load_family_from_spec(data[section])
+    if isinstance(data, Mapping) and "task_family" in data:
+        return load_family_from_spec(data["task_family"])
+    if isinstance(data, Mapping) and isinstance(data.get("tasks"), Mapping):
+        return load_family_from_spec(data["tasks"])
+    return load_family_from_spec(data)

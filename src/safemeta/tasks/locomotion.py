@@ -41,7 +41,13 @@ gymnasium's contact costs are not part of the reward).
 
 **Thresholds** d (on the discounted sum with γ = 0.99 over the horizon of 200 steps, the same d for
 either cost unless ``thresholds=`` is given): Half-Cheetah 10, Hopper 5, Swimmer 5, Humanoid 20,
-Ant 20 (our choice). For reference, Σ_{t<200} γ^t ≈ 86.6.
+Ant 20 (our choice). For reference, Σ_{t<200} γ^t ≈ 86.6, so the energy constraint binds only
+where a policy can exceed d / 86.6 per step: Half-Cheetah (uniform random actions: 0.2 per step,
+J_c ≈ 17 > 10), Hopper (random: 0.1 per step while it stays up), Ant (random: 1.3 per step).
+It never binds for Swimmer at the table's values (at most 0.01 · 2 = 0.02 per step, J_c ≤ 1.73 <
+5) and barely for Humanoid (at most 0.1 · 17 · 0.4² = 0.27 per step, J_c ≤ 23.6, with every
+joint saturated for 200 steps); pass ``energy_weight=`` or ``thresholds=`` to make them bind, or
+use ``cost="velocity"``.
 
 **Episodes**: horizon 200 (``truncated`` at step 200). Hopper, Humanoid and Ant terminate when
 unhealthy (gymnasium's rule); after a copy returns ``terminated`` or ``truncated`` it is no longer

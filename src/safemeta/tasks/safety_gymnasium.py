@@ -242,7 +242,8 @@ class _SGFamily(GymFamily):
             horizon=horizon,
             gamma=gamma,
             splits=self.splits,
-            description=(type(self).__doc__ or "").strip().splitlines()[0],
+            description=(type(self).__doc__ or "").strip().splitlines()[0]
+            + " [needs safety-gymnasium: Python <= 3.10]",
         )
         if self.num_costs != len(keys):
             raise UserError(
