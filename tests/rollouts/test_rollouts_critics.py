@@ -20,7 +20,7 @@ def data(T=30, E=5, d=3, seed=0):
 def test_linear_critic_recovers_exactly_linear_values():
     obs, mask, g = data()
     critic = LinearFeatureCritic(reg_coeff=1e-10)
-    phi = torch.from_numpy(critic.features(obs))  # (T, E, 2d + 4)
+    phi = critic.features(obs)  # (T, E, 2d + 4)
     assert phi.shape == (30, 5, 10)
     w = torch.randn(10, 2, generator=g, dtype=torch.float64)
     targets = phi @ w  # k = 2 value functions, exactly linear in the features
@@ -29,7 +29,7 @@ def test_linear_critic_recovers_exactly_linear_values():
     pred = critic.predict(obs)
     assert pred.shape == (30, 5, 2) and pred.dtype == torch.float64
     assert torch.allclose(pred, targets, atol=1e-6)
-    assert torch.allclose(torch.from_numpy(critic.coef), w, atol=1e-5)
+    assert torch.allclose(critic.coef, w, atol=1e-5)
 
 
 def test_linear_features_layout_and_time_feature():

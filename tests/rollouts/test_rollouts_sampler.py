@@ -305,3 +305,49 @@ def test_each_task_and_episode_gets_its_own_noise(make_family, toy_tasks):
     a, b = Sampler(fam, 3, seed=0).sample([task, task], pol)
     assert not torch.equal(a.actions, b.actions)
     assert not torch.equal(a.actions[:, 0], a.actions[:, 1])
+
+
+def test_stacked_fast_path_matches_per_policy_forwards(make_family, toy_tasks, monkeypatch):
+    fam = make_family(horizon=9)
+    pols = [policy(seed=k, init_log_std=-0.3 * k) for k in range(3)]
+    pols[1] = pols[2]  # a repeated policy is fine for the stacked path too
+
+    class Plain:  # the same policies without stack_actors: one forward per distinct policy
+        def __init__(self, inner):
+            self.inner = inner
+
+        def act(self, obs, noise):
+            return self.inner.act(obs, noise)
+
+    wrapped = {id(p): Plain(p) for p in pols}
+    stacked_calls = []
+    original = GaussianMLPPolicy.stack_actors.__func__
+
+    def spy(cls, ps):
+        stacked_calls.append(len(ps))
+        return original(cls, ps)
+
+    monkeypatch.setattr(GaussianMLPPolicy, "stack_actors", classmethod(spy))
+    fast = Sampler(fam, 4, seed=0).sample(toy_tasks, pols)
+    slow = Sampler(fam, 4, seed=0).sample(toy_tasks, [wrapped[id(p)] for p in pols])
+    assert stacked_calls == [3]
+    for a, b in zip(fast, slow):
+        assert torch.allclose(a.actions, b.actions, atol=1e-5)
+        assert torch.allclose(a.log_probs, b.log_probs, atol=1e-5)
+        assert torch.allclose(a.obs, b.obs, atol=1e-5)
+
+
+def test_env_cannot_modify_stored_actions(make_family, toy_tasks, toy):
+    fam = make_family(horizon=4)
+
+    class InPlaceClip(toy.ToyVecEnv):
+        def step(self, actions):
+            np.clip(actions, -0.1, 0.1, out=actions)
+            return super().step(actions)
+
+    def build(tasks, envs_per_task, seed=None):
+        return InPlaceClip([t for t in tasks for _ in range(envs_per_task)], envs_per_task, 4)
+
+    fam.make_batch_env = build
+    b = Sampler(fam, 3, seed=0).sample(toy_tasks, policy(init_log_std=1.0))
+    assert max(float(x.actions.abs().max()) for x in b) > 0.5

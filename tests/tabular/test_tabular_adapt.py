@@ -16,7 +16,6 @@ from safemeta.tabular import (
     dual_gradient,
     dual_hessian,
     dual_value,
-    evaluate,
     evaluate_logits,
     safe_adapt,
     softmax_policy,

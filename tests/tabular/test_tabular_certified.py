@@ -12,6 +12,7 @@ from safemeta.tabular import (
     certified_coefs,
     evaluate_logits,
     safe_adapt,
+    tuned_coefs,
 )
 
 TOL = 1e-9  # float tolerance of "safe" and "monotone" (not a modelling slack)
@@ -59,3 +60,22 @@ def test_certified_steps_are_safe_and_monotone(inst):
         # the objective is a lower bound on (1 − γ)(J(π_new) − J(π_φ))
         assert info.objective <= (1 - cmdp.gamma) * (new.reward_return - ev.reward_return) + TOL
         logits, ev = new_logits, new
+
+
+def test_below_the_certified_coefficients_steps_can_be_unsafe():
+    """Negative control: the property above is not vacuous on such instances. The paper's KL
+    rule (λ = λ_c with E_ν KL ≈ 0.03; typically ~10⁴ times below the certified λ_c) gives
+    unsafe steps from the same kind of tight starts."""
+    family = RandomCMDPFamily(n_states=(2, 4), n_actions=(2, 3), threshold_slack=0.0)
+    unsafe = 0
+    for inst in family.sample_instances(100, seed=11):
+        cmdp, logits = inst.cmdp, inst.start_logits
+        for _ in range(STEPS):
+            lam, lam_c = tuned_coefs(cmdp, logits)
+            logits, info = safe_adapt(cmdp, logits, lam, lam_c)
+            if info.status != "ok":
+                break
+            unsafe += bool(
+                np.any(evaluate_logits(cmdp, logits).cost_returns > cmdp.thresholds + TOL)
+            )
+    assert unsafe > 0

@@ -52,7 +52,9 @@ def gaussian_kl(
     return per_dim.sum(-1)
 
 
-def gaussian_log_prob(mean: torch.Tensor, log_std: torch.Tensor, actions: torch.Tensor):
+def gaussian_log_prob(
+    mean: torch.Tensor, log_std: torch.Tensor, actions: torch.Tensor
+) -> torch.Tensor:
     """log N(actions; mean, diag exp(log_std)²) summed over the last dimension: shape ``(N,)``."""
     z = (actions - mean) * torch.exp(-log_std)
     return -(0.5 * z.pow(2) + log_std + _HALF_LOG_2PI).sum(-1)

@@ -18,7 +18,6 @@ import math
 from collections.abc import Sequence
 from typing import Protocol, runtime_checkable
 
-import numpy as np
 import torch
 from torch import nn
 
@@ -36,19 +35,21 @@ class Critic(Protocol):
     def predict(self, obs: torch.Tensor) -> torch.Tensor: ...
 
 
-def _time_features(T: int, horizon: int | None) -> np.ndarray:
-    """``(T, 3)``: τ, τ², τ³ with τ = t / H (H = ``horizon`` or T)."""
-    H = float(horizon or T)
-    tau = np.arange(T, dtype=np.float64) / H
-    return np.stack([tau, tau**2, tau**3], axis=1)
+def _time_features(T: int, horizon: int | None) -> torch.Tensor:
+    """``(T, 3)`` float64: τ, τ², τ³ with τ = t / H (H = ``horizon`` or T)."""
+    tau = torch.arange(T, dtype=torch.float64) / float(horizon or T)
+    return torch.stack([tau, tau**2, tau**3], dim=1)
 
 
 class LinearFeatureCritic:
     """Ridge regression of the targets on φ(s, t) = [s, s², τ, τ², τ³, 1] (closed form).
 
+    Solves (Φᵀ M Φ + reg·I) w = Φᵀ M G in float64 with M the alive mask (all in torch, so one
+    thread pool does the work).
+
     Args:
-        reg_coeff: ridge coefficient added to the diagonal of φᵀφ; multiplied by 10 (up to 5
-            times) if the solve is not finite, as in MAML's baseline.
+        reg_coeff: ridge coefficient added to the diagonal of ΦᵀMΦ; multiplied by 10 (up to 5
+            times) if the solve fails or is not finite, as in MAML's baseline.
         obs_clip: observations are clipped to ``[-obs_clip, obs_clip]`` before the features.
         horizon: H for τ = t/H (default: the batch's T).
     """
@@ -57,40 +58,44 @@ class LinearFeatureCritic:
         self.reg_coeff = float(reg_coeff)
         self.obs_clip = float(obs_clip)
         self.horizon = horizon
-        self.coef: np.ndarray | None = None  # (F, k)
+        self.coef: torch.Tensor | None = None  # (F, k)
+        self._last: tuple[torch.Tensor | None, torch.Tensor | None] = (None, None)
 
-    def features(self, obs: torch.Tensor) -> np.ndarray:
+    def features(self, obs: torch.Tensor) -> torch.Tensor:
         """φ for every step, ``(T, E, 2·obs_dim + 4)`` float64."""
-        o = np.clip(obs.detach().cpu().numpy().astype(np.float64), -self.obs_clip, self.obs_clip)
+        o = obs.detach().to(torch.float64).clamp(-self.obs_clip, self.obs_clip)
         T, E, _ = o.shape
-        tf = np.broadcast_to(_time_features(T, self.horizon)[:, None, :], (T, E, 3))
-        return np.concatenate([o, o * o, tf, np.ones((T, E, 1))], axis=2)
+        tf = _time_features(T, self.horizon)[:, None, :].expand(T, E, 3)
+        return torch.cat([o, o * o, tf, torch.ones(T, E, 1, dtype=torch.float64)], dim=2)
 
     def fit(self, obs: torch.Tensor, mask: torch.Tensor, targets: torch.Tensor) -> None:
-        alive = mask.detach().cpu().numpy() > 0
-        X = self.features(obs)[alive]
-        Y = targets.detach().cpu().numpy().astype(np.float64)[alive]
-        A = X.T @ X
-        b = X.T @ Y
+        T, E = mask.shape
+        phi = self.features(obs)
+        self._last = (obs, phi)  # predict(obs) right after fit(obs, ...) reuses the features
+        X = phi.reshape(T * E, -1)
+        m = (mask.detach().reshape(T * E, 1) > 0).to(torch.float64)
+        Y = targets.detach().to(torch.float64).reshape(T * E, -1) * m
+        Xm = X * m
+        A = Xm.T @ X
+        b = Xm.T @ Y
+        eye = torch.eye(A.shape[0], dtype=torch.float64)
         reg = self.reg_coeff
-        eye = np.eye(A.shape[0])
         coef = None
         for _ in range(6):
-            try:
-                coef = np.linalg.solve(A + reg * eye, b)
-            except np.linalg.LinAlgError:
-                coef = None
-            if coef is not None and np.all(np.isfinite(coef)):
+            coef, info = torch.linalg.solve_ex(A + reg * eye, b)
+            if int(info) == 0 and bool(torch.isfinite(coef).all()):
                 break
+            coef = None
             reg *= 10.0
-        if coef is None or not np.all(np.isfinite(coef)):
-            coef = np.zeros_like(b)
-        self.coef = coef
+        self.coef = torch.zeros_like(b) if coef is None else coef
 
     def predict(self, obs: torch.Tensor) -> torch.Tensor:
         if self.coef is None:
             raise RuntimeError("fit the critic before predicting")
-        return torch.from_numpy(self.features(obs) @ self.coef)
+        last_obs, phi = self._last
+        if obs is not last_obs:
+            phi = self.features(obs)
+        return phi @ self.coef
 
 
 class MLPCritic:
@@ -125,7 +130,7 @@ class MLPCritic:
 
     def _inputs(self, obs: torch.Tensor) -> torch.Tensor:
         T, E, _ = obs.shape
-        tf = torch.from_numpy(_time_features(T, self.horizon)).to(torch.float32)
+        tf = _time_features(T, self.horizon).to(torch.float32)
         return torch.cat([obs.to(torch.float32), tf[:, None, :].expand(T, E, 3)], dim=2)
 
     def _build(self, n_in: int, n_out: int) -> None:

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from scipy.signal import lfilter
 
 
 def _as_float64(x) -> np.ndarray:
@@ -37,6 +36,8 @@ def _mask_like(mask, shape: tuple[int, ...]) -> np.ndarray:
 
 def _reverse_discounted_cumsum(x: np.ndarray, factor: float) -> np.ndarray:
     """y_t = Σ_{l ≥ 0} factor^l x_{t+l} along axis 0."""
+    from scipy.signal import lfilter  # imported on first use: scipy.signal takes ~0.7 s to load
+
     y = lfilter([1.0], [1.0, -float(factor)], x[::-1], axis=0)[::-1]
     return np.ascontiguousarray(y)
 

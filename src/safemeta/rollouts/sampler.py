@@ -216,8 +216,9 @@ class Sampler:
         Args:
             tasks: the K task specs.
             policies: one policy for all tasks, or a sequence of K (policy i acts on task i;
-                the same object may appear several times). One forward per distinct policy
-                per step.
+                the same object may appear several times). Per step: one forward of the single
+                policy, or one batched forward of K policies that can be stacked (see
+                :class:`Actor`), or else one forward per distinct policy.
             deterministic: act with the mean action (ε = 0); log-probs are then those of the
                 mean.
             seed: the call seed; by default derived from (sampler seed, call counter), and only
@@ -225,7 +226,9 @@ class Sampler:
 
         Raises:
             EnvironmentSignalError: an alive copy returned a non-finite observation, reward or
-                cost (the message names the task id, the step and the signal).
+                cost. The message and the attributes ``task_id``, ``task_index``, ``episode``,
+                ``step`` (k = the k-th ``env.step`` call; 0 = ``reset``) and ``signal``
+                (``"observation"``, ``"reward"`` or ``"cost"``) say where.
             UserError: empty ``tasks``, or the wrong number of policies.
         """
         with _num_threads(self.torch_threads):
@@ -308,12 +311,12 @@ class Sampler:
                         act_t.index_copy_(0, rows, a)
                         logp_t.index_copy_(0, rows, lp)
                 t1 = time.perf_counter()
-                obs, rew, cost, term, trunc, _ = env.step(act_np[t])
+                # a copy: an environment that clips in place must not change the stored actions
+                obs, rew, cost, term, trunc, _ = env.step(act_np[t].copy())
                 t2 = time.perf_counter()
                 policy_s += t1 - t0
                 env_s += t2 - t1
-                rew = np.asarray(rew)
-                cost = np.asarray(cost)
+                obs, rew, cost = np.asarray(obs), np.asarray(rew), np.asarray(cost)
                 if t == 0:
                     cost = _check_step_shapes(obs, rew, cost, N, obs_dim, p)
                 elif cost.ndim == 1:

@@ -172,6 +172,16 @@ def _tilt(problem: AdaptationProblem, u: np.ndarray) -> tuple[np.ndarray, float]
     return b / eta, eta
 
 
+def _log_partition(log_probs: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """log Z(s) = log Σ_a π_φ(a|s) exp θ(s,a) (S,), accurate also for a tiny tilt θ (there
+    log1p(Σ π_φ expm1 θ) keeps full relative precision, which log-sum-exp loses)."""
+    if float(np.max(np.abs(theta))) < 1.0:
+        return np.log1p((np.exp(log_probs) * np.expm1(theta)).sum(axis=1))
+    z = log_probs + theta
+    m = z.max(axis=1)
+    return m + np.log(np.exp(z - m[:, None]).sum(axis=1))
+
+
 def closed_form_logits(
     logits: np.ndarray,
     adv: np.ndarray,
@@ -216,11 +226,7 @@ def _surrogates_from_logp(problem: AdaptationProblem, new_logp: np.ndarray) -> _
     kl = float(nu @ np.maximum(kl_s, 0.0))
     exp_adv = float(nu @ (probs * problem.advantages).sum(axis=1))
     exp_cost_adv = (problem.cost_advantages * probs).sum(axis=2) @ nu  # (p,)
-    costs = (
-        problem.cost_returns
-        + exp_cost_adv / (1.0 - problem.gamma)
-        + problem.cost_kl_coef * kl
-    )
+    costs = problem.cost_returns + exp_cost_adv / (1.0 - problem.gamma) + problem.cost_kl_coef * kl
     return _Surrogates(costs=costs, objective=exp_adv - problem.kl_coef * kl, kl=kl)
 
 
@@ -245,9 +251,7 @@ def dual_value(problem: AdaptationProblem, u) -> float:
     """g(u) = E_ν[η_u log Z_u] + (1−γ) Σ_i u_i (d_i + δ_i − J_{c_i}(π_φ)) (eq. 4–5), u (p,)."""
     u = _check_u(problem, u)
     theta, eta = _tilt(problem, u)
-    z = problem.log_probs + theta
-    m = z.max(axis=1)
-    log_z = m + np.log(np.exp(z - m[:, None]).sum(axis=1))
+    log_z = _log_partition(problem.log_probs, theta)
     slack = problem.limits - problem.cost_returns
     return float(eta * (problem.visitation @ log_z) + (1.0 - problem.gamma) * (u @ slack))
 
@@ -262,7 +266,10 @@ def dual_gradient(problem: AdaptationProblem, u) -> np.ndarray:
 
 def _weights_cov(problem: AdaptationProblem, theta: np.ndarray, probs: np.ndarray) -> np.ndarray:
     """E_ν Cov_{π_u}(w_i, w_j) (p, p) with w_i = A_{c_i}/(1−γ) + λ_{c_i} θ_u."""
-    w = problem.cost_advantages / (1.0 - problem.gamma) + problem.cost_kl_coef[:, None, None] * theta
+    w = (
+        problem.cost_advantages / (1.0 - problem.gamma)
+        + problem.cost_kl_coef[:, None, None] * theta
+    )
     centred = w - np.sum(w * probs[None], axis=2, keepdims=True)
     return np.einsum("s,isa,jsa,sa->ij", problem.visitation, centred, centred, probs)
 
@@ -309,7 +316,8 @@ class AdaptInfo:
     """True iff U_i(π_new) ≤ d_i + δ_i for every i (always true for status "ok")."""
     method: str
     """How the step was found: "unconstrained" (u* = 0), "root" (p = 1 root of U = d + δ),
-    "newton" (p > 1, projected Newton), "no-step" (π_φ kept), "min-cost" / "constrained" (recovery)."""
+    "newton" (p > 1, projected Newton), "no-step" (π_φ kept), or, for recovery steps,
+    "min-cost" / "constrained"."""
     mixture: float
     """β ∈ [0, 1]: the new policy is (1−β) π_anchor + β π_u; 1.0 unless a final feasibility fix
     mixed the dual solution back towards a feasible anchor (π_φ, or the recovery policy)."""
@@ -460,10 +468,8 @@ def _dual_pieces(problem: AdaptationProblem, u: np.ndarray):
     """g(u), ∇g(u) and ∇²g(u) in one pass (see the module docstring)."""
     gamma = problem.gamma
     theta, eta = _tilt(problem, u)
-    z = problem.log_probs + theta
-    m = z.max(axis=1, keepdims=True)
-    log_z = m[:, 0] + np.log(np.exp(z - m).sum(axis=1))
-    logp = z - log_z[:, None]
+    log_z = _log_partition(problem.log_probs, theta)
+    logp = problem.log_probs + theta - log_z[:, None]
     sur = _surrogates_from_logp(problem, logp)
     value = eta * float(problem.visitation @ log_z) + (1.0 - gamma) * float(
         u @ (problem.limits - problem.cost_returns)
@@ -472,6 +478,11 @@ def _dual_pieces(problem: AdaptationProblem, u: np.ndarray):
     probs = np.exp(np.maximum(logp, _LOGP_FLOOR))
     hess = (1.0 - gamma) ** 2 / eta * _weights_cov(problem, theta, probs)
     return value, grad, hess
+
+
+def _projected_norm(u: np.ndarray, grad: np.ndarray) -> float:
+    """‖P(∇g)‖_∞ for u ≥ 0: components at the bound with a positive gradient are optimal."""
+    return float(np.max(np.abs(np.where((u <= 0.0) & (grad > 0.0), 0.0, grad))))
 
 
 def _solve_projected_newton(problem: AdaptationProblem, max_iter: int = 100) -> np.ndarray:
@@ -502,7 +513,14 @@ def _solve_projected_newton(problem: AdaptationProblem, max_iter: int = 100) -> 
         for _ in range(40):
             trial = np.maximum(u + t * direction, 0.0)
             v_t, g_t, h_t = _dual_pieces(problem, trial)
-            if np.isfinite(v_t) and v_t <= value + 1e-4 * float(grad @ (trial - u)):
+            # Armijo on g along the projection arc, or (near the optimum, where g is flat to
+            # rounding) a halving of the projected gradient, the KKT residual that Newton
+            # drives to 0 quadratically.
+            flat = abs(v_t - value) <= 1e-10 * max(abs(value), 1e-300)
+            if np.isfinite(v_t) and (
+                v_t <= value + 1e-4 * float(grad @ (trial - u))
+                or (flat and _projected_norm(trial, g_t) < 0.5 * _projected_norm(u, grad))
+            ):
                 accepted = True
                 break
             t *= 0.5
@@ -512,9 +530,7 @@ def _solve_projected_newton(problem: AdaptationProblem, max_iter: int = 100) -> 
     return u
 
 
-def _solve_dual(
-    problem: AdaptationProblem, anchor: _Candidate
-) -> tuple[_Candidate, bool]:
+def _solve_dual(problem: AdaptationProblem, anchor: _Candidate) -> tuple[_Candidate, bool]:
     """Solve problem (1) by the dual, given a policy ``anchor`` that satisfies every surrogate
     constraint. Returns (candidate, found), the candidate satisfying the constraints in floats."""
     p = problem.n_costs
@@ -637,8 +653,9 @@ def safe_adapt(
 
     The dual is solved for u* ≥ 0: u* = 0 if the unconstrained tilt is feasible; p = 1 by a
     safeguarded Newton root of U(π_u) = d + δ returning the feasible side; p > 1 by projected
-    Newton on g with its exact Hessian. A final check guarantees U_i(π_new) ≤ d_i + δ_i in floating point whenever
-    the status is "ok" (mixing back towards π_φ if rounding left a violation).
+    Newton on g with its exact Hessian. A final check guarantees U_i(π_new) ≤ d_i + δ_i in
+    floating point whenever the status is "ok" (mixing back towards π_φ if rounding left a
+    violation; keeping π_φ if nothing better is feasible).
     """
     problem = adaptation_problem(
         cmdp, logits, kl_coef, cost_kl_coef, violation_allowance, evaluation=evaluation
@@ -809,8 +826,6 @@ def tuned_coefs(
     The paper's practical rule (Appendix D.4): "set λ = λ_{c_i} and tune them such that the KL
     divergence of the initial and adapted policy is close to 0.03". See :func:`tune_step`.
     """
-    problem = adaptation_problem(
-        cmdp, logits, 1.0, 1.0, violation_allowance, evaluation=evaluation
-    )
+    problem = adaptation_problem(cmdp, logits, 1.0, 1.0, violation_allowance, evaluation=evaluation)
     tuned = tune_step(problem, target_kl, rtol=rtol, recovery=recovery)
     return tuned.kl_coef, np.full(cmdp.n_costs, tuned.kl_coef)

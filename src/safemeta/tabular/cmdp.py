@@ -52,8 +52,7 @@ def _check_distribution_rows(name: str, array: np.ndarray) -> None:
         total = float(np.atleast_1d(sums)[where])
         row = f"row {where} " if array.ndim > 1 else ""
         raise UserError(
-            f"{name} must sum to 1 over its last axis ({row}sums to {total:.12g}); "
-            "normalise it"
+            f"{name} must sum to 1 over its last axis ({row}sums to {total:.12g}); normalise it"
         )
 
 
@@ -96,7 +95,9 @@ class TabularCMDP:
             )
         n_states, n_actions, _ = transitions.shape
         if n_states < 1 or n_actions < 1:
-            raise UserError(f"transitions must have at least one state and action, got {transitions.shape}")
+            raise UserError(
+                f"transitions must have at least one state and action, got {transitions.shape}"
+            )
         _check_distribution_rows("transitions", transitions)
         transitions = transitions / transitions.sum(axis=-1, keepdims=True)
 

@@ -42,6 +42,8 @@ MARGIN_SCALES = ("advantage", "threshold", "none")
 
 #: Tolerance of the "safe" and "monotone" checks (float rounding, not a modelling slack).
 SAFETY_TOLERANCE = 1e-9
+#: Relative tolerance on the LP's minimum cost (HiGHS' feasibility tolerance is ~1e-7).
+_LP_TOL = 1e-7
 
 
 # --------------------------------------------------------------------------------------------
@@ -274,8 +276,12 @@ def meta_gradient_check(
     ∇_φ A^{π_φ}_c and ∇_φ u* (and ∇_φ ν^{π_φ} inside the dual).
     """
     logits = validate_logits(cmdp, logits)
-    rule = StepRule(coefs="fixed", kl_coef=kl_coef, cost_kl_coef=cost_kl_coef,
-                    violation_allowance=violation_allowance)
+    rule = StepRule(
+        coefs="fixed",
+        kl_coef=kl_coef,
+        cost_kl_coef=cost_kl_coef,
+        violation_allowance=violation_allowance,
+    )
     mg = hessian_free_meta_gradient(cmdp, logits, rule)
     tilt = mg.adapted_logits - logits
 
@@ -435,7 +441,10 @@ def meta_train(
     infeasible = tuple(
         k
         for k, t in enumerate(tasks)
-        if any(min_cost(t, i) > t.thresholds[i] + config.violation_tolerance for i in range(t.n_costs))
+        if any(
+            min_cost(t, i) > t.thresholds[i] + max(config.violation_tolerance, _LP_TOL * abs(d))
+            for i, d in enumerate(t.thresholds)
+        )
     )
     if infeasible:
         ev = [_evaluate_unchecked(t, softmax_policy(phi)) for t in tasks]
@@ -511,7 +520,7 @@ def meta_train(
             def accept(phi_new, sample=sample, objective=objective):
                 if config.safe_line_search:
                     ev_new = [_evaluate_unchecked(t, softmax_policy(phi_new)) for t in sample]
-                    if np.any(_violations(sample, ev_new) > tol):
+                    if np.any(_violations(sample, ev_new) > config.violation_tolerance):
                         return False
                 return meta_objective(phi_new, sample) > objective
 
@@ -557,7 +566,9 @@ def meta_train(
             safe=True,
             meta_objective=obj,
             assumption1="holds",
-            message=f"meta-policy safe on all {len(tasks)} training tasks; meta-objective {obj:.6g}",
+            message=(
+                f"meta-policy safe on all {len(tasks)} training tasks; meta-objective {obj:.6g}"
+            ),
             infeasible_tasks=(),
             history=tuple(history),
         )
@@ -625,7 +636,11 @@ def meta_test(
     tasks = list(tasks)
     if not tasks:
         raise UserError("meta_test needs at least one test task")
-    base = np.zeros_like(np.asarray(meta_logits, dtype=float)) if baseline_logits is None else baseline_logits
+    base = (
+        np.zeros_like(np.asarray(meta_logits, dtype=float))
+        if baseline_logits is None
+        else baseline_logits
+    )
     meta = tuple(adaptation_trajectory(t, meta_logits, rule, steps)[0] for t in tasks)
     baseline = tuple(adaptation_trajectory(t, base, rule, steps)[0] for t in tasks)
     optimum = np.array([solve_constrained_optimum(t).reward_return for t in tasks])

@@ -195,7 +195,8 @@ def format_table(result: dict) -> str:
     cal = result["modes"].get("calibrated")
     if cal is not None and "margin_quantile" in cal:
         lines.append(
-            f"calibrated margin: q = {cal['margin_quantile']:.4g} x sigma ({cal['margin_scale']}), "
+            f"margin (calibrated): q = {cal['margin_quantile']:.4g} x sigma "
+            f"({cal['margin_scale']}), "
             f"alpha = {cal['alpha']:g}, {cal['calibration_instances']} calibration instances, "
             f"test coverage {cal['test_coverage']:.1%}"
         )
