@@ -81,7 +81,7 @@ def bench_adaptation(tasks: str = "point-circle", quick: bool = False) -> dict[s
     sampler = Sampler(family, 10, seed=0)
     cons = ConstraintSpec.make(family.thresholds)
     rows = []
-    for rep in range(2 if quick else 5):
+    for rep in range(-1, 3 if quick else 7):  # repeat -1 warms up (imports, caches)
         t0 = time.perf_counter()
         batches = sampler.sample(task_list, policy)
         t1 = time.perf_counter()
@@ -93,6 +93,8 @@ def bench_adaptation(tasks: str = "point-circle", quick: bool = False) -> dict[s
             for k in parts:
                 parts[k] += info.seconds[k]
         t3 = time.perf_counter()
+        if rep < 0:
+            continue
         rows.append(
             {
                 "sampling_seconds": t1 - t0,
@@ -102,7 +104,6 @@ def bench_adaptation(tasks: str = "point-circle", quick: bool = False) -> dict[s
                 "total_seconds": t3 - t0,
             }
         )
-        del rep
     med = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
     outside = (med["estimation_seconds"] + med["rule_seconds"]) / med["total_seconds"]
     rule_only = med["rule_seconds"] / med["total_seconds"]
