@@ -156,6 +156,7 @@ def train(
             sampler.load_state_dict(state["sampler"])
             start = int(state["iteration"]) + 1
         _truncate_metrics(metrics_path, start)
+    bar = _ProgressBar(config.iterations, start, "meta-training") if verbose else None
     try:
         for it in range(start, config.iterations):
             tasks = family.sample_train(
@@ -163,8 +164,8 @@ def train(
             )
             metrics = learner.iteration(tasks, it)
             append_jsonl(metrics_path, metrics)
-            if verbose:
-                print(_progress_line(metrics), file=sys.stderr)
+            if bar is not None:
+                bar.advance(_progress_line(metrics))
             last = it == config.iterations - 1
             if (it + 1) % config.checkpoint.every == 0 or last:
                 save_checkpoint(run_dir, it, learner, sampler, config.checkpoint.keep)
@@ -177,10 +178,47 @@ def train(
         )
         raise
     finally:
+        if bar is not None:
+            bar.close()
         sampler.close()
     if config.iterations == 0:
         save_checkpoint(run_dir, -1, learner, sampler, config.checkpoint.keep)
     return run_dir
+
+
+class _ProgressBar:
+    """A rich progress bar on stderr (only used when stderr is a terminal)."""
+
+    def __init__(self, total: int, done: int, label: str):
+        from rich.console import Console
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        self.progress = Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            console=Console(stderr=True),
+            transient=False,
+        )
+        self.progress.start()
+        self.task = self.progress.add_task(label, total=total, completed=done)
+        self.label = label
+
+    def advance(self, line: str) -> None:
+        self.progress.console.print(line, highlight=False)
+        self.progress.advance(self.task)
+
+    def close(self) -> None:
+        self.progress.stop()
 
 
 def _count_lines(path: Path) -> int:
