@@ -97,7 +97,7 @@ class DualConfig:
         10, "Full-batch Adam steps (`kl`, `likelihood`) or CG iterations (`natural`).", low=1
     )
     fisher_samples: int = option(
-        1024, "States (evenly spaced) on which the Fisher matrix is estimated (`natural`).", low=1
+        512, "States (evenly spaced) on which the Fisher matrix is estimated (`natural`).", low=1
     )
     fisher_damping: float = option(0.01, "Damping of the Fisher matrix (`natural`).", low=0.0)
     projection_lr: float = option(

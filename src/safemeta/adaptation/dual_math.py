@@ -31,7 +31,7 @@ import dataclasses
 import math
 
 import numpy as np
-from scipy.optimize import minimize
+from scipy.optimize import brentq, minimize
 
 _BIG = 1e12
 
@@ -157,11 +157,17 @@ class DualProblem:
         return values_g[0] if self.group is None else values_g[self.group]
 
     def log_weights(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-        """(log w_u within groups (N,), log Z per group (G,), η_u)."""
+        """(log w_u within groups (N,), log Z per group (G,), η_u); the last result is cached."""
+        u = np.asarray(u, dtype=np.float64)
+        cache = self.__dict__.get("_cache")
+        if cache is not None and np.array_equal(cache[0], u):
+            return cache[1]
         b, eta = self.tilt_scores(u)
         z = self.log_base + b / eta
         lz = self._log_partition(z)
-        return z - self._per_sample(lz), lz, eta
+        out = (z - self._per_sample(lz), lz, eta)
+        object.__setattr__(self, "_cache", (u.copy(), out))
+        return out
 
     def sample_weights(self, u: np.ndarray) -> np.ndarray:
         """w_u(n) · ν_{g(n)}: the tilt as one distribution over all samples, sums to 1, (N,)."""
@@ -302,22 +308,30 @@ def solve_dual(
     if np.all(slack >= 0):
         return _solution(problem, zero, "unconstrained", 0)
     if p == 1:
+
+        def excess(x: float) -> float:
+            return float(problem.surrogate_costs(np.array([x]))[0] - problem.limits[0])
+
         lo, hi = 0.0, 1.0
         it = 0
-        while problem.surrogate_costs(np.array([hi]))[0] > problem.limits[0]:
+        while excess(hi) > 0:
             lo, hi = hi, hi * 4.0
             it += 1
             if hi > u_max:
                 return recovery_tilt(problem, [0])
-        for it2 in range(max_iter):  # noqa: B007 (it2 is used after the loop)
-            mid = 0.5 * (lo + hi)
-            if problem.surrogate_costs(np.array([mid]))[0] > problem.limits[0]:
-                lo = mid
-            else:
-                hi = mid
-            if hi - lo <= tol * max(1.0, hi):
+        # Brent's method on the monotone excess U(π_u) − (d + δ), then the feasible side.
+        x = brentq(
+            excess, lo, hi, xtol=tol * max(1.0, hi), rtol=4 * np.finfo(float).eps, maxiter=max_iter
+        )
+        step = tol * max(1.0, x)
+        for _ in range(60):  # nudge onto the feasible side by doubling steps
+            if excess(x) <= 0:
                 break
-        return _solution(problem, np.array([hi]), "ok", it + it2 + 1)
+            x = min(hi, x + step)
+            step *= 2.0
+        else:
+            x = hi
+        return _solution(problem, np.array([x]), "ok", it + 1)
 
     scale = problem.horizon_factor
 
