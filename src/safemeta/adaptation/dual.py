@@ -200,7 +200,7 @@ def tune_kl_coef(
         return lo, solve(a)
     if fb >= 0:
         return hi, solve(b)
-    log_lam = brentq(f, a, b, xtol=1e-3, rtol=1e-6, maxiter=60)
+    log_lam = brentq(f, a, b, xtol=0.01, rtol=1e-6, maxiter=60)
     return float(np.exp(log_lam)), solve(log_lam)
 
 

@@ -53,7 +53,8 @@ class SafeMetaDual:
         sampler: the shared sampler (E episodes per task).
         adaptation: the ``dual`` rule's config (dict or ``DualConfig``).
         meta: :class:`MetaConfig`.
-        gae_lambda, critic: the shared estimator's settings.
+        gae_lambda: the shared estimator's GAE λ.
+        critic: the shared estimator's critic (``linear`` or ``mlp``).
     """
 
     name = "safe-meta-dual"

@@ -40,8 +40,10 @@ def gaussian_kl(
     KL = Σ_j [ log σ_q,j − log σ_p,j + (σ_p,j² + (μ_p,j − μ_q,j)²) / (2 σ_q,j²) − 1/2 ].
 
     Args:
-        mean_p, log_std_p: parameters of p, shape ``(N, act_dim)`` (log-stds broadcast).
-        mean_q, log_std_q: parameters of q, same shapes.
+        mean_p: mean of p, shape ``(N, act_dim)``.
+        log_std_p: log-std of p, shape ``(N, act_dim)`` or broadcastable to it.
+        mean_q: mean of q, same shape as ``mean_p``.
+        log_std_q: log-std of q, same shape as ``log_std_p``.
 
     Returns:
         ``(N,)`` tensor of KL(p(.|s_n) ‖ q(.|s_n)) in nats; differentiable in all arguments.

@@ -54,9 +54,11 @@ _LP_TOL = 1e-7
 def margin_scale(cmdp: TabularCMDP, evaluation: Evaluation, kind: str) -> np.ndarray:
     """Per-constraint scale σ_i (p,) of the calibrated margin m_i = q · σ_i.
 
-    ``"advantage"``: σ_i = γ ‖A^{π_k}_{c_i}‖_∞ / (1−γ)², the shape of the second-order term of the
-    performance-difference bound (method.md §2) with the step's KL held fixed by the KL rule;
-    ``"threshold"``: σ_i = |d_i|; ``"none"``: σ_i = 1 (an absolute margin).
+    ``"threshold"`` (default): σ_i = |d_i|, so m_i is a fixed fraction of the threshold, constant
+    along a trajectory and invariant to rescaling the cost; ``"advantage"``:
+    σ_i = γ ‖A^{π_k}_{c_i}‖_∞ / (1−γ)², the shape of the second-order term of the
+    performance-difference bound (method.md §2) with the step's KL held fixed by the KL rule
+    (it changes from step to step); ``"none"``: σ_i = 1 (an absolute margin).
     """
     if kind == "advantage":
         gamma = cmdp.gamma
@@ -90,7 +92,7 @@ class StepRule:
     """δ ≥ 0, scalar or (p,)."""
     margin: float = 0.0
     """q ≥ 0, the normalised calibrated margin (0: no tightening)."""
-    margin_scale: str = "advantage"
+    margin_scale: str = "threshold"
     """How the margin scales per step: see :func:`margin_scale`."""
     recovery: str = "min-cost"
     """Recovery rule when the start violates a (tightened) constraint; see ``safe_adapt``."""

@@ -10,7 +10,9 @@ thresholds 2% above the random start policy's cost), for three coefficient modes
   measured on SEPARATE training instances (the "train" stream; the table reports the "test"
   stream): per calibration instance, the largest normalised prediction gap
   max_k (J_c(π_{k+1}) − U(π_{k+1})) / σ(π_k) along its K-step trajectory. σ is
-  :func:`~safemeta.tabular.meta.margin_scale` ("advantage" by default).
+  :func:`~safemeta.tabular.meta.margin_scale`: by default σ_i = |d_i|, a per-instance constant,
+  so the margin is a fixed fraction of the threshold (measured against the alternatives in
+  docs/tabular.md: a margin that varies from step to step costs monotonicity).
 
 "safe": J_{c_i} ≤ d_i + 1e-9; "monotone": J(π_{k+1}) ≥ J(π_k) − 1e-9 (fractions over N·K
 steps); ``lp_gap``: mean over instances of J* − J(π_K), J* from the occupancy LP.
@@ -72,17 +74,18 @@ def _summarise(trajs: list[Trajectory], test, optimum: np.ndarray, seconds: floa
     cost_ratio = max(
         float(np.max(t.cost_returns[1:] / inst.cmdp.thresholds)) for t, inst in zip(trajs, test)
     )
-    with np.errstate(divide="ignore", invalid="ignore"):
-        closed = np.where(start_gap > 0, (jk - j0) / start_gap, np.nan)
+    positive = start_gap > 0
+    closed = (jk - j0)[positive] / start_gap[positive]
+    scale = np.where(optimum != 0, np.abs(optimum), 1.0)
     return {
         "safe_fraction": float(safe.mean()),
         "monotone_fraction": float(monotone.mean()),
         "mean_kl": float(kl.mean()),
         "median_kl": float(np.median(kl)),
         "lp_gap": float(gap.mean()),
-        "lp_gap_relative": float(np.mean(gap / np.abs(optimum))),
+        "lp_gap_relative": float(np.mean(gap / scale)),
         "start_gap": float(start_gap.mean()),
-        "gap_closed": float(np.nanmean(closed)),
+        "gap_closed": float(closed.mean()) if closed.size else float("nan"),
         "reward_gain": float(np.mean(jk - j0)),
         "safe_instances": float(safe.all(axis=1).mean()),
         "max_cost_ratio": cost_ratio,
@@ -99,7 +102,7 @@ def run_verification(
     target_kl: float = 0.03,
     alpha: float = 0.05,
     calibration_instances: int | None = None,
-    margin_scale_kind: str = "advantage",
+    margin_scale_kind: str = "threshold",
     calibrated_recovery: str = "constrained",
     family: RandomCMDPFamily | None = None,
 ) -> dict:
@@ -117,8 +120,20 @@ def run_verification(
             raise UserError(f"{name} must be an integer >= {low}, got {value!r}")
     if not isinstance(seed, (int, np.integer)) or seed < 0:
         raise UserError(f"seed must be a non-negative integer, got {seed!r}")
+    if not (0.0 < alpha < 1.0):
+        raise UserError(f"alpha must be in (0, 1), got {alpha!r}")
+    n_cal = instances if calibration_instances is None else calibration_instances
+    if not isinstance(n_cal, (int, np.integer)) or n_cal < 1:
+        raise UserError(f"calibration_instances must be an integer >= 1, got {n_cal!r}")
+    need = 1
+    while math.ceil((need + 1) * (1.0 - alpha)) > need:  # smallest n with a finite quantile
+        need += 1
+    if n_cal < need:
+        raise UserError(
+            f"too few calibration instances ({n_cal}) for miss rate alpha={alpha}: "
+            f"need at least {need}"
+        )
     family = family or RandomCMDPFamily()
-    n_cal = instances if calibration_instances is None else int(calibration_instances)
     test = family.sample_instances(instances, seed, "test")
     optimum = np.array([solve_constrained_optimum(inst.cmdp).reward_return for inst in test])
 
@@ -143,11 +158,6 @@ def run_verification(
         cal, [o[0] for o in cal_out], [o[1] for o in cal_out], margin_scale_kind
     )
     q = max(conformal_quantile(cal_scores, alpha), 0.0)
-    if not np.isfinite(q):
-        raise UserError(
-            f"too few calibration instances ({n_cal}) for miss rate alpha={alpha}: "
-            f"need at least {math.ceil(1 / alpha) - 1}"
-        )
     rule = StepRule(
         coefs="tuned",
         target_kl=target_kl,

@@ -1,0 +1,544 @@
+"""Constrained Policy Optimization (rule ``cpo``): Achiam, Held, Tamar, Abbeel, ICML 2017.
+
+One step from the batch of π_k = π_θk on task τ. With x = θ − θ_k, the surrogates at θ_k
+
+    objective  L(θ) = E_w[ρ_θ Â],                    g = ∇L(θ_k)            (n,)
+    costs      C_i(θ) = Ĵ_{c_i} + h·E_w[ρ_θ Â_{c_i}], b_i = ∇C_i(θ_k)        (n,), B = [b_1..b_p]
+    excess     c_i = C_i(θ_k) − (d_i + δ_i − m_i)
+    trust region ½ xᵀHx ≤ δ_KL, H = the Fisher matrix of E_w KL(π_k ‖ π_θ) at θ_k (+ damping)
+
+(ρ_θ = π_θ/π_k, w the sample weights, h = :func:`~safemeta.adaptation.base.horizon_factor`),
+the step solves the CPO sub-problem
+
+    max_x gᵀx   s.t.   b_iᵀx + c_i ≤ 0  (i = 1..p),   ½ xᵀHx ≤ δ_KL.
+
+With v = H⁻¹g, W = H⁻¹B (conjugate gradient on Fisher-vector products), q = gᵀv, r = Bᵀv,
+S = BᵀW, its Lagrange dual is  max_{λ>0, ν≥0}  −(q − 2νᵀr + νᵀSν)/(2λ) + νᵀc − λδ_KL, and
+x* = (v − Wν*)/λ*. For one constraint the dual is solved analytically (Achiam et al., appendix
+10.2; derived again here in this sign convention: ν*(λ) = max(0, (λc + r)/s), then the best of the
+two branches λ_a = √(A/B'), λ_b = √(q/(2δ_KL)) projected onto their intervals, with
+A = q − r²/s, B' = 2δ_KL − c²/s); for p > 1, λ is eliminated (λ = √(Q(ν)/(2δ_KL))) and the concave
+dual −√(2δ_KL Q(ν)) + νᵀc is maximised over ν ≥ 0 by L-BFGS-B (scipy). When no x in the trust
+region satisfies the linearised constraints (p = 1: c > 0 and c²/s > 2δ_KL; p > 1: the minimum of
+½xᵀHx on the linearised feasible set, a p-variable QP, exceeds δ_KL) the step is CPO's **recovery**
+step x = −√(2δ_KL / b_recᵀH⁻¹b_rec) H⁻¹ b_rec with b_rec = Σ_{i: c_i > 0} b_i (the sum of the
+violated costs' gradients; Achiam et al. give p = 1 only).
+
+A backtracking line search then tries θ_k + β^j x: a trial is accepted when E_w KL(π_k ‖ π_θ) ≤
+δ_KL and the surrogate costs stay ≤ max(limit, C_i(θ_k)) (the paper's "no increase beyond the
+slack"), and — except in recovery, where the violated surrogate costs must decrease — the
+objective surrogate improves. If no trial passes, π_k is kept (outcome ``rejected``).
+
+Departures from the paper: the surrogates use the shared estimator's GAE advantages, centred
+under the sample weights, and the finite-horizon factor h instead of 1/(1−γ); the Fisher matrix is
+estimated on an evenly spaced subsample of states (as ``dual``'s natural projection); the p > 1
+dual and the recovery step for several violated constraints are this library's (the paper
+treats one constraint in its experiments).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import numpy as np
+import torch
+from scipy.optimize import minimize
+
+from safemeta.adaptation.base import (
+    AdaptationData,
+    ConstraintSpec,
+    cost_estimate,
+    horizon_factor,
+    register_rule,
+)
+from safemeta.adaptation.pg import (
+    centred_advantages,
+    check_costs,
+    diagnostics,
+    info_dict,
+    log_ratio,
+    policy_with,
+    sample_weights,
+)
+from safemeta.config import option
+from safemeta.policies.gaussian import gaussian_kl
+from safemeta.policies.params import flat_grad, flat_params, set_flat_params
+from safemeta.policies.trust_region import conjugate_gradient
+
+_EPS = 1e-12
+
+
+@dataclasses.dataclass
+class CPOConfig:
+    """Hyperparameters of the ``cpo`` step (Achiam et al. 2017)."""
+
+    max_kl: float = option(
+        0.01, "δ_KL: trust-region radius on E_w KL(π_k ‖ π_θ).", low=0.0, low_open=True
+    )
+    cg_iters: int = option(10, "Conjugate-gradient iterations per solve (H⁻¹g, H⁻¹b_i).", low=1)
+    fisher_samples: int = option(
+        1024, "States (evenly spaced) on which the Fisher matrix is estimated.", low=1
+    )
+    fisher_damping: float = option(0.01, "Damping added to the Fisher matrix.", low=0.0)
+    max_backtracks: int = option(10, "Backtracking steps of the line search.", low=0)
+    backtrack_ratio: float = option(
+        0.8, "β: shrink factor per backtrack.", low=0.0, high=1.0, low_open=True, high_open=True
+    )
+    require_improvement: bool = option(
+        True, "The line search also asks that the objective surrogate improve (not in recovery)."
+    )
+    cost_estimate: str = option(
+        "mean",
+        "Ĵ_c(π_k): `mean` over episodes or `ucb` (one-sided upper confidence bound).",
+        choices=("mean", "ucb"),
+    )
+    ucb_confidence: float = option(
+        0.9, "Confidence level of the `ucb` cost estimate.", low=0.5, high=1.0, high_open=True
+    )
+    visitation: str = option(
+        "discounted",
+        "Sample weights w: `discounted` (γ^t, the ν of the theory, as `dual`) or `uniform`.",
+        choices=("discounted", "uniform"),
+    )
+
+
+# --- the sub-problem (pure numpy) -------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class CPOSolution:
+    """Solution of the CPO sub-problem in terms of v = H⁻¹g and W = H⁻¹B.
+
+    The step is x = (a·v − W·ν) / λ (:meth:`step`), with
+
+    - ``case``: ``trust-region`` (no constraint active: the TRPO step), ``constrained`` (some
+      ν_i > 0), ``recovery`` (infeasible: x = −H⁻¹b_rec scaled to the trust region), ``vertex``
+      (degenerate: g in the cone of the active gradients, the trust region not binding: x is
+      the smallest-H-norm point of the active face), or ``none`` (zero objective gradient and
+      nothing violated: x = 0);
+    - ``objective_weight`` a: 1, or 0 in recovery and vertex;
+    - ``multipliers`` ν (p,): the dual multipliers of the linear constraints; in recovery the 0/1
+      indicator of the violated constraints whose gradients make up b_rec; in vertex the
+      coefficients S_AA⁻¹c_A of x = −W_A S_AA⁻¹c_A;
+    - ``kl_multiplier`` λ: the trust region's multiplier (∞ for ``none``);
+    - ``min_kl``: the smallest ½xᵀHx on the linearised feasible set (0 when x = 0 is feasible).
+    """
+
+    case: str
+    objective_weight: float
+    multipliers: np.ndarray
+    kl_multiplier: float
+    min_kl: float
+
+    def step(self, v, W):
+        """x = (a·v − W ν)/λ for v (n,) and W (n, p) (numpy arrays or torch tensors)."""
+        if not math.isfinite(self.kl_multiplier):
+            return v * 0.0
+        if isinstance(v, torch.Tensor):
+            nu = torch.as_tensor(self.multipliers, dtype=v.dtype)
+        else:
+            nu = self.multipliers
+        return (self.objective_weight * v - W @ nu) / self.kl_multiplier
+
+
+def _feasibility_qp(S: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, float]:
+    """min_x ½xᵀHx s.t. Bᵀx + c ≤ 0, by its dual max_{μ≥0} μᵀc − ½μᵀSμ: returns (μ*, value)."""
+    p = len(c)
+    if np.all(c <= 0):
+        return np.zeros(p), 0.0
+
+    def neg(mu):
+        Smu = S @ mu
+        return -(mu @ c - 0.5 * mu @ Smu), -(c - Smu)
+
+    scale = float(np.max(c) / max(np.max(np.diag(S)), _EPS))
+    x0 = np.where(c > 0, scale, 0.0)
+    res = minimize(neg, x0, jac=True, method="L-BFGS-B", bounds=[(0.0, None)] * p)
+    mu = np.maximum(res.x, 0.0)
+    return mu, float(mu @ c - 0.5 * mu @ S @ mu)
+
+
+def solve_cpo_subproblem(q, r, S, c, max_kl: float) -> CPOSolution:
+    """Solve max gᵀx s.t. Bᵀx + c ≤ 0, ½xᵀHx ≤ δ_KL from q = gᵀH⁻¹g, r = BᵀH⁻¹g (p,),
+    S = BᵀH⁻¹B (p, p), c (p,) and δ_KL; see the module docstring for the method."""
+    r = np.atleast_1d(np.asarray(r, np.float64))
+    c = np.atleast_1d(np.asarray(c, np.float64))
+    S = np.atleast_2d(np.asarray(S, np.float64))
+    S = 0.5 * (S + S.T)
+    q = float(q)
+    p = c.shape[0]
+    delta = float(max_kl)
+
+    if p == 1:
+        s = float(S[0, 0])
+        min_kl = 0.0 if c[0] <= 0 else (math.inf if s <= _EPS else c[0] ** 2 / (2 * s))
+    else:
+        _, min_kl = _feasibility_qp(S, c)
+    if min_kl > delta:  # infeasible: recovery along the violated costs' gradients
+        rec = (c > 0).astype(np.float64)
+        s_rec = float(rec @ S @ rec)
+        lam = math.sqrt(max(s_rec, _EPS) / (2 * delta))
+        return CPOSolution("recovery", 0.0, rec, lam, float(min_kl))
+    if q <= _EPS:
+        return CPOSolution("none", 1.0, np.zeros(p), math.inf, float(min_kl))
+
+    if p == 1:
+        _, nu = _dual_one(q, float(r[0]), float(S[0, 0]), float(c[0]), delta)
+        nu_vec = np.array([nu])
+    else:
+        nu_vec = _dual_many(q, r, S, c, delta)
+    Q = q - 2 * nu_vec @ r + nu_vec @ S @ nu_vec  # ‖g − Bν‖² in the H⁻¹ metric
+    active = nu_vec > 0
+    if Q <= 1e-10 * q and np.any(active):
+        # g lies in the cone of the active constraints' gradients: the trust region is not
+        # binding and x = (v − Wν)/λ is 0/0. Take the smallest-H-norm point of the active face
+        # B_Aᵀx = −c_A, x = −W_A S_AA⁻¹ c_A (an optimal solution: gᵀx is constant on the face).
+        face = np.zeros(p)
+        face[active] = np.linalg.lstsq(S[np.ix_(active, active)], c[active], rcond=None)[0]
+        return CPOSolution("vertex", 0.0, face, 1.0, float(min_kl))
+    lam = math.sqrt(max(Q, _EPS) / (2 * delta))
+    case = "constrained" if np.any(active) else "trust-region"
+    return CPOSolution(case, 1.0, nu_vec, float(lam), float(min_kl))
+
+
+def _dual_one(q: float, r: float, s: float, c: float, delta: float) -> tuple[float, float]:
+    """(λ*, ν*) of the one-constraint CPO dual, analytically (the problem is feasible)."""
+    lam_tr = math.sqrt(q / (2 * delta))
+    if s <= _EPS or (c <= 0 and c * c / s >= 2 * delta):
+        return lam_tr, 0.0  # the whole trust region satisfies the linearised constraint
+    A = max(q - r * r / s, 0.0)
+    Bp = max(2 * delta - c * c / s, _EPS)
+
+    def f_a(lam):  # the dual with ν = (λc + r)/s > 0
+        return -0.5 * (A / lam + Bp * lam) + r * c / s
+
+    def f_b(lam):  # the dual with ν = 0
+        return -0.5 * (q / lam + 2 * delta * lam)
+
+    # Branch a holds where λc + r > 0, branch b where λc + r ≤ 0 (λ > 0).
+    tiny, inf = 1e-12, math.inf
+    if c < 0:
+        mid = -r / c
+        ia = (tiny, mid) if mid > 0 else None
+        ib = (max(mid, tiny), inf)
+    elif c > 0:
+        mid = -r / c
+        ia = (max(mid, tiny), inf)
+        ib = (tiny, mid) if mid > 0 else None
+    else:
+        ia, ib = ((tiny, inf), None) if r > 0 else (None, (tiny, inf))
+    cands = []
+    if ia is not None:
+        lam_a = min(max(math.sqrt(A / Bp), ia[0]), ia[1])
+        cands.append((f_a(lam_a), lam_a))
+    if ib is not None:
+        lam_b = min(max(lam_tr, ib[0]), ib[1])
+        cands.append((f_b(lam_b), lam_b))
+    _, lam = max(cands)
+    nu = max(0.0, (lam * c + r) / s)
+    return lam, nu
+
+
+def _dual_many(q, r, S, c, delta) -> np.ndarray:
+    """ν* of the p > 1 dual: max_{ν≥0} −√(2δ Q(ν)) + νᵀc, Q(ν) = q − 2νᵀr + νᵀSν (L-BFGS-B)."""
+    root = math.sqrt(2 * delta)
+
+    def neg(nu):
+        Snu = S @ nu
+        Q = max(q - 2 * nu @ r + nu @ Snu, _EPS)
+        sq = math.sqrt(Q)
+        return root * sq - nu @ c, root * (Snu - r) / sq - c
+
+    p = len(c)
+    res = minimize(
+        neg, np.zeros(p), jac=True, method="L-BFGS-B", bounds=[(0.0, None)] * p,
+        options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 500},
+    )  # fmt: skip
+    return np.maximum(res.x, 0.0)
+
+
+def dense_cpo_step(H, g, B, c, max_kl: float) -> tuple[np.ndarray, CPOSolution]:
+    """The CPO sub-problem with an explicit matrix H (n, n): returns (x*, solution).
+
+    The reference for tests and for small problems; the neural step uses the same
+    :func:`solve_cpo_subproblem` with conjugate-gradient solves instead of ``H⁻¹``.
+    """
+    H = np.asarray(H, np.float64)
+    g = np.asarray(g, np.float64)
+    B = np.asarray(B, np.float64).reshape(g.shape[0], -1)
+    v = np.linalg.solve(H, g)
+    W = np.linalg.solve(H, B)
+    sol = solve_cpo_subproblem(g @ v, B.T @ v, B.T @ W, c, max_kl)
+    return sol.step(v, W), sol
+
+
+# --- Fisher-vector products, line search -------------------------------------------------------
+
+
+def weighted_fvp(policy, obs: torch.Tensor, weights: torch.Tensor, damping: float):
+    """v ↦ (H + damping·I) v with H = ∇²_θ Σ_n w_n KL(π_θk(.|s_n) ‖ π_θ(.|s_n)) at θ = θ_k.
+
+    ``weights`` (N,) should sum to 1 (the Fisher matrix of the weighted mean KL). One double
+    backward per call, as :func:`safemeta.policies.trust_region.fisher_vector_product`.
+    """
+    params = list(policy.parameters())
+    with torch.no_grad():
+        old_mean, old_log_std = policy(obs)
+    mean, log_std = policy(obs)
+    kl = weights @ gaussian_kl(old_mean, old_log_std, mean, log_std).to(weights.dtype)
+    grad_kl = flat_grad(kl, params, create_graph=True)
+
+    def fvp(v: torch.Tensor) -> torch.Tensor:
+        return flat_grad(grad_kl @ v.detach(), params, retain_graph=True) + damping * v
+
+    return fvp
+
+
+def fisher_subsample(data: AdaptationData, w: torch.Tensor, samples: int):
+    """Evenly spaced states (at most about ``samples``) and their renormalised weights."""
+    stride = max(1, data.obs.shape[0] // int(samples))
+    ws = w[::stride]
+    return data.obs[::stride], ws / ws.sum()
+
+
+@dataclasses.dataclass(frozen=True)
+class LineSearch:
+    """Outcome of :func:`line_search`: the accepted policy, its diagnostics, what happened."""
+
+    policy: object
+    outcome: str
+    backtracks: int
+    diagnostics: object
+
+
+def line_search(policy, step, accept, evaluate, max_backtracks: int, ratio: float) -> LineSearch:
+    """Try θ_k + β^j·step, j = 0..max_backtracks; the first ``accept(diagnostics)`` wins.
+
+    ``evaluate(candidate) -> diagnostics``; outcome ``accepted`` (j = 0), ``backtracked``
+    (j > 0) or ``rejected`` (π_k kept: a clone with θ_k).
+    """
+    phi = flat_params(policy)
+    new = policy.clone()
+    for j in range(int(max_backtracks) + 1):
+        set_flat_params(new, phi + ratio**j * step)
+        diag = evaluate(new)
+        if accept(diag):
+            return LineSearch(new, "accepted" if j == 0 else "backtracked", j, diag)
+    set_flat_params(new, phi)
+    return LineSearch(new, "rejected", int(max_backtracks) + 1, evaluate(new))
+
+
+# --- the neural step -------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class CPODirection:
+    """The CPO direction at θ_k and everything it was computed from (reused by Meta-CPO).
+
+    ``step`` x (n,); ``solution`` the sub-problem's; ``g`` (n,), ``B`` (n, p), ``v`` = H⁻¹g,
+    ``W`` = H⁻¹B; ``costs`` C_i(θ_k) (p,); ``excess`` c (p,); ``weights`` w (N,); ``advantages``
+    and ``cost_advantages`` centred under w; ``cost_returns`` Ĵ_c; ``limits``; ``h``; ``fvp`` the
+    damped Fisher-vector product at θ_k; ``fisher_obs``/``fisher_weights`` its states and weights.
+    """
+
+    step: torch.Tensor
+    solution: CPOSolution
+    g: torch.Tensor
+    B: torch.Tensor
+    v: torch.Tensor
+    W: torch.Tensor
+    costs: np.ndarray
+    excess: np.ndarray
+    weights: torch.Tensor
+    advantages: torch.Tensor
+    cost_advantages: torch.Tensor
+    cost_returns: np.ndarray
+    limits: np.ndarray
+    h: float
+    fvp: object
+    fisher_obs: torch.Tensor
+    fisher_weights: torch.Tensor
+
+
+def cpo_direction(
+    policy, data: AdaptationData, constraints: ConstraintSpec, cfg: CPOConfig
+) -> CPODirection:
+    """Gradients, Fisher solves and the sub-problem at the policy's current parameters θ.
+
+    The surrogates are importance-weighted against the batch's behaviour log-probabilities, so θ
+    need not be the policy that collected the data (Meta-CPO's finite-difference test uses this).
+    """
+    check_costs(data, constraints)
+    w = sample_weights(data, cfg.visitation)
+    adv, cadv = centred_advantages(data, w)
+    h = horizon_factor(data)
+    jc = cost_estimate(data, cfg.cost_estimate, cfg.ucb_confidence)
+    limits = constraints.limits
+    params = list(policy.parameters())
+    p = data.num_costs
+
+    wr = w * torch.exp(log_ratio(policy, data)).to(w.dtype)
+    obj = wr @ adv
+    lin = wr @ cadv  # (p,)
+    g = flat_grad(obj, params, retain_graph=True)
+    B = torch.stack(
+        [flat_grad(h * lin[i], params, retain_graph=i < p - 1) for i in range(p)], dim=1
+    )
+    costs = jc + h * lin.detach().double().cpu().numpy()
+    excess = costs - limits
+
+    fobs, fw = fisher_subsample(data, w, cfg.fisher_samples)
+    fvp = weighted_fvp(policy, fobs, fw, cfg.fisher_damping)
+    v = conjugate_gradient(fvp, g, iters=cfg.cg_iters)
+    W = torch.stack([conjugate_gradient(fvp, B[:, i], iters=cfg.cg_iters) for i in range(p)], 1)
+    q = float(g @ v)
+    r = (B.T @ v).double().cpu().numpy()
+    S = (B.T @ W).double().cpu().numpy()
+    sol = solve_cpo_subproblem(q, r, S, excess, cfg.max_kl)
+    return CPODirection(
+        step=sol.step(v, W),
+        solution=sol,
+        g=g,
+        B=B,
+        v=v,
+        W=W,
+        costs=costs,
+        excess=excess,
+        weights=w,
+        advantages=adv,
+        cost_advantages=cadv,
+        cost_returns=jc,
+        limits=limits,
+        h=h,
+        fvp=fvp,
+        fisher_obs=fobs,
+        fisher_weights=fw,
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class CPOStepInfo:
+    """Diagnostics of one ``cpo`` step.
+
+    Attributes:
+        case: the sub-problem's case (``trust-region``, ``constrained``, ``recovery``, ``none``).
+        certification: the line search's outcome (``accepted``, ``backtracked``, ``rejected``).
+        backtracks: shrink steps taken.
+        multipliers: ν* (p,) (in recovery: the violated-constraint indicator).
+        kl_multiplier: λ*.
+        kl: E_w KL(π_{k+1} ‖ π_k); ``trust_region_kl``: E_w KL(π_k ‖ π_{k+1}) (≤ max_kl).
+        predicted_costs: C_i(θ_{k+1}) (p,); ``predicted_objective``: E_w[ρ Â] of π_{k+1}.
+        cost_returns: Ĵ_c(π_k) (p,); ``limits``: d + δ − m (p,).
+        seconds: wall time of the gradients + sub-problem and of the line search.
+    """
+
+    case: str
+    certification: str
+    backtracks: int
+    multipliers: np.ndarray
+    kl_multiplier: float
+    kl: float
+    trust_region_kl: float
+    predicted_costs: np.ndarray
+    predicted_objective: float
+    cost_returns: np.ndarray
+    limits: np.ndarray
+    seconds: dict
+
+    def as_dict(self) -> dict:
+        return info_dict(self)
+
+
+def cpo_accept(direction: CPODirection, cfg: CPOConfig):
+    """The line search's acceptance test for a CPO step (see the module docstring)."""
+    rec = direction.solution.case == "recovery"
+    violated = direction.excess > 0
+    cost_cap = np.maximum(direction.limits, direction.costs)
+
+    def accept(d) -> bool:
+        if not (math.isfinite(d.kl_old_new) and d.kl_old_new <= cfg.max_kl):
+            return False
+        if rec:
+            return bool(np.sum(d.costs[violated]) < np.sum(direction.costs[violated]))
+        if not np.all(d.costs <= cost_cap + 1e-12):
+            return False
+        return d.objective > 0.0 or not cfg.require_improvement
+
+    return accept
+
+
+def cpo_step(
+    policy,
+    data: AdaptationData,
+    constraints: ConstraintSpec,
+    config: CPOConfig | None = None,
+    state=None,
+):
+    """One CPO step (see the module docstring). Returns ``(new_policy, info)``.
+
+    ``policy`` (π_k) is left unchanged; ``state`` is unused (the step is memoryless).
+    """
+    del state
+    cfg = config or CPOConfig()
+    t0 = time.perf_counter()
+    dirn = cpo_direction(policy, data, constraints, cfg)
+    t1 = time.perf_counter()
+    with torch.no_grad():
+        old = policy(data.obs)
+
+    def evaluate(candidate):
+        return diagnostics(
+            candidate,
+            data,
+            dirn.weights,
+            dirn.advantages,
+            dirn.cost_advantages,
+            dirn.cost_returns,
+            dirn.h,
+            old,
+        )
+
+    ls = line_search(
+        policy,
+        dirn.step.detach(),
+        cpo_accept(dirn, cfg),
+        evaluate,
+        cfg.max_backtracks,
+        cfg.backtrack_ratio,
+    )
+    t2 = time.perf_counter()
+    d = ls.diagnostics
+    info = CPOStepInfo(
+        case=dirn.solution.case,
+        certification=ls.outcome,
+        backtracks=ls.backtracks,
+        multipliers=dirn.solution.multipliers.copy(),
+        kl_multiplier=float(dirn.solution.kl_multiplier),
+        kl=d.kl,
+        trust_region_kl=d.kl_old_new,
+        predicted_costs=d.costs,
+        predicted_objective=d.objective,
+        cost_returns=dirn.cost_returns,
+        limits=dirn.limits,
+        seconds={"direction_seconds": t1 - t0, "line_search_seconds": t2 - t1},
+    )
+    return ls.policy, info
+
+
+__all__ = [
+    "CPOConfig",
+    "CPODirection",
+    "CPOSolution",
+    "CPOStepInfo",
+    "cpo_direction",
+    "cpo_step",
+    "dense_cpo_step",
+    "line_search",
+    "policy_with",
+    "solve_cpo_subproblem",
+    "weighted_fvp",
+]
+
+register_rule("cpo", cpo_step, CPOConfig)

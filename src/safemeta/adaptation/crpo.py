@@ -1,0 +1,202 @@
+"""Constraint-Rectified Policy Optimization (rule ``crpo``): Xu, Liang, Lan, ICML 2021.
+
+One step from the batch of π_k = π_θk on task τ. With Ĵ_{c_i}(π_k) the estimated costs, limits
+ℓ_i = d_i + δ_i − m_i and the tolerance η:
+
+- if some Ĵ_{c_i} > ℓ_i + η (the constraint is "rectified" first): take the most violated i (the
+  largest excess relative to |ℓ_i|) and make a natural-gradient step that *decreases* its
+  surrogate cost C_i(θ) = Ĵ_{c_i} + h·E_w[ρ_θ Â_{c_i}];
+- otherwise a natural-gradient step that *increases* the reward surrogate L(θ) = E_w[ρ_θ Â].
+
+The natural-gradient step is TRPO's: x = √(2δ_KL / ĝᵀH⁻¹ĝ) H⁻¹ĝ (conjugate gradient on
+Fisher-vector products of E_w KL(π_k ‖ π_θ)), followed by a backtracking line search that asks for
+E_w KL(π_k ‖ π_θ) ≤ δ_KL and an improvement of the chosen surrogate.
+
+Departures from the paper: CRPO's analysis uses natural policy gradient with a fixed step size
+and tabular/linear function approximation; here (as in its deep-RL experiments) the step is a
+TRPO trust-region step on a Gaussian MLP, with the shared estimator's GAE advantages and the
+finite-horizon factor h. With several violated constraints the paper takes any one; this takes
+the most violated (deterministic).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import numpy as np
+import torch
+
+from safemeta.adaptation.base import (
+    AdaptationData,
+    ConstraintSpec,
+    cost_estimate,
+    horizon_factor,
+    register_rule,
+)
+from safemeta.adaptation.cpo import fisher_subsample, line_search, weighted_fvp
+from safemeta.adaptation.pg import (
+    centred_advantages,
+    check_costs,
+    diagnostics,
+    info_dict,
+    log_ratio,
+    sample_weights,
+)
+from safemeta.config import option
+from safemeta.policies.params import flat_grad
+from safemeta.policies.trust_region import conjugate_gradient
+
+
+@dataclasses.dataclass
+class CRPOConfig:
+    """Hyperparameters of the ``crpo`` step (Xu, Liang, Lan 2021)."""
+
+    tolerance: float = option(
+        0.0, "η: a constraint counts as violated when Ĵ_c > limit + η (cost units).", low=0.0
+    )
+    max_kl: float = option(
+        0.01, "δ_KL: trust-region radius on E_w KL(π_k ‖ π_θ).", low=0.0, low_open=True
+    )
+    cg_iters: int = option(10, "Conjugate-gradient iterations.", low=1)
+    fisher_samples: int = option(
+        1024, "States (evenly spaced) on which the Fisher matrix is estimated.", low=1
+    )
+    fisher_damping: float = option(0.01, "Damping added to the Fisher matrix.", low=0.0)
+    max_backtracks: int = option(10, "Backtracking steps of the line search.", low=0)
+    backtrack_ratio: float = option(
+        0.8, "β: shrink factor per backtrack.", low=0.0, high=1.0, low_open=True, high_open=True
+    )
+    cost_estimate: str = option(
+        "mean",
+        "Ĵ_c(π_k): `mean` over episodes or `ucb` (one-sided upper confidence bound).",
+        choices=("mean", "ucb"),
+    )
+    ucb_confidence: float = option(
+        0.9, "Confidence level of the `ucb` cost estimate.", low=0.5, high=1.0, high_open=True
+    )
+    visitation: str = option(
+        "discounted",
+        "Sample weights w: `discounted` (γ^t, as `dual`) or `uniform`.",
+        choices=("discounted", "uniform"),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class CRPOStepInfo:
+    """Diagnostics of one ``crpo`` step.
+
+    ``branch``: ``reward`` or ``cost``; ``constraint``: the index i of the cost step (−1 for a
+    reward step); ``certification``: the line search's outcome (``accepted``, ``backtracked``,
+    ``rejected``); ``kl`` = E_w KL(π_{k+1} ‖ π_k); ``predicted_costs`` (p,) the surrogate costs
+    of π_{k+1}; ``predicted_objective`` E_w[ρ Â]; ``cost_returns`` Ĵ_c(π_k); ``limits`` (p,).
+    """
+
+    branch: str
+    constraint: int
+    certification: str
+    backtracks: int
+    kl: float
+    predicted_costs: np.ndarray
+    predicted_objective: float
+    cost_returns: np.ndarray
+    limits: np.ndarray
+    seconds: dict
+
+    def as_dict(self) -> dict:
+        return info_dict(self)
+
+
+def crpo_branch(cost_returns, limits, tolerance: float) -> int:
+    """Which step CRPO takes: the index of the most violated constraint, or −1 (reward step).
+
+    A constraint is violated when Ĵ_{c_i} > ℓ_i + η; among those, the largest excess relative to
+    max(|ℓ_i|, 1e-8) is chosen.
+    """
+    jc = np.asarray(cost_returns, np.float64)
+    lim = np.asarray(limits, np.float64)
+    excess = jc - lim
+    violated = excess > tolerance
+    if not np.any(violated):
+        return -1
+    rel = np.where(violated, excess / np.maximum(np.abs(lim), 1e-8), -np.inf)
+    return int(np.argmax(rel))
+
+
+def natural_direction(fvp, grad: torch.Tensor, max_kl: float, cg_iters: int):
+    """TRPO's full step √(2δ_KL / xᵀHx)·x with x = H⁻¹ grad, or None if it is not defined."""
+    x = conjugate_gradient(fvp, grad, iters=cg_iters)
+    shs = float(x @ fvp(x))
+    if not (math.isfinite(shs) and shs > 0):
+        return None
+    return math.sqrt(2.0 * max_kl / shs) * x
+
+
+def crpo_step(
+    policy,
+    data: AdaptationData,
+    constraints: ConstraintSpec,
+    config: CRPOConfig | None = None,
+    state=None,
+):
+    """One CRPO step (see the module docstring). Returns ``(new_policy, info)``.
+
+    ``policy`` (π_k) is left unchanged; ``state`` is unused (the step is memoryless).
+    """
+    del state
+    cfg = config or CRPOConfig()
+    check_costs(data, constraints)
+    t0 = time.perf_counter()
+    w = sample_weights(data, cfg.visitation)
+    adv, cadv = centred_advantages(data, w)
+    h = horizon_factor(data)
+    jc = cost_estimate(data, cfg.cost_estimate, cfg.ucb_confidence)
+    limits = constraints.limits
+    i = crpo_branch(jc, limits, cfg.tolerance)
+
+    params = list(policy.parameters())
+    wr = w * torch.exp(log_ratio(policy, data)).to(w.dtype)
+    # ascend the chosen surrogate: the reward, or minus the violated cost
+    target = wr @ adv if i < 0 else -h * (wr @ cadv[:, i])
+    grad = flat_grad(target, params)
+    fobs, fw = fisher_subsample(data, w, cfg.fisher_samples)
+    step = natural_direction(
+        weighted_fvp(policy, fobs, fw, cfg.fisher_damping), grad, cfg.max_kl, cfg.cg_iters
+    )
+    t1 = time.perf_counter()
+    with torch.no_grad():
+        old = policy(data.obs)
+
+    def evaluate(candidate):
+        return diagnostics(candidate, data, w, adv, cadv, jc, h, old)
+
+    base = evaluate(policy)
+
+    def accept(d) -> bool:
+        if not (math.isfinite(d.kl_old_new) and d.kl_old_new <= cfg.max_kl):
+            return False
+        if i < 0:
+            return d.objective > base.objective
+        return bool(d.costs[i] < base.costs[i])
+
+    if step is None:
+        step = torch.zeros_like(grad)
+    ls = line_search(policy, step.detach(), accept, evaluate, cfg.max_backtracks, cfg.backtrack_ratio)
+    d = ls.diagnostics
+    info = CRPOStepInfo(
+        branch="reward" if i < 0 else "cost",
+        constraint=i,
+        certification=ls.outcome,
+        backtracks=ls.backtracks,
+        kl=d.kl,
+        predicted_costs=d.costs,
+        predicted_objective=d.objective,
+        cost_returns=jc,
+        limits=limits,
+        seconds={"direction_seconds": t1 - t0, "line_search_seconds": time.perf_counter() - t1},
+    )
+    return ls.policy, info
+
+
+register_rule("crpo", crpo_step, CRPOConfig)
