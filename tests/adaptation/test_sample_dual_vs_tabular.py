@@ -43,14 +43,17 @@ def test_sample_dual_value_and_gradient_equal_exact_dual(seed):
         np.testing.assert_allclose(prob.gradient(u), dual_gradient(exact, u), rtol=1e-7, atol=1e-10)
 
 
-@pytest.mark.parametrize("seed", range(8))
-def test_sample_dual_solution_matches_exact_adaptation(seed):
-    inst = RandomCMDPFamily().sample_instances(1, seed=seed)[0]
-    lam = lam_c = 0.2  # a sizeable step, so the constraint is often active
-    prob, _ = enumerated_problem(inst.cmdp, inst.start_logits, lam, lam_c)
-    sol = solve_dual(prob)
-    _, info = safe_adapt(inst.cmdp, inst.start_logits, lam, lam_c)
-    if info.status == "ok" and sol.status in ("ok", "unconstrained"):
+def test_sample_dual_solution_matches_exact_adaptation():
+    active = 0
+    for seed in range(40):
+        inst = RandomCMDPFamily().sample_instances(1, seed=seed)[0]
+        lam = lam_c = 0.2  # a sizeable step, so the constraint is often active
+        prob, _ = enumerated_problem(inst.cmdp, inst.start_logits, lam, lam_c)
+        sol = solve_dual(prob)
+        _, info = safe_adapt(inst.cmdp, inst.start_logits, lam, lam_c)
+        assert info.status == "ok" and sol.status in ("ok", "unconstrained")
+        active += sol.status == "ok"
         np.testing.assert_allclose(sol.multipliers, info.multipliers, rtol=1e-5, atol=1e-8)
         np.testing.assert_allclose(sol.surrogate_costs, info.predicted_costs, rtol=1e-6, atol=1e-8)
         assert sol.kl == pytest.approx(info.kl, rel=1e-5, abs=1e-10)
+    assert active >= 5  # the constraint binds on a fair share of the instances
