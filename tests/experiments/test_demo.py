@@ -1,4 +1,4 @@
-"""``safemeta demo``: refuses to overwrite foreign folders; the quick demo runs end to end (slow)."""
+"""``safemeta demo``: refuses to overwrite foreign folders; the quick demo runs end to end."""
 
 from __future__ import annotations
 
