@@ -57,7 +57,7 @@ def bench_envs(quick: bool = False) -> dict[str, Any]:
     except ImportError as exc:  # the mujoco extra is not installed
         out["half-cheetah-vel_wrapper"] = {"skipped": str(exc)}
     pc = out["point-circle"]
-    rate = pc.get("agent_steps_per_second") or pc.get("median_agent_steps_per_second")
+    rate = pc.get("agent_steps_per_s")
     out["targets"] = {"point-circle_agent_steps_per_second>=1e6": bool(rate and rate >= 1e6)}
     return out
 
