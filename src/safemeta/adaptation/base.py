@@ -118,5 +118,12 @@ def rules() -> list[str]:
 def _load() -> None:
     import importlib
 
-    for mod in ("safemeta.adaptation.dual",):
+    for mod in (
+        "safemeta.adaptation.dual",
+        "safemeta.adaptation.pg",
+        "safemeta.adaptation.cpo",
+        "safemeta.adaptation.crpo",
+        "safemeta.adaptation.ppo_lagrangian",
+        "safemeta.adaptation.focops",
+    ):
         importlib.import_module(mod)

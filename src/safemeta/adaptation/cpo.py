@@ -122,8 +122,10 @@ class CPOSolution:
     - ``multipliers`` ν (p,): the dual multipliers of the linear constraints; in recovery the 0/1
       indicator of the violated constraints whose gradients make up b_rec; in vertex the
       coefficients S_AA⁻¹c_A of x = −W_A S_AA⁻¹c_A;
-    - ``kl_multiplier`` λ: the trust region's multiplier (∞ for ``none``);
-    - ``min_kl``: the smallest ½xᵀHx on the linearised feasible set (0 when x = 0 is feasible).
+    - ``kl_multiplier`` λ: the trust region's multiplier (∞ for ``none``, 1 for ``vertex``);
+    - ``min_kl``: the smallest ½xᵀHx on the linearised feasible set (0 when x = 0 is feasible);
+    - ``active`` (p,) bool: the active linear constraints (ν_i > 0; in recovery the violated
+      ones; in vertex the face's), which Meta-CPO's implicit differentiation needs.
     """
 
     case: str
@@ -131,6 +133,7 @@ class CPOSolution:
     multipliers: np.ndarray
     kl_multiplier: float
     min_kl: float
+    active: np.ndarray
 
     def step(self, v, W):
         """x = (a·v − W ν)/λ for v (n,) and W (n, p) (numpy arrays or torch tensors)."""
@@ -160,9 +163,14 @@ def _feasibility_qp(S: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, float]:
     return mu, float(mu @ c - 0.5 * mu @ S @ mu)
 
 
-def solve_cpo_subproblem(q, r, S, c, max_kl: float) -> CPOSolution:
+def solve_cpo_subproblem(q, r, S, c, max_kl: float, degenerate_tol: float = 1e-10) -> CPOSolution:
     """Solve max gᵀx s.t. Bᵀx + c ≤ 0, ½xᵀHx ≤ δ_KL from q = gᵀH⁻¹g, r = BᵀH⁻¹g (p,),
-    S = BᵀH⁻¹B (p, p), c (p,) and δ_KL; see the module docstring for the method."""
+    S = BᵀH⁻¹B (p, p), c (p,) and δ_KL; see the module docstring for the method.
+
+    ``degenerate_tol``: when ‖g − Bν*‖²_{H⁻¹} ≤ tol·q the objective gradient lies in the cone of
+    the active constraints' gradients (to that relative precision) and the ``vertex`` solution
+    is returned; pass about 1e-6 when q, r, S come from float32 arithmetic.
+    """
     r = np.atleast_1d(np.asarray(r, np.float64))
     c = np.atleast_1d(np.asarray(c, np.float64))
     S = np.atleast_2d(np.asarray(S, np.float64))
@@ -180,9 +188,10 @@ def solve_cpo_subproblem(q, r, S, c, max_kl: float) -> CPOSolution:
         rec = (c > 0).astype(np.float64)
         s_rec = float(rec @ S @ rec)
         lam = math.sqrt(max(s_rec, _EPS) / (2 * delta))
-        return CPOSolution("recovery", 0.0, rec, lam, float(min_kl))
+        return CPOSolution("recovery", 0.0, rec, lam, float(min_kl), rec > 0)
     if q <= _EPS:
-        return CPOSolution("none", 1.0, np.zeros(p), math.inf, float(min_kl))
+        none = np.zeros(p)
+        return CPOSolution("none", 1.0, none, math.inf, float(min_kl), none > 0)
 
     if p == 1:
         _, nu = _dual_one(q, float(r[0]), float(S[0, 0]), float(c[0]), delta)
@@ -191,16 +200,16 @@ def solve_cpo_subproblem(q, r, S, c, max_kl: float) -> CPOSolution:
         nu_vec = _dual_many(q, r, S, c, delta)
     Q = q - 2 * nu_vec @ r + nu_vec @ S @ nu_vec  # ‖g − Bν‖² in the H⁻¹ metric
     active = nu_vec > 0
-    if Q <= 1e-10 * q and np.any(active):
+    if Q <= degenerate_tol * q and np.any(active):
         # g lies in the cone of the active constraints' gradients: the trust region is not
         # binding and x = (v − Wν)/λ is 0/0. Take the smallest-H-norm point of the active face
         # B_Aᵀx = −c_A, x = −W_A S_AA⁻¹ c_A (an optimal solution: gᵀx is constant on the face).
         face = np.zeros(p)
         face[active] = np.linalg.lstsq(S[np.ix_(active, active)], c[active], rcond=None)[0]
-        return CPOSolution("vertex", 0.0, face, 1.0, float(min_kl))
+        return CPOSolution("vertex", 0.0, face, 1.0, float(min_kl), active)
     lam = math.sqrt(max(Q, _EPS) / (2 * delta))
     case = "constrained" if np.any(active) else "trust-region"
-    return CPOSolution(case, 1.0, nu_vec, float(lam), float(min_kl))
+    return CPOSolution(case, 1.0, nu_vec, float(lam), float(min_kl), active)
 
 
 def _dual_one(q: float, r: float, s: float, c: float, delta: float) -> tuple[float, float]:
@@ -253,10 +262,40 @@ def _dual_many(q, r, S, c, delta) -> np.ndarray:
 
     p = len(c)
     res = minimize(
-        neg, np.zeros(p), jac=True, method="L-BFGS-B", bounds=[(0.0, None)] * p,
+        neg,
+        np.zeros(p),
+        jac=True,
+        method="L-BFGS-B",
+        bounds=[(0.0, None)] * p,
         options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 500},
-    )  # fmt: skip
-    return np.maximum(res.x, 0.0)
+    )
+    nu = np.maximum(res.x, 0.0)
+    return _polish(nu, q, r, S, c, delta)
+
+
+def _polish(nu, q, r, S, c, delta) -> np.ndarray:
+    """Refine ν on its active set A exactly: with the trust region and the constraints in A
+    binding, λ² = (q − r_AᵀS_AA⁻¹r_A) / (2δ − c_AᵀS_AA⁻¹c_A) and ν_A = S_AA⁻¹(r_A + λc_A)
+    (the p = 1 formula λ_a = √(A/B') in general). Kept only if it is primal and dual feasible."""
+    active = nu > 1e-9 * max(1.0, float(nu.max(initial=0.0)))
+    if not np.any(active):
+        return nu
+    Saa = S[np.ix_(active, active)]
+    try:
+        sr = np.linalg.solve(Saa, r[active])
+        sc = np.linalg.solve(Saa, c[active])
+    except np.linalg.LinAlgError:
+        return nu
+    num, den = q - r[active] @ sr, 2 * delta - c[active] @ sc
+    if not (num > 0 and den > 0):
+        return nu
+    lam = math.sqrt(num / den)
+    out = np.zeros_like(nu)
+    out[active] = sr + lam * sc
+    slack = (r - S @ out) / lam + c  # b_iᵀx + c_i
+    if np.any(out[active] <= 0) or np.any(slack[~active] > 1e-9 * max(1.0, np.abs(c).max())):
+        return nu
+    return out
 
 
 def dense_cpo_step(H, g, B, c, max_kl: float) -> tuple[np.ndarray, CPOSolution]:
@@ -396,7 +435,8 @@ def cpo_direction(
     q = float(g @ v)
     r = (B.T @ v).double().cpu().numpy()
     S = (B.T @ W).double().cpu().numpy()
-    sol = solve_cpo_subproblem(q, r, S, excess, cfg.max_kl)
+    tol = 1e-10 if g.dtype == torch.float64 else 1e-6
+    sol = solve_cpo_subproblem(q, r, S, excess, cfg.max_kl, degenerate_tol=tol)
     return CPODirection(
         step=sol.step(v, W),
         solution=sol,

@@ -182,7 +182,9 @@ def crpo_step(
 
     if step is None:
         step = torch.zeros_like(grad)
-    ls = line_search(policy, step.detach(), accept, evaluate, cfg.max_backtracks, cfg.backtrack_ratio)
+    ls = line_search(
+        policy, step.detach(), accept, evaluate, cfg.max_backtracks, cfg.backtrack_ratio
+    )
     d = ls.diagnostics
     info = CRPOStepInfo(
         branch="reward" if i < 0 else "cost",

@@ -2,7 +2,8 @@
 
 One step from the batch of π_k = π_θk on task τ (the MAML inner step, Finn et al. 2017):
 
-    θ_{k+1} = θ_k + α ĝ,    ĝ = ∇_θ Σ_n w_n ρ_θ(a_n|s_n) Ã_n |_{θ=θ_k} = Σ_n w_n ∇_θ log π_θk(a_n|s_n) Ã_n,
+    θ_{k+1} = θ_k + α ĝ,
+    ĝ = ∇_θ Σ_n w_n ρ_θ(a_n|s_n) Ã_n |_{θ=θ_k} = Σ_n w_n ∇_θ log π_θk(a_n|s_n) Ã_n,
 
 with ρ_θ = π_θ / π_k (the importance ratio, 1 at θ_k), w_n the sample weights (uniform by default,
 or the discounted visitation γ^{t_n}, normalised), and the score Ã = Â − κ Σ_i Â_{c_i} (κ = the
@@ -53,7 +54,7 @@ def check_costs(data: AdaptationData, constraints: ConstraintSpec) -> None:
 
 
 def sample_weights(data: AdaptationData, mode: str = "discounted") -> torch.Tensor:
-    """w_n ≥ 0 summing to 1 (γ^{t_n}-discounted visitation or uniform), ``(N,)`` in the data dtype."""
+    """w_n ≥ 0 summing to 1 (γ^{t_n}-discounted visitation or uniform), ``(N,)``, data dtype."""
     return torch.as_tensor(visitation_weights(data, mode), dtype=data.obs.dtype)
 
 

@@ -70,7 +70,9 @@ class PPOLagrangianConfig:
     multiplier_lr: float = option(
         0.05, "Adam learning rate of the multiplier λ.", low=0.0, low_open=True
     )
-    multiplier_max: float = option(100.0, "λ_max: the multiplier is clipped to [0, λ_max].", low=0.0)
+    multiplier_max: float = option(
+        100.0, "λ_max: the multiplier is clipped to [0, λ_max].", low=0.0
+    )
     cost_estimate: str = option(
         "mean",
         "Ĵ_c(π_k): `mean` over episodes or `ucb` (one-sided upper confidence bound).",

@@ -54,6 +54,32 @@ class CheckpointConfig:
 
 
 @dataclasses.dataclass
+class SamplerConfig:
+    """Where the rollouts run (the same seed gives the same batches on every back-end)."""
+
+    backend: str = option(
+        "local",
+        "`local` (in-process, vectorised), `process` (worker processes) or `ray` (Ray actors; "
+        "needs the `ray` extra).",
+        choices=("local", "process", "ray"),
+    )
+    workers: int | None = option(
+        None, "Worker processes or Ray actors (null: the CPUs available).", low=1
+    )
+    address: str | None = option(
+        None,
+        "Ray only: null starts a private local cluster; `auto` or `HOST:PORT` joins a running one.",
+    )
+
+    def validate(self) -> None:
+        if self.address is not None and self.backend != "ray":
+            raise ConfigError(
+                f"config key 'sampler.address' ({self.address!r}) is only used by the ray "
+                "back-end; set sampler.backend: ray or remove the address"
+            )
+
+
+@dataclasses.dataclass
 class TrainConfig:
     """A meta-training run: algorithm, task family, budget, and every hyperparameter."""
 
@@ -72,6 +98,7 @@ class TrainConfig:
     tasks_per_iteration: int = option(10, "Training tasks sampled per meta-iteration K.", low=1)
     episodes_per_task: int = option(10, "Episodes per task batch (D and D').", low=1)
     torch_threads: int = option(1, "torch intra-op threads (1 is fastest for small MLPs).", low=1)
+    sampler: SamplerConfig = option(default_factory=SamplerConfig, help="")
     policy: PolicyConfig = option(default_factory=PolicyConfig, help="")
     estimation: EstimationConfig = option(default_factory=EstimationConfig, help="")
     adaptation: dict = option(
@@ -104,6 +131,8 @@ class TrainConfig:
         return from_dict(cls, self.adaptation, prefix="adaptation.") if cls else self.adaptation
 
 
-def quick_overrides() -> dict[str, Any]:
-    """The budget of ``safemeta demo --quick``."""
-    return {"iterations": 15, "test": {"steps": 5, "eval_episodes": 50}}
+def demo_overrides(quick: bool) -> dict[str, Any]:
+    """The budget of ``safemeta demo`` (``quick``: ``--quick``); everything else is the default."""
+    if quick:
+        return {"iterations": 40, "test": {"steps": 5, "eval_episodes": 50}}
+    return {"iterations": 100, "test": {"steps": 8, "eval_episodes": 50}}

@@ -11,6 +11,7 @@ A run directory holds
 
 from __future__ import annotations
 
+import copy
 import io
 import json
 import os
@@ -24,9 +25,11 @@ import numpy as np
 
 from safemeta._io import append_jsonl, atomic_write_bytes, atomic_write_json, atomic_write_text
 from safemeta.config import dump_yaml, from_dict, load_yaml, merge, to_dict
-from safemeta.errors import UserError, require
+from safemeta.errors import ConfigError, UserError, require
 from safemeta.experiments.config import TrainConfig
 from safemeta.seeding import int_seed
+
+CHECKPOINT_FORMAT = "safemeta-checkpoint-1"
 
 
 def _torch():
@@ -42,20 +45,48 @@ def resolve_config(
     return from_dict(TrainConfig, data)
 
 
-def build(config: TrainConfig):
-    """(family, learner, sampler) for ``config``; the meta-policy is freshly initialised."""
-    torch = _torch()
-    from safemeta import tasks
-    from safemeta.meta.base import get_learner
-    from safemeta.policies.gaussian import GaussianMLPPolicy
-    from safemeta.rollouts.sampler import Sampler
+def make_family(config: TrainConfig):
+    """The task family of ``config`` (its ``task_family`` registered first).
 
-    torch.set_num_threads(config.torch_threads)
+    A family that rejects ``task_overrides`` with a bare ``TypeError`` or ``ValueError`` is
+    reported as a :class:`ConfigError` naming the key.
+    """
+    from safemeta import tasks
+
     if config.task_family:
         from safemeta.tasks.byo import load_family_from_spec
 
-        load_family_from_spec({**config.task_family, "register": True, "overwrite": True})
-    family = tasks.make(config.tasks, **config.task_overrides)
+        try:
+            load_family_from_spec({**config.task_family, "register": True, "overwrite": True})
+        except UserError:
+            raise
+        except (TypeError, ValueError, KeyError, AttributeError) as exc:
+            raise ConfigError(f"config key 'task_family' is invalid: {exc}") from exc
+    try:
+        return tasks.make(config.tasks, **config.task_overrides)
+    except UserError:
+        raise
+    except (TypeError, ValueError, KeyError, AttributeError, OverflowError) as exc:
+        raise ConfigError(
+            f"config key 'task_overrides' ({config.task_overrides}) was rejected by task "
+            f"family '{config.tasks}': {type(exc).__name__}: {exc}; `safemeta list --json` "
+            "shows each family's settings"
+        ) from exc
+
+
+def build(config: TrainConfig, *, backend: str | None = None):
+    """(family, learner, sampler) for ``config``; the meta-policy is freshly initialised.
+
+    The sampler is the back-end of ``config.sampler`` (or ``backend``, e.g. ``"local"`` when
+    nothing will be sampled); close it when done.
+    """
+    torch = _torch()
+    from safemeta.meta.base import get_learner
+    from safemeta.policies.gaussian import GaussianMLPPolicy
+    from safemeta.rollouts.backends import make_sampler
+
+    torch.set_num_threads(config.torch_threads)
+    family = make_family(config)
     policy = GaussianMLPPolicy(
         family.obs_dim,
         family.act_dim,
@@ -64,16 +95,28 @@ def build(config: TrainConfig):
         init_log_std=config.policy.init_log_std,
         seed=int_seed(config.seed, "policy") % (2**31),
     )
-    sampler = Sampler(family, config.episodes_per_task, seed=int_seed(config.seed, "sampler"))
-    learner = get_learner(config.algo)(
+    backend = config.sampler.backend if backend is None else backend
+    sampler = make_sampler(
         family,
-        policy,
-        sampler,
-        config.adaptation,
-        config.meta,
-        gae_lambda=config.estimation.gae_lambda,
-        critic=config.estimation.critic,
+        config.episodes_per_task,
+        seed=int_seed(config.seed, "sampler"),
+        backend=backend,
+        workers=config.sampler.workers,
+        address=config.sampler.address if backend == "ray" else None,
     )
+    try:
+        learner = get_learner(config.algo)(
+            family,
+            policy,
+            sampler,
+            config.adaptation,
+            config.meta,
+            gae_lambda=config.estimation.gae_lambda,
+            critic=config.estimation.critic,
+        )
+    except BaseException:
+        sampler.close()
+        raise
     return family, learner, sampler
 
 
@@ -82,14 +125,26 @@ def _ckpt_dir(run_dir: Path) -> Path:
     return run_dir / "checkpoints"
 
 
-def save_checkpoint(run_dir: Path, iteration: int, learner, sampler, keep: int) -> Path:
-    torch = _torch()
-    state = {
-        "format": "safemeta-checkpoint-1",
+def snapshot(iteration: int, learner, sampler) -> dict[str, Any]:
+    """Everything that determines the iterations after ``iteration`` (a deep copy: the live
+    parameters keep changing), ready for :func:`write_checkpoint`."""
+    return {
+        "format": CHECKPOINT_FORMAT,
         "iteration": int(iteration),
-        "learner": learner.state_dict(),
-        "sampler": sampler.state_dict(),
+        "learner": copy.deepcopy(learner.state_dict()),
+        "sampler": dict(sampler.state_dict()),
     }
+
+
+def save_checkpoint(run_dir: Path, iteration: int, learner, sampler, keep: int) -> Path:
+    """Write the current state as ``ckpt-<iteration>.pt`` (atomically; keeps the last ``keep``)."""
+    return write_checkpoint(run_dir, snapshot(iteration, learner, sampler), keep)
+
+
+def write_checkpoint(run_dir: Path, state: dict[str, Any], keep: int) -> Path:
+    """Write a :func:`snapshot` atomically and delete all but the ``keep`` newest checkpoints."""
+    torch = _torch()
+    iteration = int(state["iteration"])
     buf = io.BytesIO()
     torch.save(state, buf)
     path = _ckpt_dir(run_dir) / f"ckpt-{iteration:06d}.pt"
@@ -100,20 +155,47 @@ def save_checkpoint(run_dir: Path, iteration: int, learner, sampler, keep: int) 
 
 
 def load_checkpoint(run_dir: Path) -> dict[str, Any] | None:
-    """The newest readable checkpoint; a corrupted newest one is skipped with a warning."""
+    """The newest readable checkpoint, or ``None`` when there is none.
+
+    Files are read with ``torch.load(weights_only=True)``, which refuses pickled code (a
+    malicious ``ckpt-*.pt`` is unreadable, never executed). An unreadable or incomplete newest
+    checkpoint is skipped with a warning and the previous one used.
+
+    Raises:
+        UserError: checkpoint files exist but none is readable (resuming from scratch would
+            silently discard the run).
+    """
     torch = _torch()
-    for path in sorted(_ckpt_dir(run_dir).glob("ckpt-*.pt"), reverse=True):
+    paths = sorted(_ckpt_dir(run_dir).glob("ckpt-*.pt"), reverse=True)
+    for path in paths:
         try:
             state = torch.load(path, map_location="cpu", weights_only=True)
-            if state.get("format") != "safemeta-checkpoint-1":
-                raise ValueError("unknown format")
+            _check_checkpoint(state)
             return state
         except Exception as exc:  # noqa: BLE001 - any unreadable file is skipped
+            reason = " ".join(str(exc).split())[:300]
             warnings.warn(
-                f"checkpoint {path.name} is unreadable ({exc}); using the previous one",
+                f"checkpoint {path.name} is unreadable or incomplete ({type(exc).__name__}: "
+                f"{reason}); trying the previous one",
                 stacklevel=2,
             )
+    if paths:
+        raise UserError(
+            f"none of the {len(paths)} checkpoints in '{_ckpt_dir(run_dir)}' is readable (see "
+            "the warnings above); restore one from a backup or start a new run with another --out"
+        )
     return None
+
+
+def _check_checkpoint(state: Any) -> None:
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"not a {CHECKPOINT_FORMAT} file")
+    for key in ("iteration", "learner", "sampler"):
+        if key not in state:
+            raise ValueError(f"the checkpoint has no '{key}'")
+    if not isinstance(state["learner"], dict) or not isinstance(state["sampler"], dict):
+        raise ValueError("the checkpoint's 'learner' and 'sampler' must be mappings")
+    int(state["iteration"])
 
 
 # --- training ---------------------------------------------------------------------------------
@@ -146,43 +228,61 @@ def train(
     run_dir.mkdir(parents=True, exist_ok=True)
     if not resume:
         atomic_write_text(run_dir / "config.yaml", dump_yaml(config))
+    state = load_checkpoint(run_dir) if resume else None
     family, learner, sampler = build(config)
     start = 0
     metrics_path = run_dir / "metrics.jsonl"
-    if resume:
-        state = load_checkpoint(run_dir)
-        if state is not None:
-            learner.load_state_dict(state["learner"])
-            sampler.load_state_dict(state["sampler"])
-            start = int(state["iteration"]) + 1
-        _truncate_metrics(metrics_path, start)
-    bar = _ProgressBar(config.iterations, start, "meta-training") if verbose else None
+    keep = config.checkpoint.keep
+    bar = None
+    last_done: dict[str, Any] | None = None  # the state after the last finished iteration
+    saved = -2  # the iteration of the newest checkpoint on disk
     try:
+        if state is not None:
+            try:
+                learner.load_state_dict(state["learner"])
+                sampler.load_state_dict(state["sampler"])
+            except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+                raise UserError(
+                    f"the checkpoint of '{run_dir}' does not fit its config.yaml "
+                    f"({type(exc).__name__}: {exc}); was config.yaml edited?"
+                ) from exc
+            saved = int(state["iteration"])
+            start = saved + 1
+        if resume:
+            _truncate_metrics(metrics_path, start)
+        last_done = snapshot(start - 1, learner, sampler)
+        bar = _ProgressBar(config.iterations, start, "meta-training") if verbose else None
         for it in range(start, config.iterations):
             tasks = family.sample_train(
                 config.tasks_per_iteration, seed=int_seed(config.seed, "iteration", it)
             )
             metrics = learner.iteration(tasks, it)
             append_jsonl(metrics_path, metrics)
+            last_done = snapshot(it, learner, sampler)
             if bar is not None:
                 bar.advance(_progress_line(metrics))
-            last = it == config.iterations - 1
-            if (it + 1) % config.checkpoint.every == 0 or last:
-                save_checkpoint(run_dir, it, learner, sampler, config.checkpoint.keep)
-    except KeyboardInterrupt:
-        done = _count_lines(metrics_path) - 1
-        if done >= start:
-            save_checkpoint(run_dir, done, learner, sampler, config.checkpoint.keep)
-        print(
-            f"interrupted: saved a checkpoint in {run_dir}; resume with --resume", file=sys.stderr
-        )
+            if (it + 1) % config.checkpoint.every == 0 or it == config.iterations - 1:
+                write_checkpoint(run_dir, last_done, keep)
+                saved = it
+    except BaseException as exc:
+        # Never lose finished iterations: write the state after the last one (not the live
+        # state, which may be half-way through an iteration: sampler calls made, policy moved).
+        if last_done is not None and last_done["iteration"] > saved:
+            write_checkpoint(run_dir, last_done, keep)
+        if isinstance(exc, KeyboardInterrupt):
+            done = "" if last_done is None else f" after iteration {last_done['iteration']}"
+            print(
+                f"interrupted: saved a checkpoint{done} in {run_dir}; resume with --resume "
+                f"{run_dir}",
+                file=sys.stderr,
+            )
         raise
     finally:
         if bar is not None:
             bar.close()
         sampler.close()
-    if config.iterations == 0:
-        save_checkpoint(run_dir, -1, learner, sampler, config.checkpoint.keep)
+    if saved < -1:  # no iteration ran and no checkpoint exists (e.g. iterations: 0)
+        write_checkpoint(run_dir, last_done, keep)
     return run_dir
 
 
@@ -221,25 +321,20 @@ class _ProgressBar:
         self.progress.stop()
 
 
-def _count_lines(path: Path) -> int:
-    if not path.exists():
-        return 0
-    with open(path, encoding="utf-8") as f:
-        return sum(1 for _ in f)
-
-
 def _truncate_metrics(path: Path, keep_iterations: int) -> None:
     """Keep the metrics of iterations < keep_iterations (a killed run may have written more)."""
     if not path.exists():
         return
     kept = []
-    with open(path, encoding="utf-8") as f:
+    with open(path, encoding="utf-8", errors="replace") as f:
         for line in f:
             try:
                 m = json.loads(line)
             except json.JSONDecodeError:
                 break  # a half-written last line
-            if m.get("iteration", 0) < keep_iterations:
+            if not isinstance(m, dict) or not isinstance(m.get("iteration"), int):
+                break
+            if m["iteration"] < keep_iterations:
                 kept.append(line if line.endswith("\n") else line + "\n")
     atomic_write_text(path, "".join(kept))
 
@@ -250,11 +345,11 @@ def load_run(run_dir: str | os.PathLike):
     if not (run_dir / "config.yaml").is_file():
         raise UserError(f"'{run_dir}' is not a run directory (no config.yaml); train one first")
     config = from_dict(TrainConfig, load_yaml(run_dir / "config.yaml"))
-    family, learner, sampler = build(config)
-    sampler.close()
     state = load_checkpoint(run_dir)
     if state is None:
         raise UserError(f"'{run_dir}' has no readable checkpoint; resume training first")
+    family, learner, sampler = build(config, backend="local")  # meta-test samples locally
+    sampler.close()
     learner.load_state_dict(state["learner"])
     return config, family, learner
 

@@ -96,5 +96,10 @@ def get_learner(name: str) -> Callable[..., MetaLearner]:
 def _load() -> None:
     import importlib
 
-    for mod in ("safemeta.meta.safe_meta_dual",):
+    for mod in (
+        "safemeta.meta.safe_meta_dual",
+        "safemeta.meta.maml",
+        "safemeta.meta.meta_cpo",
+        "safemeta.meta.meta_crpo",
+    ):
         importlib.import_module(mod)

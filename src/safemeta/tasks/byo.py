@@ -109,10 +109,13 @@ class _CostSource:
 class GymVecEnv:
     """``N`` Gymnasium-style environments seen as one ``VecEnv`` (see the module docstring).
 
-    ``reset(seed)`` seeds copy ``i`` with ``int_seed(seed, "copy", i)``; ``reset(None)`` continues
-    each environment's own stream, except the first reset, which uses the construction seed (0 when
-    None). ``info`` of ``step`` holds ``"infos"``, the list of the copies' info dicts (``None`` for
-    finished copies).
+    ``reset(seed)`` seeds copy ``i`` with ``int_seed(seed, "copy", i)``; with ``envs_per_task = E``
+    (a batch environment) copy ``e`` of task block ``k`` gets
+    ``int_seed(int_seed(seed, "concat", k), "copy", e)``, as ``ConcatVecEnv`` of per-task
+    environments would (samplers that split tasks over workers rely on it). ``reset(None)``
+    continues each environment's own stream, except the first reset, which uses the construction
+    seed (0 when None). ``info`` of ``step`` holds ``"infos"``, the list of the copies' info
+    dicts (``None`` for finished copies).
     """
 
     def __init__(
@@ -128,8 +131,10 @@ class GymVecEnv:
         cost: _CostSource,
         horizon: int,
         seed: int | None = None,
+        envs_per_task: int | None = None,
     ):
         self.envs = list(envs)
+        self._envs_per_task = None if envs_per_task is None else int(envs_per_task)
         self.tasks = list(tasks)
         self.num_envs = len(self.envs)
         self.obs_dim, self.act_dim, self.num_costs = int(obs_dim), int(act_dim), int(num_costs)
@@ -166,7 +171,14 @@ class GymVecEnv:
         obs = np.empty((self.num_envs, self.obs_dim))
         self._t = 0
         for i, env in enumerate(self.envs):
-            out = env.reset(seed=None if seed is None else int_seed(seed, "copy", i))
+            if seed is None:
+                copy_seed = None
+            elif self._envs_per_task is None:
+                copy_seed = int_seed(seed, "copy", i)
+            else:
+                block, e = divmod(i, self._envs_per_task)
+                copy_seed = int_seed(int_seed(seed, "concat", block), "copy", e)
+            out = env.reset(seed=copy_seed)
             o = out[0] if isinstance(out, tuple) else out
             obs[i] = self._obs(o, i)
         self._done[:] = False
@@ -381,7 +393,9 @@ class GymFamily(TaskFamily):
             )
         return env
 
-    def _vec(self, tasks: Sequence[TaskSpec], seed: int | None) -> GymVecEnv:
+    def _vec(
+        self, tasks: Sequence[TaskSpec], seed: int | None, envs_per_task: int | None = None
+    ) -> GymVecEnv:
         envs = [self._new_env(t) for t in tasks]
         return GymVecEnv(
             envs,
@@ -394,6 +408,7 @@ class GymFamily(TaskFamily):
             cost=self._cost,
             horizon=self.horizon,
             seed=seed,
+            envs_per_task=envs_per_task,
         )
 
     def make_env(self, task: TaskSpec, num_envs: int, seed: int | None = None) -> GymVecEnv:
@@ -406,7 +421,11 @@ class GymFamily(TaskFamily):
         self, tasks: Sequence[TaskSpec], envs_per_task: int, seed: int | None = None
     ) -> GymVecEnv:
         """One environment for many tasks: copies ``[i*E, (i+1)*E)`` run ``tasks[i]``."""
-        return self._vec([t for t in tasks for _ in range(int(envs_per_task))], seed)
+        return self._vec(
+            [t for t in tasks for _ in range(int(envs_per_task))],
+            seed,
+            envs_per_task=int(envs_per_task),
+        )
 
 
 def family_from_gymnasium(

@@ -201,9 +201,13 @@ class LocomotionVecEnv:
     """``N`` gymnasium MuJoCo environments, one per copy, stepped in a loop (see the module doc).
 
     Copy ``i`` runs the task parameter ``params[i]`` (goal velocity in m/s, or direction in rad).
-    ``reset(seed)`` seeds copy ``i`` with ``int_seed(seed, "copy", i)``; ``reset(None)`` continues
-    each copy's stream, except the very first reset, which uses the construction ``seed`` (0 when
-    None), so an environment is deterministic unless told otherwise.
+    ``reset(seed)`` seeds copy ``i`` with ``int_seed(seed, "copy", i)``; with ``envs_per_task = E``
+    (a batch environment, from ``make_batch_env``) copy ``e`` of task block ``k`` is seeded with
+    ``int_seed(int_seed(seed, "concat", k), "copy", e)``, as ``ConcatVecEnv`` of per-task
+    environments would do (so that samplers that split the tasks over workers give the same
+    episodes). ``reset(None)`` continues each copy's stream, except the very first reset, which
+    uses the construction ``seed`` (0 when None), so an environment is deterministic unless told
+    otherwise.
 
     ``step(actions)``: actions ``(N, act_dim)`` (clipped to the bounds) ->
     ``obs (N, obs_dim) float64, reward (N,), costs (N, p), terminated (N,), truncated (N,), info``
@@ -219,8 +223,10 @@ class LocomotionVecEnv:
         seed: int | None = None,
         energy_weight: float | None = None,
         env_kwargs: dict[str, Any] | None = None,
+        envs_per_task: int | None = None,
     ):
         cls = _env_class(robot)
+        self._envs_per_task = None if envs_per_task is None else int(envs_per_task)
         self.robot = robot
         self.num_envs = len(params)
         if self.num_envs < 1:
@@ -275,7 +281,14 @@ class LocomotionVecEnv:
         self._reset_once = True
         obs = np.empty((self.num_envs, self.obs_dim))
         for i, env in enumerate(self.envs):
-            o, _ = env.reset(seed=None if seed is None else int_seed(seed, "copy", i))
+            if seed is None:
+                copy_seed = None
+            elif self._envs_per_task is None:
+                copy_seed = int_seed(seed, "copy", i)
+            else:
+                block, e = divmod(i, self._envs_per_task)
+                copy_seed = int_seed(int_seed(seed, "concat", block), "copy", e)
+            o, _ = env.reset(seed=copy_seed)
             obs[i] = o
         self._t = 0
         self._done[:] = False
@@ -461,7 +474,9 @@ class LocomotionFamily(TaskFamily):
             return GoalVelocityTask(task_id=f"{split}-{index}", goal_velocity=value)
         return GoalDirectionTask(task_id=f"{split}-{index}", direction=value)
 
-    def _make(self, params: Sequence[float], seed: int | None) -> LocomotionVecEnv:
+    def _make(
+        self, params: Sequence[float], seed: int | None, envs_per_task: int | None = None
+    ) -> LocomotionVecEnv:
         return LocomotionVecEnv(
             self.robot,
             params,
@@ -470,6 +485,7 @@ class LocomotionFamily(TaskFamily):
             seed=seed,
             energy_weight=self.energy_weight,
             env_kwargs=self.env_kwargs,
+            envs_per_task=envs_per_task,
         )
 
     def make_env(self, task: TaskSpec, num_envs: int, seed: int | None = None) -> LocomotionVecEnv:
@@ -481,7 +497,7 @@ class LocomotionFamily(TaskFamily):
     ) -> LocomotionVecEnv:
         """One environment for many tasks: copies ``[i*E, (i+1)*E)`` run ``tasks[i]``."""
         params = [self._param(t) for t in tasks for _ in range(int(envs_per_task))]
-        return self._make(params, seed)
+        return self._make(params, seed, envs_per_task=int(envs_per_task))
 
     def info(self) -> dict[str, Any]:
         out = super().info()

@@ -1,0 +1,553 @@
+"""What the process and Ray back-ends share: the worker's rollout and the driver's bookkeeping.
+
+A call of ``sample(tasks, policies)`` on K tasks is split into contiguous *parts*, one per
+worker (tasks ``[a, b)``). The driver derives the call seed exactly as the local
+:class:`~safemeta.rollouts.sampler.Sampler` does, serialises the distinct policies once, and each
+worker runs whole episodes of its tasks (:class:`RolloutWorker`) and returns its slice of the
+batch buffers. The driver reassembles one :class:`EpisodeBatch` per task.
+
+Bit-for-bit equality with the local sampler, for the same (sampler seed, call counter or
+``seed=``, tasks, policies), rests on four things:
+
+- **Environments**: the worker builds one ``family.make_env(task_p, E, int_seed(make_seed,
+  "task", p))`` per task at call position p and resets it with ``int_seed(reset_seed, "concat",
+  p)``; this is what the default ``make_batch_env`` (:class:`~safemeta.tasks.ConcatVecEnv`)
+  does, and every built-in family's native batch environment follows the same per-task seeding.
+- **Noise**: task p's action noise comes from ``int_seed(call_seed, "noise", p)``, as locally.
+- **Policy forwards**: a CPU matrix product does not give the same bits for a row when the number
+  of rows (or the memory alignment) changes, so each worker keeps the local sampler's full-size
+  buffers ``(T, K·E, ...)`` and runs the same forward (one policy, the stacked actor, or per
+  policy group) on all ``K·E`` rows, other workers' rows being zeros it ignores. The policy cost
+  per worker is therefore that of the whole call; the environment steps, which dominate on
+  MuJoCo tasks, are split.
+- **Finished episodes**: the local loop keeps computing actions (stored, masked out) for
+  finished copies until every copy of the call has finished. A worker stops when its own copies
+  have finished; the driver then computes the missing actions of its finished copies (their
+  observations are zeros) with the same full-size forward, up to the last step of the slowest
+  worker (:meth:`DistributedSampler._fill_tail`).
+
+Transfer: policies travel as one pickle per call with their tensors as numpy arrays (raw bytes;
+``torch``'s own tensor pickling writes a zip archive per tensor), and a worker returns numpy
+arrays cut after its last live step.
+
+Errors: an exception in a worker is sent back and re-raised by the driver (the same type and
+attributes; for :class:`EnvironmentSignalError` the earliest one in the local sampler's order).
+A worker that dies is reported with a warning, replaced, and its part retried once; a second
+death raises :class:`WorkerError`.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import pickle
+import time
+import warnings
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from safemeta.errors import EnvironmentSignalError, UserError
+from safemeta.rollouts.batch import EpisodeBatch
+from safemeta.rollouts.sampler import (
+    Sampler,
+    _check_step_shapes,
+    _num_threads,
+    _SignalCheck,
+)
+from safemeta.seeding import int_seed
+
+
+class WorkerError(RuntimeError):
+    """A sampling worker died twice on the same part of a call (its tasks are named)."""
+
+
+def split_tasks(num_tasks: int, workers: int) -> list[tuple[int, int]]:
+    """Contiguous parts ``[a, b)`` of ``range(num_tasks)`` for at most ``workers`` workers,
+    sizes differing by at most one (empty parts are dropped)."""
+    w = max(1, min(int(workers), int(num_tasks)))
+    base, extra = divmod(int(num_tasks), w)
+    parts, a = [], 0
+    for i in range(w):
+        b = a + base + (1 if i < extra else 0)
+        parts.append((a, b))
+        a = b
+    return parts
+
+
+def _tensor_from_numpy(array: np.ndarray, parameter: bool, requires_grad: bool):
+    t = torch.from_numpy(array)
+    if parameter:
+        return torch.nn.Parameter(t, requires_grad=requires_grad)
+    return t.requires_grad_(requires_grad) if requires_grad else t
+
+
+class _Pickler(pickle.Pickler):
+    """Pickles CPU tensors (and parameters) of numpy-compatible dtypes as numpy arrays."""
+
+    def reducer_override(self, obj):
+        cls = type(obj)
+        if (cls is torch.Tensor or cls is torch.nn.Parameter) and obj.layout == torch.strided:
+            if obj.device.type == "cpu" and obj.dtype in _NUMPY_DTYPES:
+                array = obj.detach().numpy().copy()  # a copy: no view on a live parameter
+                return _tensor_from_numpy, (array, cls is torch.nn.Parameter, obj.requires_grad)
+        return NotImplemented
+
+
+_NUMPY_DTYPES = {
+    torch.float16,
+    torch.float32,
+    torch.float64,
+    torch.int8,
+    torch.int16,
+    torch.int32,
+    torch.int64,
+    torch.uint8,
+    torch.bool,
+}
+
+
+def dumps(obj: Any) -> bytes:
+    """Pickle (protocol 5) with tensors as numpy arrays: raw bytes, no shared-memory handles."""
+    buf = io.BytesIO()
+    _Pickler(buf, protocol=5).dump(obj)
+    return buf.getvalue()
+
+
+def loads(data: bytes) -> Any:
+    """Inverse of :func:`dumps`; only ever used on data from this sampler's own processes."""
+    return pickle.loads(data)
+
+
+# --- the worker side -------------------------------------------------------------------------
+class RolloutWorker:
+    """Owns the environments of the tasks it is given and runs whole episodes on them.
+
+    Args:
+        family: the task family (a copy, unpickled in the worker).
+        episodes_per_task: E.
+        sampler_seed: the driver sampler's seed (gives the environments' construction seeds).
+    """
+
+    def __init__(self, family, episodes_per_task: int, sampler_seed: int):
+        self.family = family
+        self.E = int(episodes_per_task)
+        self.make_seed = int_seed(int(sampler_seed), "make_batch_env")
+        self.horizon = int(family.horizon)
+        self.num_costs = int(family.num_costs)
+        self.cost_names = tuple(getattr(family, "cost_names", ())) or tuple(
+            f"cost{i}" for i in range(self.num_costs)
+        )
+        self._envs: dict[Any, Any] = {}
+        self.pid = os.getpid()
+
+    def _env(self, position: int, task):
+        """The environment of ``task`` at call position ``position`` (cached while in use)."""
+        try:
+            key = (position, task)
+            hash(key)
+        except TypeError:
+            key = (position, id(task))
+        env = self._envs.get(key)
+        if env is None:
+            env = self.family.make_env(task, self.E, int_seed(self.make_seed, "task", position))
+            if env.num_envs != self.E:
+                raise ValueError(
+                    f"make_env built {env.num_envs} copies for task {position}, expected {self.E}"
+                )
+            self._envs[key] = env
+        return key, env
+
+    def _evict(self, keep: set) -> None:
+        for key in [k for k in self._envs if k not in keep]:
+            self._envs.pop(key).close()
+
+    def close(self) -> None:
+        self._evict(set())
+
+    def run(self, request: dict[str, Any], policies: Sequence[Any]) -> dict[str, Any]:
+        """One part of a call; ``request`` as built by :meth:`DistributedSampler._requests`.
+
+        Returns the part's buffers (rows of tasks ``[a, b)``): ``obs`` ``(T, n, obs_dim)``,
+        ``actions``, ``log_probs``, ``rewards``, ``costs``, ``mask``, ``n = (b - a)·E``, plus
+        ``last_step`` (the last step index the part's copies were alive at, in local-loop
+        terms) and timings.
+        """
+        with _num_threads(1):
+            return self._run(request, policies)
+
+    def _run(self, req: dict[str, Any], unique: Sequence[Any]) -> dict[str, Any]:
+        t_start = time.perf_counter()
+        a, b, K = int(req["a"]), int(req["b"]), int(req["num_tasks"])
+        tasks, ids = list(req["tasks"]), list(req["task_ids"])
+        call_seed, deterministic = int(req["call_seed"]), bool(req["deterministic"])
+        E, T, p = self.E, self.horizon, self.num_costs
+        fam = self.family
+        obs_dim, act_dim = int(fam.obs_dim), int(fam.act_dim)
+        N, r0, r1 = K * E, a * E, b * E
+        n = r1 - r0
+        plist = [unique[j] for j in req["policy_index"]]
+        stacked = Sampler._stacked_actor(plist)
+        groups = [] if stacked is not None else Sampler._groups(plist, E)
+
+        keys, envs = [], []
+        for pos, task in zip(range(a, b), tasks):
+            key, env = self._env(pos, task)
+            keys.append(key)
+            envs.append(env)
+        self._evict(set(keys))
+
+        # Full-size buffers, as in the local sampler (see the module docstring).
+        obs_buf = torch.zeros(T, N, obs_dim, dtype=torch.float32)
+        act_buf = torch.zeros(T, N, act_dim, dtype=torch.float32)
+        logp_buf = torch.zeros(T, N, dtype=torch.float32)
+        rew_buf = torch.zeros(T, n, dtype=torch.float64)
+        cost_buf = torch.zeros(T, n, p, dtype=torch.float64)
+        mask_buf = torch.zeros(T, n, dtype=torch.float32)
+        obs_np, act_np = obs_buf.numpy(), act_buf.numpy()
+        rew_np, cost_np, mask_np = rew_buf.numpy(), cost_buf.numpy(), mask_buf.numpy()
+        noise = torch.zeros(T, N, act_dim, dtype=torch.float32)
+        if not deterministic:
+            for i in range(a, b):
+                gen = torch.Generator().manual_seed(int_seed(call_seed, "noise", i))
+                noise[:, i * E : (i + 1) * E] = torch.randn(T, E, act_dim, generator=gen)
+
+        check = _PartCheck(ids, E, self.cost_names, offset=a)
+        policy_s = env_s = 0.0
+        reset_seed = int_seed(call_seed, "reset")
+        t0 = time.perf_counter()
+        obs = np.concatenate(
+            [
+                np.asarray(env.reset(seed=int_seed(reset_seed, "concat", pos)))
+                for pos, env in zip(range(a, b), envs)
+            ]
+        )
+        env_s += time.perf_counter() - t0
+        if obs.shape != (n, obs_dim):
+            raise ValueError(
+                f"env.reset returned observations of shape {obs.shape}, expected {(n, obs_dim)}"
+            )
+        alive = np.ones(n, dtype=bool)
+        check(obs, alive, 0, "observation")
+        obs_np[0, r0:r1] = obs
+        last_step = T - 1
+
+        with torch.no_grad():
+            for t in range(T):
+                mask_np[t] = alive
+                t0 = time.perf_counter()
+                forward(stacked, groups, obs_buf[t], noise[t], act_buf[t], logp_buf[t], K, E)
+                t1 = time.perf_counter()
+                policy_s += t1 - t0
+                outs = [
+                    env.step(act_np[t, r0 + k * E : r0 + (k + 1) * E].copy())
+                    for k, env in enumerate(envs)
+                ]
+                env_s += time.perf_counter() - t1
+                obs, rew, cost, term, trunc = (
+                    np.concatenate([np.asarray(o[j]) for o in outs]) for j in range(5)
+                )
+                if t == 0:
+                    cost = _check_step_shapes(obs, rew, cost, n, obs_dim, p)
+                elif cost.ndim == 1:
+                    cost = cost.reshape(n, p)
+                check(rew, alive, t + 1, "reward")
+                check(cost, alive, t + 1, "cost")
+                np.copyto(rew_np[t], rew, where=alive)
+                np.copyto(cost_np[t], cost, where=alive[:, None])
+                alive = alive & ~(np.asarray(term, dtype=bool) | np.asarray(trunc, dtype=bool))
+                if t + 1 == T or not alive.any():
+                    last_step = t
+                    break
+                check(obs, alive, t + 1, "observation")
+                np.copyto(obs_np[t + 1, r0:r1], obs, where=alive[:, None])
+
+        L = last_step + 1  # steps after L are zeros (the driver fills finished copies' actions)
+        return {
+            "a": a,
+            "b": b,
+            "obs": obs_np[:L, r0:r1].copy(),
+            "actions": act_np[:L, r0:r1].copy(),
+            "log_probs": logp_buf.numpy()[:L, r0:r1].copy(),
+            "rewards": rew_np[:L].copy(),
+            "costs": cost_np[:L].copy(),
+            "mask": mask_np[:L].copy(),
+            "last_step": last_step,
+            "policy_seconds": policy_s,
+            "env_seconds": env_s,
+            "worker_seconds": time.perf_counter() - t_start,
+            "pid": self.pid,
+        }
+
+
+def forward(stacked, groups, obs_t, noise_t, act_t, logp_t, K: int, E: int) -> None:
+    """One step's policy forward on full-size ``(K·E, ...)`` rows, as the local sampler does:
+    one stacked actor, or one forward per policy group (see :meth:`Sampler._groups`)."""
+    N, obs_dim = obs_t.shape
+    act_dim = act_t.shape[1]
+    if stacked is not None:
+        out_a, out_lp = stacked.act(obs_t.view(K, E, obs_dim), noise_t.view(K, E, act_dim))
+        act_t.copy_(out_a.reshape(N, act_dim))
+        logp_t.copy_(out_lp.reshape(N))
+    for policy, rows in groups:
+        if isinstance(rows, slice):
+            out_a, out_lp = policy.act(obs_t[rows], noise_t[rows])
+            act_t[rows] = out_a
+            logp_t[rows] = out_lp
+        else:
+            out_a, out_lp = policy.act(obs_t.index_select(0, rows), noise_t.index_select(0, rows))
+            act_t.index_copy_(0, rows, out_a)
+            logp_t.index_copy_(0, rows, out_lp)
+
+
+class _PartCheck(_SignalCheck):
+    """The local sampler's signal check, reporting task positions of the whole call."""
+
+    def __init__(self, task_ids, E, cost_names, offset: int):
+        super().__init__(task_ids, E, cost_names)
+        self.offset = int(offset)
+
+    def __call__(self, values, alive, step, signal) -> None:
+        try:
+            super().__call__(values, alive, step, signal)
+        except EnvironmentSignalError as err:
+            local = err.task_index
+            if self.offset:
+                err.task_index = local + self.offset
+                err.args = (
+                    str(err).replace(
+                        f"(task {local} of the call", f"(task {err.task_index} of the call"
+                    ),
+                )
+            raise
+
+
+# --- the driver side -------------------------------------------------------------------------
+class DistributedSampler(Sampler):
+    """Base of the process and Ray back-ends: the local sampler's seeding and validation, with
+    the rollouts done by workers (see the module docstring). Subclasses implement
+    :meth:`_start`, :meth:`_run_parts` and :meth:`_shutdown`.
+
+    Attributes:
+        workers: the number of workers.
+        startup_seconds: wall time of starting the workers (and, for Ray, the cluster).
+        restarts: workers replaced after dying.
+        last_timings: as the local sampler's, plus ``transfer_seconds`` (driver wall time not
+            spent in the slowest worker: serialisation and messages) and ``workers_used``.
+    """
+
+    backend = "distributed"
+
+    def __init__(self, family, episodes_per_task: int, seed: int = 0, *, workers: int = 2):
+        super().__init__(family, episodes_per_task, seed, env_cache_size=0, torch_threads=None)
+        if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+            raise UserError(f"workers must be a positive integer, got {workers!r}")
+        self.workers = int(workers)
+        self.restarts = 0
+        self.startup_seconds = 0.0
+        self._closed = False
+
+    # --- subclass hooks ---------------------------------------------------------------------
+    def _run_parts(self, requests: list[dict[str, Any]], policies: bytes) -> list[Any]:
+        """Run ``requests[w]`` on worker w; returns per part a result dict or a
+        ``("error", exception, traceback_text)`` tuple. Handles worker deaths."""
+        raise NotImplementedError
+
+    def _shutdown(self) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Stop the workers (idempotent)."""
+        if not self._closed:
+            self._closed = True
+            self._shutdown()
+
+    def __del__(self):  # pragma: no cover - best effort at interpreter exit
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001
+            pass
+
+    def _worker_died(self, worker: int, what: str, part: tuple[int, int], tasks) -> None:
+        ids = [getattr(t, "task_id", "") or f"task{i}" for i, t in zip(range(*part), tasks)]
+        warnings.warn(
+            f"sampling worker {worker} {what} while running tasks {part[0]}..{part[1] - 1} "
+            f"({', '.join(ids)}); replaced it and retrying those tasks once",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+
+    # --- sampling ---------------------------------------------------------------------------
+    def sample(
+        self,
+        tasks: Sequence[Any],
+        policies: Any,
+        *,
+        deterministic: bool = False,
+        seed: int | None = None,
+    ) -> list[EpisodeBatch]:
+        """As :meth:`Sampler.sample`, with the rollouts run by the workers (same batches).
+
+        Raises:
+            WorkerError: a worker died twice on the same tasks.
+            EnvironmentSignalError, UserError: as the local sampler.
+        """
+        if self._closed:
+            raise UserError("this sampler is closed; make a new one")
+        t_start = time.perf_counter()
+        tasks = list(tasks)
+        K, E = len(tasks), self.episodes_per_task
+        if K == 0:
+            raise UserError("sample() needs at least one task")
+        plist = self._policy_list(policies, K)
+        if seed is None:
+            call_seed = int_seed(self.seed, "sample", self.calls)
+            self.calls += 1  # as the local sampler: the counter advances even if the call fails
+        else:
+            if not isinstance(seed, (int, np.integer)) or seed < 0:
+                raise UserError(f"seed must be a non-negative integer, got {seed!r}")
+            call_seed = int(seed)
+        unique, index = _dedupe(plist)
+        payload = dumps(unique)
+        ids = [getattr(t, "task_id", "") or f"task{i}" for i, t in enumerate(tasks)]
+        requests = [
+            {
+                "a": a,
+                "b": b,
+                "num_tasks": K,
+                "tasks": tasks[a:b],
+                "task_ids": ids[a:b],
+                "call_seed": call_seed,
+                "deterministic": bool(deterministic),
+                "policy_index": index,
+            }
+            for a, b in split_tasks(K, self.workers)
+        ]
+        results = self._run_parts(requests, payload)
+        _raise_first_error(results)
+
+        T = self.horizon
+        last = max(r["last_step"] for r in results)
+        tail = self._fill_tail(results, plist, call_seed, deterministic, last)
+        batches: list[EpisodeBatch] = []
+        for r in results:
+            for i in range(r["a"], r["b"]):
+                rows = slice((i - r["a"]) * E, (i - r["a"] + 1) * E)
+                fields = {key: _padded(r[key], rows, T) for key in _FIELDS}
+                if r["last_step"] < last:  # finished copies' actions, as the local loop's
+                    steps = slice(r["last_step"] + 1, last + 1)
+                    fields["actions"][steps] = tail[0][steps, i * E : (i + 1) * E]
+                    fields["log_probs"][steps] = tail[1][steps, i * E : (i + 1) * E]
+                batches.append(
+                    EpisodeBatch(
+                        **fields,
+                        task_index=i,
+                        task_id=ids[i],
+                        gamma=self.gamma,
+                        task=tasks[i],
+                    )
+                )
+        total = time.perf_counter() - t_start
+        agent_steps = float(sum(float(r["mask"].sum()) for r in results))
+        slowest = max(r["worker_seconds"] for r in results)
+        self.last_timings = {
+            "sampling_seconds": total,
+            "policy_seconds": max(r["policy_seconds"] for r in results),
+            "env_seconds": max(r["env_seconds"] for r in results),
+            "transfer_seconds": max(total - slowest, 0.0),
+            "agent_steps": agent_steps,
+            "agent_steps_per_second": agent_steps / total if total > 0 else float("inf"),
+            "workers_used": float(len(results)),
+        }
+        return batches
+
+    def _fill_tail(self, results, plist, call_seed: int, deterministic: bool, last: int):
+        """Actions ``(T, K·E, act_dim)`` and log-probs ``(T, K·E)`` of finished copies for the
+        steps after their part's last step, up to ``last`` (the slowest part's), or ``None``.
+
+        The local loop runs until every copy of the call has finished, acting (masked out)
+        for finished copies, whose observation rows stay zero; this recomputes those steps
+        with the same full-size forward, for the parts that stopped earlier.
+        """
+        late = [r for r in results if r["last_step"] < last]
+        if not late:
+            return None
+        K, E = len(plist), self.episodes_per_task
+        T, N = self.horizon, K * E
+        obs_dim, act_dim = int(self.family.obs_dim), int(self.family.act_dim)
+        first = min(r["last_step"] for r in late) + 1
+        with _num_threads(1), torch.no_grad():
+            stacked = Sampler._stacked_actor(plist)
+            groups = [] if stacked is not None else Sampler._groups(plist, E)
+            obs_buf = torch.zeros(T, N, obs_dim, dtype=torch.float32)
+            act_buf = torch.zeros(T, N, act_dim, dtype=torch.float32)
+            logp_buf = torch.zeros(T, N, dtype=torch.float32)
+            noise = torch.zeros(T, N, act_dim, dtype=torch.float32)
+            if not deterministic:
+                for r in late:
+                    for i in range(r["a"], r["b"]):
+                        gen = torch.Generator().manual_seed(int_seed(call_seed, "noise", i))
+                        noise[:, i * E : (i + 1) * E] = torch.randn(T, E, act_dim, generator=gen)
+            for t in range(first, last + 1):
+                forward(stacked, groups, obs_buf[t], noise[t], act_buf[t], logp_buf[t], K, E)
+        return act_buf, logp_buf
+
+
+_FIELDS = ("obs", "actions", "log_probs", "rewards", "costs", "mask")
+
+
+def _padded(part: np.ndarray, rows: slice, T: int) -> torch.Tensor:
+    """``part[:, rows]`` (``(L, E, ...)``, L ≤ T steps) as a new ``(T, E, ...)`` tensor, zeros
+    after step L."""
+    src = part[:, rows]  # may be read-only (Ray's zero-copy arrays): copied, never wrapped
+    out = torch.zeros((T, *src.shape[1:]), dtype=_TORCH_DTYPES[src.dtype.str])
+    out.numpy()[: src.shape[0]] = src
+    return out
+
+
+_TORCH_DTYPES = {
+    np.dtype(np.float32).str: torch.float32,
+    np.dtype(np.float64).str: torch.float64,
+}
+
+
+def _dedupe(plist: list[Any]) -> tuple[list[Any], list[int]]:
+    """Distinct policies (by identity) and each task's index into them."""
+    seen: dict[int, int] = {}
+    unique: list[Any] = []
+    index = []
+    for pol in plist:
+        if id(pol) not in seen:
+            seen[id(pol)] = len(unique)
+            unique.append(pol)
+        index.append(seen[id(pol)])
+    return unique, index
+
+
+_SIGNAL_ORDER = {"observation": 3, "reward": 1, "cost": 2}
+
+
+def _raise_first_error(results: list[Any]) -> None:
+    """Re-raise a worker's exception: the earliest signal error in the local loop's order
+    (step, then reward < cost < next observation, then task), else the first error."""
+    errors = [r for r in results if isinstance(r, tuple) and r and r[0] == "error"]
+    if not errors:
+        return
+    signals = [e[1] for e in errors if isinstance(e[1], EnvironmentSignalError)]
+    if signals:
+
+        def order(err):
+            step = getattr(err, "step", 0)
+            sig = 0 if step == 0 else _SIGNAL_ORDER.get(getattr(err, "signal", ""), 4)
+            return (step, sig, getattr(err, "task_index", 0))
+
+        raise min(signals, key=order)
+    exc, text = errors[0][1], errors[0][2]
+    if isinstance(exc, BaseException):
+        if not isinstance(exc, (UserError, EnvironmentSignalError)) and text:
+            if hasattr(exc, "add_note"):  # Python >= 3.11
+                exc.add_note(f"in a sampling worker:\n{text}")
+        raise exc
+    raise RuntimeError(f"a sampling worker failed: {exc}\n{text}")

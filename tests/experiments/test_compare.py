@@ -1,0 +1,136 @@
+"""``safemeta compare``: a tiny two-algorithm run through the CLI, resuming after an interruption,
+and the adaptation-rule experiment from one trained meta-policy."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import yaml
+
+from safemeta.cli import main
+from safemeta.meta.maml import MAML
+
+TINY = """
+tasks: point-circle
+task_overrides: {horizon: 40}
+tasks_per_iteration: 2
+episodes_per_task: 3
+policy: {hidden_sizes: [16]}
+checkpoint: {every: 1, keep: 2}
+test: {num_tasks: 2, steps: 2, explore_episodes: 2, eval_episodes: 3}
+per_algo:
+  maml: {adaptation: {lr: 0.05}}
+"""
+
+
+@pytest.fixture()
+def tiny(tmp_path):
+    path = tmp_path / "tiny.yaml"
+    path.write_text(TINY)
+    return path
+
+
+def _args(out, cfg, algos="safe-meta-dual,maml"):
+    return ["compare", "--algos", algos, "--seeds", "1", "--iterations", "2"] + [
+        "--out",
+        str(out),
+        "--config",
+        str(cfg),
+    ]
+
+
+def _snapshot(run):
+    return {
+        "metrics": (run / "metrics.jsonl").read_text(),
+        "meta_test_mtime": (run / "meta_test.json").stat().st_mtime_ns,
+    }
+
+
+def test_compare_resumes_after_interruption_and_skips_finished_runs(
+    tmp_path, tiny, monkeypatch, capsys
+):
+    out = tmp_path / "cmp"
+    original = MAML.iteration
+
+    def interrupted(self, tasks, iteration):
+        if iteration == 1:
+            raise KeyboardInterrupt
+        return original(self, tasks, iteration)
+
+    monkeypatch.setattr(MAML, "iteration", interrupted)
+    assert main(_args(out, tiny)) == 130  # interrupted while training maml
+    dual, maml = out / "safe-meta-dual-s0", out / "maml-s0"
+    assert (dual / "meta_test.json").is_file()
+    assert not (maml / "meta_test.json").exists()
+    lines = (maml / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(x)["iteration"] for x in lines] == [0]
+    first_dual = _snapshot(dual)
+
+    monkeypatch.setattr(MAML, "iteration", original)
+    capsys.readouterr()
+    assert main(_args(out, tiny)) == 0
+    err = capsys.readouterr().err
+    assert "skip    safe-meta-dual-s0" in err and "resume  maml-s0" in err
+    assert _snapshot(dual) == first_dual  # the finished run was not touched
+    lines2 = (maml / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(x)["iteration"] for x in lines2] == [0, 1]
+    assert lines2[0] == lines[0]  # resumed from the checkpoint, not retrained
+
+    report = json.loads((out / "compare.json").read_text())
+    assert report["algos"] == ["safe-meta-dual", "maml"] and report["seeds"] == [0]
+    assert report["reference"] == "safe-meta-dual"
+    for algo in ("safe-meta-dual", "maml"):
+        a = report["algorithms"][algo]
+        assert len(a["reward"]["mean"]) == 3 and len(a["cost_max"]["mean"]) == 3
+        assert a["train_seconds_per_iteration"]["mean"] > 0
+        assert a["test_seconds_per_step"]["mean"] > 0
+    ref = report["algorithms"]["safe-meta-dual"]
+    assert ref["train_seconds_per_iteration"]["relative_to_safe-meta-dual"] == pytest.approx(1.0)
+    assert report["adaptation"]["maml"]["lr"] == 0.05  # per-algorithm override
+    for name in ("report.md", "reward.png", "cost.png", "timing.png"):
+        assert (out / name).is_file(), name
+    text = (out / "report.md").read_text()
+    assert "| safe-meta-dual |" in text and "| maml |" in text
+    # identical budgets: only algo and the per-algorithm sections differ
+    cfgs = [yaml.safe_load((d / "config.yaml").read_text()) for d in (dual, maml)]
+    for c in cfgs:
+        for key in ("algo", "adaptation", "meta"):
+            c.pop(key)
+    assert cfgs[0] == cfgs[1] and cfgs[0]["iterations"] == 2
+
+    # everything finished: a third run skips both and rewrites only the summary
+    snap = _snapshot(maml)
+    assert main(_args(out, tiny)) == 0
+    assert _snapshot(maml) == snap and _snapshot(dual) == first_dual
+
+
+def test_compare_rejects_a_changed_budget_in_the_same_directory(tmp_path, tiny, capsys):
+    out = tmp_path / "cmp"
+    assert main(_args(out, tiny, algos="safe-meta-dual")) == 0
+    capsys.readouterr()
+    args = _args(out, tiny, algos="safe-meta-dual")
+    args[args.index("--iterations") + 1] = "3"
+    assert main(args) == 2
+    assert "different configuration" in capsys.readouterr().err
+    assert main(["compare", "--algos", "safe-meta-dual,nope", "--out", str(out)]) == 2
+    assert main(["compare", "--rules", "dual"]) == 2  # needs --from-run
+
+    # the adaptation-rule experiment from the trained meta-policy
+    run = out / "safe-meta-dual-s0"
+    rules_out = tmp_path / "rules"
+    args = ["compare", "--rules", "dual,cpo,ppo-lagrangian", "--from-run", str(run)]
+    assert main(args + ["--out", str(rules_out)]) == 0
+    summary = json.loads((rules_out / "rules.json").read_text())
+    per = summary["per_rule"]
+    assert set(per) == {"dual", "cpo", "ppo-lagrangian"}
+    for r in per.values():
+        assert len(r["violations"]) == 3
+    # π_0 is the same meta-policy measured on the same episodes for every rule
+    assert len({json.dumps(r["reward_mean"][0]) for r in per.values()}) == 1
+    assert "violations at k=1" in (rules_out / "rules_report.md").read_text()
+    mtime = (rules_out / "rules" / "cpo.json").stat().st_mtime_ns
+    capsys.readouterr()
+    assert main(args + ["--out", str(rules_out)]) == 0
+    assert "skip    rule cpo" in capsys.readouterr().err
+    assert (rules_out / "rules" / "cpo.json").stat().st_mtime_ns == mtime
