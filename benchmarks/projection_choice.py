@@ -30,6 +30,8 @@ def main() -> None:
     ap.add_argument("--tasks", default="point-circle")
     ap.add_argument("--num-tasks", type=int, default=10)
     ap.add_argument("--json", default="benchmarks/results/projection_choice.json")
+    ap.add_argument("--target-kl", type=float, default=0.03)
+    ap.add_argument("--projections", default="natural,kl,likelihood")
     args = ap.parse_args()
     torch.set_num_threads(1)
     family = tasks.make(args.tasks)
@@ -42,8 +44,9 @@ def main() -> None:
     r0 = np.array([float(b.episode_rewards().mean()) for b in base])
     cons = ConstraintSpec.make(family.thresholds)
     out = {"tasks": args.tasks, "num_tasks": args.num_tasks, "projections": {}}
-    for projection in ("natural", "kl", "likelihood"):
-        cfg = DualConfig(projection=projection, coef_mode="tuned")
+    out["target_kl"] = args.target_kl
+    for projection in args.projections.split(","):
+        cfg = DualConfig(projection=projection, coef_mode="tuned", target_kl=args.target_kl)
         t0 = time.perf_counter()
         results = [dual_step(policy, d, cons, cfg) for d in datas]
         seconds = (time.perf_counter() - t0) / len(datas)

@@ -77,13 +77,19 @@ class DualConfig:
     )
     kl_rule: str = option(
         "tilt",
-        "What the KL target of the tuned modes applies to: `tilt` (the non-parametric π_u*) or "
-        "`policy` (also rescale the projected parameter step so that E_ν KL(π_{k+1}‖π_k) ≈ "
-        "target_kl, at most ×max_step_scale, before certification).",
+        "What the KL target of the tuned modes applies to: `tilt` (the non-parametric π_u*; "
+        "the projected step is then ≈ 5–10× smaller) or `policy` (the step itself, "
+        "E_ν KL(π_{k+1}‖π_k) ≈ target_kl as in the paper: the tilt's target is raised once by "
+        "the measured projected/tilt ratio and λ re-tuned). `tilt` is the default by "
+        "measurement: with `policy` the larger steps mispredict costs more, the calibrated "
+        "margin grows, and the quick demo's reward fell over the steps (see the docs).",
         choices=("tilt", "policy"),
     )
-    max_step_scale: float = option(
-        10.0, "Largest factor by which the `policy` KL rule may lengthen the step.", low=1.0
+    max_tilt_kl: float = option(
+        1.0,
+        "Largest KL of the tilt π_u* that the `policy` KL rule may ask for.",
+        low=0.0,
+        low_open=True,
     )
     projection: str = option(
         "natural",
@@ -339,37 +345,24 @@ def dual_step(
     nu_t = torch.as_tensor(nu, dtype=dtype)
     adv_t = torch.as_tensor(prob.advantages, dtype=dtype)
     cadv_t = torch.as_tensor(prob.cost_advantages, dtype=dtype)
-    target = torch.as_tensor(sol.scores / sol.eta, dtype=dtype)
     with torch.no_grad():
         old_mean, old_log_std = policy(data.obs)
-    new = policy.clone()
-    if cfg.projection == "natural":
-        _natural_projection(new, data, nu_t, target, cfg)
-    else:
-        opt = torch.optim.Adam(new.parameters(), lr=cfg.projection_lr)
-    if cfg.projection == "likelihood":
-        weights = torch.as_tensor(
-            prob.sample_weights(sol.multipliers)
-            if sol.status != "recovery"
-            else _recovery_weights(prob, sol),
-            dtype=dtype,
-        )
-    for _ in range(cfg.projection_steps if cfg.projection != "natural" else 0):
-        opt.zero_grad(set_to_none=True)
-        mean, log_std = new(data.obs)
-        if cfg.projection == "kl":
-            logp = gaussian_log_prob(mean, log_std, data.actions)
-            ratio = torch.exp(logp - data.log_probs)
-            kl = gaussian_kl(mean, log_std, old_mean, old_log_std)
-            loss = nu_t @ kl - (nu_t * ratio) @ target
-        else:
-            loss = -(weights @ gaussian_log_prob(mean, log_std, data.actions))
-        loss.backward()
-        opt.step()
-    t2 = time.perf_counter()
-
+    new = _project(policy, data, prob, sol, cfg, nu_t, old_mean, old_log_std)
     if cfg.coef_mode != "fixed" and cfg.kl_rule == "policy":
-        _rescale_to_kl(policy, new, data.obs, nu_t, old_mean, old_log_std, cfg)
+        # The KL rule on the step itself: the Gaussian class captures only part of the tilt, so
+        # the tilt's target is raised by the measured ratio and λ re-tuned once (secant step in
+        # the tilt target), then projected again.
+        kl1 = _mean_kl(new, data.obs, nu_t, old_mean, old_log_std)
+        if kl1 > 0 and abs(kl1 / cfg.target_kl - 1.0) > 0.25:
+            tilt_target = float(np.clip(cfg.target_kl**2 / kl1, cfg.target_kl, cfg.max_tilt_kl))
+            base = dataclasses.replace(
+                prob, kl_coef=1.0, cost_kl_coef=np.full(p, cfg.cost_kl_ratio)
+            )
+            lam, sol = tune_kl_coef(base, tilt_target, cfg.cost_kl_ratio)
+            lam_c = np.full(p, cfg.cost_kl_ratio * lam)
+            prob = dataclasses.replace(prob, kl_coef=lam, cost_kl_coef=lam_c)
+            new = _project(policy, data, prob, sol, cfg, nu_t, old_mean, old_log_std)
+    t2 = time.perf_counter()
 
     # --- certification ----------------------------------------------------------------------
     cert = certify(
@@ -430,20 +423,37 @@ def _natural_projection(new, data, nu_t, target, cfg: DualConfig) -> None:
     set_flat_params(new, flat_params(new) + x)
 
 
-def _rescale_to_kl(policy, new, obs, nu_t, old_mean, old_log_std, cfg: DualConfig) -> None:
-    """Scale θ − φ so that E_ν KL(π_θ ‖ π_k) ≈ target_kl (KL ≈ quadratic in the step length)."""
-    phi = flat_params(policy).detach()
-    delta = flat_params(new).detach() - phi
-    scale = 1.0
-    for _ in range(3):
-        set_flat_params(new, phi + scale * delta)
-        with torch.no_grad():
-            mean, log_std = new(obs)
-            kl = float(nu_t @ gaussian_kl(mean, log_std, old_mean, old_log_std))
-        if kl <= 0.0 or abs(kl / cfg.target_kl - 1.0) < 0.1:
-            break
-        scale = min(scale * float(np.sqrt(cfg.target_kl / kl)), cfg.max_step_scale)
-    set_flat_params(new, phi + scale * delta)
+def _mean_kl(new, obs, nu_t, old_mean, old_log_std) -> float:
+    with torch.no_grad():
+        mean, log_std = new(obs)
+        return float(nu_t @ gaussian_kl(mean, log_std, old_mean, old_log_std))
+
+
+def _project(policy, data, prob, sol, cfg: DualConfig, nu_t, old_mean, old_log_std):
+    """π_θ ≈ π_{u*} in the policy class, θ starting at φ (step 3 of the module docstring)."""
+    dtype = data.obs.dtype
+    target = torch.as_tensor(sol.scores / sol.eta, dtype=dtype)
+    new = policy.clone()
+    if cfg.projection == "natural":
+        _natural_projection(new, data, nu_t, target, cfg)
+        return new
+    opt = torch.optim.Adam(new.parameters(), lr=cfg.projection_lr)
+    if cfg.projection == "likelihood":
+        w = prob.sample_weights(sol.multipliers) if sol.status != "recovery" else None
+        weights = torch.as_tensor(w if w is not None else _recovery_weights(prob, sol), dtype=dtype)
+    for _ in range(cfg.projection_steps):
+        opt.zero_grad(set_to_none=True)
+        mean, log_std = new(data.obs)
+        if cfg.projection == "kl":
+            logp = gaussian_log_prob(mean, log_std, data.actions)
+            ratio = torch.exp(logp - data.log_probs)
+            kl = gaussian_kl(mean, log_std, old_mean, old_log_std)
+            loss = nu_t @ kl - (nu_t * ratio) @ target
+        else:
+            loss = -(weights @ gaussian_log_prob(mean, log_std, data.actions))
+        loss.backward()
+        opt.step()
+    return new
 
 
 def _recovery_weights(prob: DualProblem, sol: DualSolution) -> np.ndarray:
