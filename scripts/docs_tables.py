@@ -215,7 +215,7 @@ def cmd_delta() -> None:
         "`certified`: λ = λ̄, λ_c = λ̄_c recomputed at every step; "
         "`certified λ_c, λ = 1`: λ_c = λ̄_c at every step (one-step safety holds) with a fixed "
         "λ = 1 (monotonicity is not certified); `tuned`: λ = λ_c with E_ν KL ≈ 0.03 per step. "
-        "\"Gap closed\" is the mean of (J(π_K) − J(π_0)) / (J*(d) − J(π_0)) with J*(d) the "
+        '"Gap closed" is the mean of (J(π_K) − J(π_0)) / (J*(d) − J(π_0)) with J*(d) the '
         "constrained optimum at the strict threshold (LP); it can pass 100% when δ > 0. "
         "Safe means J_c ≤ d + 1e-9, as in `verify-tabular`."
     )
@@ -527,6 +527,7 @@ def cmd_continuous(seeds=(0, 1), num_tasks: int = 20) -> None:
             ]
         )
     k = len(next(iter(results.values()))[0]["steps"]) - 1
+    budget = demo_config("point-circle", quick=True, seed=0)
     table = _md_table(
         [
             "adaptation at meta-test",
@@ -541,17 +542,18 @@ def cmd_continuous(seeds=(0, 1), num_tasks: int = 20) -> None:
     )
     notes = (
         f"`point-circle` (d = 10). For each seed in {list(seeds)}, one meta-policy trained with "
-        "the budget of `safemeta demo --quick` (15 meta-iterations × 10 tasks × 10 episodes, "
+        f"the budget of `safemeta demo --quick` ({budget.iterations} meta-iterations × "
+        f"{budget.tasks_per_iteration} tasks × {budget.episodes_per_task} episodes, "
         "default adaptation: calibrated, KL 0.03, δ = 0), then meta-tested from the same "
         f"checkpoint on {num_tasks} held-out tasks, K = {k} steps, each π_k measured on 50 "
         "episodes of the stochastic policy, adapting from 10, with the adaptation options of "
         "the row (the calibrated margin is the one learned in training). Reward and KL are "
-        "means over seeds and tasks; \"largest cost / d\" is the maximum over seeds, tasks "
+        'means over seeds and tasks; "largest cost / d" is the maximum over seeds, tasks '
         "and steps k ≥ 0; the task-step columns count (task, k ≥ 1) pairs whose measured "
         "cost exceeds d (or d + δ), over all seeds. δ is in cost units (d = 10). "
         "`kl_rule policy` rescales the projected step so that the *policy's* KL, not the "
-        "non-parametric tilt's, meets the target before certification. A small budget: far below the paper's 300–500 "
-        "meta-iterations."
+        "non-parametric tilt's, meets the target before certification. A small budget: far "
+        "below the paper's 300–500 meta-iterations."
     )
     raw_all = {"seeds": list(seeds), "num_tasks": num_tasks, "variants": raw}
     if train_seconds:

@@ -107,7 +107,7 @@ def _options_table(parser: argparse.ArgumentParser) -> list[str]:
 #: constant without an entry fails the generation, so a new code cannot go undocumented).
 EXIT_MEANINGS = {
     "EXIT_OK": "success",
-    "EXIT_CHECK_FAILED": "reserved for \"the command finished but a check it reports failed\"; "
+    "EXIT_CHECK_FAILED": 'reserved for "the command finished but a check it reports failed"; '
     "also Python's own code for an uncaught exception (a traceback: a bug)",
     "EXIT_USER_ERROR": "user error: a bad flag, config key, task family or file, or a missing "
     "optional extra; one line `safemeta: error: ...` on stderr, never a traceback (also: no "

@@ -198,7 +198,8 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
     try:
         data = yaml.safe_load(path.read_text(encoding="utf-8"))
     except yaml.YAMLError as exc:
-        raise ConfigError(f"config file '{path}' is not valid YAML: {exc}") from exc
+        detail = " ".join(str(exc).split())  # one line: YAML's messages span several
+        raise ConfigError(f"config file '{path}' is not valid YAML: {detail}") from exc
     if data is None:
         return {}
     if not isinstance(data, dict):

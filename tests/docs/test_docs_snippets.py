@@ -22,10 +22,12 @@ def test_skips_give_a_reason(page):
             assert block.argument and "/" not in block.argument, block.where()
 
 
-@pytest.mark.parametrize("page", [p for p in PAGES if p.startswith("tutorials/")])
+@pytest.mark.parametrize(
+    "page", [p for p in PAGES if p.startswith("tutorials/") and p != "tutorials/index.md"]
+)
 def test_every_tutorial_runs_code(page):
     if not any(b.runs for b in blocks(page)):
-        pytest.skip(f"{page} has no executable snippet (a stub for a planned feature)")
+        pytest.fail(f"{page} runs no code: add an executed snippet (or a test elsewhere)")
 
 
 @pytest.mark.parametrize("page", PAGES)

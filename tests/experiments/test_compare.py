@@ -134,3 +134,68 @@ def test_compare_rejects_a_changed_budget_in_the_same_directory(tmp_path, tiny, 
     assert main(args + ["--out", str(rules_out)]) == 0
     assert "skip    rule cpo" in capsys.readouterr().err
     assert (rules_out / "rules" / "cpo.json").stat().st_mtime_ns == mtime
+
+
+def test_one_compare_per_directory(tmp_path):
+    from safemeta.errors import UserError
+    from safemeta.experiments.compare import _lock
+
+    with _lock(tmp_path):
+        with pytest.raises(UserError, match="another safemeta compare"):
+            with _lock(tmp_path):
+                pass
+    assert not (tmp_path / ".compare.lock").exists()
+    (tmp_path / ".compare.lock").write_text("999999999")  # a killed compare's stale lock
+    with _lock(tmp_path):
+        pass
+
+
+def test_bench_algorithms_command(tmp_path, monkeypatch, capsys):
+    from safemeta.experiments import bench_algorithms as ba
+
+    canned = {
+        "tasks": "point-circle",
+        "meta_iteration_seconds": {"safe-meta-dual": 1.0, "maml": 4.0, "meta-cpo": 5.0},
+        "adaptation_step_seconds": {"dual": 0.3, "cpo": 0.5},
+    }
+    assert ba.ratios(canned) == pytest.approx(
+        {"safe-meta-dual/meta-cpo": 0.2, "safe-meta-dual/maml": 0.25, "dual/cpo": 0.6}
+    )
+    monkeypatch.setattr(ba, "bench_algorithms", lambda tasks, quick: {**canned, "tasks": tasks})
+    path = tmp_path / "bench.json"
+    args = ["bench", "--suite", "algorithms", "--tasks", "car-circle-hazard", "--json", str(path)]
+    assert main(args) == 0
+    assert json.loads(path.read_text())["tasks"] == "car-circle-hazard"
+    out = capsys.readouterr().out
+    assert "dual/cpo" in out and "NOT met" in out and "0.200" in out
+
+
+def test_compare_configs_share_one_budget(tmp_path):
+    from safemeta.errors import ConfigError, UserError
+    from safemeta.experiments.compare import SMALL_BUDGET, compare_configs
+
+    cfgs = compare_configs("point-circle", ["safe-meta-dual", "meta-cpo"], 2, steps=4)
+    assert sorted(cfgs) == [
+        ("meta-cpo", 0),
+        ("meta-cpo", 1),
+        ("safe-meta-dual", 0),
+        ("safe-meta-dual", 1),
+    ]
+    for (algo, seed), c in cfgs.items():
+        assert (c.algo, c.seed, c.test.steps) == (algo, seed, 4)
+        assert c.iterations == SMALL_BUDGET["iterations"]
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("adaptation: {lr: 0.1}\n")
+    with pytest.raises(ConfigError, match="per_algo"):
+        compare_configs(None, ["maml"], 1, config_file=str(bad))
+    bad.write_text("per_algo: {mamll: {adaptation: {lr: 0.1}}}\n")
+    with pytest.raises(ConfigError, match="unknown algorithm"):
+        compare_configs(None, ["maml"], 1, config_file=str(bad))
+    bad.write_text("per_algo: {maml: {iterations: 3}}\n")
+    with pytest.raises(ConfigError, match="identical"):
+        compare_configs(None, ["maml"], 1, config_file=str(bad))
+    bad.write_text("per_algo: {maml: {adaptation: {coef_mode: tuned}}}\n")
+    with pytest.raises(ConfigError, match="adaptation"):
+        compare_configs(None, ["maml"], 1, config_file=str(bad))
+    with pytest.raises(UserError, match="twice"):
+        compare_configs(None, ["maml", "maml"], 1)

@@ -14,11 +14,12 @@ the step solves the CPO sub-problem
 
 With v = H⁻¹g, W = H⁻¹B (conjugate gradient on Fisher-vector products), q = gᵀv, r = Bᵀv,
 S = BᵀW, its Lagrange dual is  max_{λ>0, ν≥0}  −(q − 2νᵀr + νᵀSν)/(2λ) + νᵀc − λδ_KL, and
-x* = (v − Wν*)/λ*. For one constraint the dual is solved analytically (Achiam et al., appendix
-10.2; derived again here in this sign convention: ν*(λ) = max(0, (λc + r)/s), then the best of the
-two branches λ_a = √(A/B'), λ_b = √(q/(2δ_KL)) projected onto their intervals, with
+x* = (v − Wν*)/λ*. For one constraint the dual is solved analytically (the paper's analytic
+solution, derived again here in this sign convention: ν*(λ) = max(0, (λc + r)/s), then the best
+of the two branches λ_a = √(A/B'), λ_b = √(q/(2δ_KL)) projected onto their intervals, with
 A = q − r²/s, B' = 2δ_KL − c²/s); for p > 1, λ is eliminated (λ = √(Q(ν)/(2δ_KL))) and the concave
-dual −√(2δ_KL Q(ν)) + νᵀc is maximised over ν ≥ 0 by L-BFGS-B (scipy). When no x in the trust
+dual −√(2δ_KL Q(ν)) + νᵀc is maximised over ν ≥ 0 by L-BFGS-B (scipy), then polished exactly on
+its active set A (λ² = (q − r_AᵀS_AA⁻¹r_A)/(2δ_KL − c_AᵀS_AA⁻¹c_A)). When no x in the trust
 region satisfies the linearised constraints (p = 1: c > 0 and c²/s > 2δ_KL; p > 1: the minimum of
 ½xᵀHx on the linearised feasible set, a p-variable QP, exceeds δ_KL) the step is CPO's **recovery**
 step x = −√(2δ_KL / b_recᵀH⁻¹b_rec) H⁻¹ b_rec with b_rec = Σ_{i: c_i > 0} b_i (the sum of the
@@ -26,14 +27,16 @@ violated costs' gradients; Achiam et al. give p = 1 only).
 
 A backtracking line search then tries θ_k + β^j x: a trial is accepted when E_w KL(π_k ‖ π_θ) ≤
 δ_KL and the surrogate costs stay ≤ max(limit, C_i(θ_k)) (the paper's "no increase beyond the
-slack"), and — except in recovery, where the violated surrogate costs must decrease — the
-objective surrogate improves. If no trial passes, π_k is kept (outcome ``rejected``).
+slack"), and — when π_k is feasible — the objective surrogate improves (in recovery the
+violated surrogate costs must decrease instead). If no trial passes, π_k is kept (outcome
+``rejected``).
 
 Departures from the paper: the surrogates use the shared estimator's GAE advantages, centred
 under the sample weights, and the finite-horizon factor h instead of 1/(1−γ); the Fisher matrix is
-estimated on an evenly spaced subsample of states (as ``dual``'s natural projection); the p > 1
-dual and the recovery step for several violated constraints are this library's (the paper
-treats one constraint in its experiments).
+estimated on an evenly spaced subsample of states (as ``dual``'s natural projection); the
+recovery step for several violated constraints (the sum of their gradients) and the degenerate
+``vertex`` case (g in the cone of the active constraints' gradients, where x* = (v − Wν*)/λ* is
+0/0) are this library's choices; the paper's experiments use one constraint.
 """
 
 from __future__ import annotations
@@ -87,7 +90,7 @@ class CPOConfig:
         0.8, "β: shrink factor per backtrack.", low=0.0, high=1.0, low_open=True, high_open=True
     )
     require_improvement: bool = option(
-        True, "The line search also asks that the objective surrogate improve (not in recovery)."
+        True, "The line search also asks that the objective surrogate improve (when π_k is safe)."
     )
     cost_estimate: str = option(
         "mean",
@@ -496,6 +499,9 @@ def cpo_accept(direction: CPODirection, cfg: CPOConfig):
     rec = direction.solution.case == "recovery"
     violated = direction.excess > 0
     cost_cap = np.maximum(direction.limits, direction.costs)
+    # improvement is asked only when π_k is feasible: from an infeasible start the step may
+    # have to give up reward to restore the constraints (Achiam et al.'s line search)
+    improve = cfg.require_improvement and not np.any(violated)
 
     def accept(d) -> bool:
         if not (math.isfinite(d.kl_old_new) and d.kl_old_new <= cfg.max_kl):
@@ -504,7 +510,7 @@ def cpo_accept(direction: CPODirection, cfg: CPOConfig):
             return bool(np.sum(d.costs[violated]) < np.sum(direction.costs[violated]))
         if not np.all(d.costs <= cost_cap + 1e-12):
             return False
-        return d.objective > 0.0 or not cfg.require_improvement
+        return d.objective > 0.0 or not improve
 
     return accept
 

@@ -36,6 +36,8 @@ when the command is re-run with the same settings.
 
 from __future__ import annotations
 
+import contextlib
+import os
 import statistics
 import sys
 import time
@@ -153,6 +155,37 @@ def _finished(run_dir: Path, steps: int) -> bool:
     except (OSError, ValueError):
         return False
     return len(result.get("steps", [])) == steps + 1
+
+
+@contextlib.contextmanager
+def _lock(out: Path):
+    """One ``compare`` at a time per directory: ``DIR/.compare.lock`` holds the owner's pid."""
+    path = out / ".compare.lock"
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            break
+        except FileExistsError:
+            try:
+                pid = int(path.read_text().strip() or 0)
+                os.kill(pid, 0)
+            except (ValueError, ProcessLookupError, FileNotFoundError):
+                path.unlink(missing_ok=True)  # a stale lock of a killed compare
+                continue
+            except PermissionError:
+                pass
+            raise UserError(
+                f"another safemeta compare (pid {pid}) is writing to '{out}'; wait for it or "
+                "use another --out"
+            ) from None
+    else:  # pragma: no cover - the stale lock reappeared at once
+        raise UserError(f"cannot lock '{out}'; remove {path} if no compare is running")
+    with os.fdopen(fd, "w") as f:
+        f.write(str(os.getpid()))
+    try:
+        yield
+    finally:
+        path.unlink(missing_ok=True)
 
 
 def ensure_run(config: TrainConfig, run_dir: Path, log=print) -> str:
@@ -340,8 +373,9 @@ def compare_algorithms(
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     status = {}
-    for (algo, seed), config in configs.items():
-        status[f"{algo}-s{seed}"] = ensure_run(config, run_dir_for(out, algo, seed), log)
+    with _lock(out):
+        for (algo, seed), config in configs.items():
+            status[f"{algo}-s{seed}"] = ensure_run(config, run_dir_for(out, algo, seed), log)
     results: dict[str, list[dict]] = {}
     run_dirs: dict[str, list[Path]] = {}
     for algo, seed in configs:

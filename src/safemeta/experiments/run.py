@@ -25,7 +25,7 @@ import numpy as np
 
 from safemeta._io import append_jsonl, atomic_write_bytes, atomic_write_json, atomic_write_text
 from safemeta.config import dump_yaml, from_dict, load_yaml, merge, to_dict
-from safemeta.errors import ConfigError, UserError, require
+from safemeta.errors import ConfigError, MissingExtraError, UserError, require
 from safemeta.experiments.config import TrainConfig
 from safemeta.seeding import int_seed
 
@@ -64,8 +64,20 @@ def make_family(config: TrainConfig):
             raise ConfigError(f"config key 'task_family' is invalid: {exc}") from exc
     try:
         return tasks.make(config.tasks, **config.task_overrides)
-    except UserError:
-        raise
+    except UserError as exc:
+        if (
+            not config.task_overrides
+            or isinstance(exc, MissingExtraError)
+            or str(exc).startswith(("unknown task family", "config key"))
+        ):
+            raise
+        import re
+
+        named = [
+            k for k in config.task_overrides if re.search(rf"\b{re.escape(str(k))}\b", str(exc))
+        ]
+        key = f"task_overrides.{named[0]}" if len(named) == 1 else "task_overrides"
+        raise ConfigError(f"config key '{key}': {exc}") from exc
     except (TypeError, ValueError, KeyError, AttributeError, OverflowError) as exc:
         raise ConfigError(
             f"config key 'task_overrides' ({config.task_overrides}) was rejected by task "

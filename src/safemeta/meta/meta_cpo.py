@@ -24,7 +24,7 @@ KKT conditions R(z, φ) = 0 in z = (x, ν_A, λ) are
 
 (a = 1, m = 0; in recovery a = 0, m = the violated-constraint indicator and A = ∅). Then
 vᵀ∂x/∂φ = −yᵀ ∂R/∂φ with Mᵀy = (v, 0, 0), M = ∂R/∂z. With C = [B_A, Hx] (so H⁻¹C = [W_A, x]),
-the block solve is (CᵀH⁻¹C) y₂ = CᵀH⁻¹v = (W_Aᵀv, xᵀv) (a p+1 system) and
+the block solve is (CᵀH⁻¹C) y₂ = CᵀH⁻¹v = (W_Aᵀv, xᵀv) (an |A|+1 system) and
 y₁ = (W_A y₂ₐ + x y₂ᵦ − H⁻¹v)/λ (one more conjugate-gradient solve). The contraction −yᵀ∂R/∂φ is
 the gradient of the scalar Ψ(φ) = y₁·∇P(φ) + x·∇Q(φ) + Q(φ) + uᵀH(φ)x with P = aL − (m + ν)ᵀC,
 Q = y₂ₐᵀC_A, u = −λy₁ + ½y₂ᵦx: Hessian-vector products of the surrogates and, for the Fisher
@@ -198,6 +198,7 @@ class MetaCPO(BaselineLearner):
         t = time.perf_counter()
         grad = meta_cpo_gradient(self.policy, datas, dirns, adapted, datas2, cfg.cg_iters)
         timings["meta_gradient_seconds"] = time.perf_counter() - t
+        t = time.perf_counter()
         step, case = self._outer_step(datas, dirns, grad)
         timings["update_seconds"] += time.perf_counter() - t
         infos = [_InnerInfo(_kl(self.policy, a, d)) for a, d in zip(adapted, datas)]
