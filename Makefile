@@ -5,14 +5,14 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.safemeta-installed
 
-.PHONY: demo demo-quick test test-slow lint format bench clean
+.PHONY: demo demo-quick test test-slow lint format bench docs clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	# The CPU build of torch, pinned, so that no multi-GB CUDA build is ever pulled.
 	$(BIN)/python -m pip install --quiet torch==2.13.0
-	$(BIN)/python -m pip install --quiet -e '.[all,dev]'
+	$(BIN)/python -m pip install --quiet -e '.[all,dev,docs]'
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -35,8 +35,12 @@ test: lint
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 -m slow
 
+docs: $(STAMP)
+	$(BIN)/python scripts/gen_docs.py --check
+	$(BIN)/mkdocs build --strict
+
 bench: $(STAMP)
 	$(BIN)/safemeta bench --json benchmarks/results/bench.json
 
 clean:
-	rm -rf $(VENV) build dist .pytest_cache .ruff_cache
+	rm -rf $(VENV) build dist site .pytest_cache .ruff_cache

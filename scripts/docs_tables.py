@@ -551,8 +551,8 @@ def cmd_continuous(seeds=(0, 1), num_tasks: int = 20) -> None:
         'means over seeds and tasks; "largest cost / d" is the maximum over seeds, tasks '
         "and steps k ≥ 0; the task-step columns count (task, k ≥ 1) pairs whose measured "
         "cost exceeds d (or d + δ), over all seeds. δ is in cost units (d = 10). "
-        "`kl_rule policy` rescales the projected step so that the *policy's* KL, not the "
-        "non-parametric tilt's, meets the target before certification. A small budget: far "
+        "With `kl_rule policy` the KL target applies to the step of the policy itself, "
+        "E_ν KL(π_{k+1} ‖ π_k), instead of the non-parametric tilt π_{u*}. A small budget: far "
         "below the paper's 300–500 meta-iterations."
     )
     raw_all = {"seeds": list(seeds), "num_tasks": num_tasks, "variants": raw}

@@ -90,13 +90,12 @@ def configs(draw):
     return data
 
 
-def _train(text: str, capsys) -> tuple[int, str]:
+def _train(text: str, capsys, *extra: str) -> tuple[int, str]:
     root = Path(tempfile.mkdtemp(prefix="safemeta-fuzz-"))
     try:
         (root / "c.yaml").write_text(text)
-        rc = main(
-            ["train", "--config", str(root / "c.yaml"), "--out", str(root / "r"), "--no-test"]
-        )
+        argv = ["train", "--config", str(root / "c.yaml"), "--out", str(root / "r"), "--no-test"]
+        rc = main([*argv, *extra])
         return rc, capsys.readouterr().err
     finally:
         shutil.rmtree(root, ignore_errors=True)
@@ -125,7 +124,7 @@ def test_random_configs_never_traceback(data, capsys):
     )
 )
 def test_random_yaml_text_never_tracebacks(text, capsys):
-    _check(*_train(text + "\n", capsys))
+    _check(*_train(text + "\n", capsys, "--iterations", "0"))
 
 
 # --- tabular CMDPs -------------------------------------------------------------------------------

@@ -135,8 +135,9 @@ def add_commands(sub, *, positive_int, nonneg_int) -> None:
     p.add_argument(
         "--suite",
         default="core",
-        choices=["core", "envs", "adaptation", "scaling", "algorithms"],
-        help="which benchmarks (scaling: sampler back-ends against workers and tasks; "
+        choices=["core", "envs", "adaptation", "demo", "scaling", "algorithms"],
+        help="which benchmarks (core: envs + adaptation; demo: wall time of `safemeta demo`; "
+        "scaling: sampler back-ends against workers and tasks; "
         "algorithms: meta-iteration and adaptation-step times of every algorithm and rule)",
     )
     p.add_argument("--tasks", default="point-circle", metavar="FAMILY", help="task family")
