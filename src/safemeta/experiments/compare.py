@@ -301,15 +301,18 @@ def plot_timing(summary: dict[str, Any], out_dir: Path) -> Path:
         means = [summary["algorithms"][a][key]["mean"] / base for a in algos]
         stds = [summary["algorithms"][a][key]["std"] / base for a in algos]
         bars = ax.bar(algos, means, yerr=stds, capsize=3, color="C0", alpha=0.8)
-        for bar, a in zip(bars, algos):
+        for bar, a, sd in zip(bars, algos, stds):
             absolute = summary["algorithms"][a][key]["mean"]
             ax.annotate(
-                f"{absolute:.2g}s",
-                (bar.get_x() + bar.get_width() / 2, bar.get_height()),
+                f"{absolute:.2f} s",
+                (bar.get_x() + bar.get_width() / 2, bar.get_height() + sd),
+                xytext=(0, 3),
+                textcoords="offset points",
                 ha="center",
                 va="bottom",
                 fontsize=7,
             )
+        ax.margins(y=0.12)
         ax.axhline(1.0, color="k", linestyle="--", linewidth=0.8)
         ax.set_title(title, fontsize=9)
         ax.set_ylabel(f"relative to {ref}")
@@ -409,7 +412,7 @@ def compare_algorithms(
         "budget": budget,
         "adaptation": {a: to_dict(c.rule_config()) for (a, _), c in configs.items()},
         "runs": status,
-        "wall_seconds": time.perf_counter() - t0,
+        "wall_seconds_this_invocation": time.perf_counter() - t0,
         **summary,
     }
     atomic_write_json(out / "compare.json", result)

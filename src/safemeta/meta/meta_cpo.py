@@ -32,13 +32,17 @@ term, a third derivative of the KL, all by autograd (:func:`fisher_bilinear`). T
 ``vertex`` case uses the KKT conditions of min ½xᵀHx s.t. B_Aᵀx + c_A = 0 instead.
 
 Departures from the paper: Meta-CPO differentiates the CPO step with a differentiable convex
-layer (cvxpylayers); here the same derivative comes from implicit differentiation (exact for the
-sub-problem that is solved; with truncated conjugate gradient the sub-problem itself is solved
-approximately, and the derivative is that of the approximate solution's KKT system). The inner
-step during meta-training is the sub-problem's solution without the line search (a line search is
-not differentiable); meta-test adaptation is the full ``cpo`` rule with its line search. The
-meta-policy's half-space uses the mean over the training tasks and the shared margin. Like MAML,
-the dependence of the sampled data on φ is ignored.
+layer (cvxpylayers); its public code (Mgineer117/Meta-CPO) poses the sub-problem over all policy
+parameters with a Euclidean trust region ½‖x‖² ≤ δ, which a conic solver then handles at a cost
+that grows quickly with the parameter count. Here the sub-problem keeps CPO's Fisher metric and
+its derivative comes from implicit differentiation (exact for the sub-problem that is solved; with
+truncated conjugate gradient the sub-problem itself is solved approximately, and the derivative
+is that of the approximate solution's KKT system): a much faster Meta-CPO than the paper timed.
+The inner step during meta-training is the sub-problem's solution without the line search (a
+line search is not differentiable); meta-test adaptation is the full ``cpo`` rule with its line
+search. The meta-policy's half-space uses the mean over the training tasks and the shared margin
+and, as the rest, the Fisher metric (the public code projects in the Euclidean metric). Like
+MAML, the dependence of the sampled data on φ is ignored.
 """
 
 from __future__ import annotations
