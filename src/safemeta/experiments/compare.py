@@ -390,7 +390,7 @@ def compare_algorithms(
     from safemeta.experiments.run import make_family
 
     family = make_family(first)
-    thresholds = list(np.asarray(family.thresholds, dtype=np.float64))
+    thresholds = [float(x) for x in np.asarray(family.thresholds, dtype=np.float64)]
     figures: list[Path] = []
     try:
         from safemeta.experiments.report import plot_meta_test
@@ -560,7 +560,7 @@ def compare_rules(
         result["settings"] = {**settings, "options": rule_cfgs.get(rule) or {}}
         atomic_write_json(path, result)
         results[rule] = result
-    thresholds = list(np.asarray(family.thresholds, dtype=np.float64))
+    thresholds = [float(x) for x in np.asarray(family.thresholds, dtype=np.float64)]
     table = format_rules_table(results, thresholds)
     figures: list[Path] = []
     try:
