@@ -89,6 +89,7 @@ nav:
           - safemeta.experiments: reference/api/experiments.md
           - Utilities: reference/api/utilities.md
   - Limits and caveats: limits.md
+  - Running on a Ray cluster (guide): ray.md
   - Design: design.md
   - The exact tabular core: tabular.md
   - Writing these docs: contributing-docs.md
