@@ -357,3 +357,18 @@ def test_ray_backend_reports_nan(ray_cluster):
     finally:
         rs.close()
     assert (e.value.task_index, e.value.step, e.value.signal) == (1, 2, "reward")
+
+
+def test_docs_ray_page_python_snippets_run(tmp_path, monkeypatch):
+    """docs/ray.md's runnable Python blocks (the docs snippet runner leaves this page to us)."""
+    import re
+
+    page = Path(__file__).resolve().parents[2] / "docs" / "ray.md"
+    text = page.read_text(encoding="utf-8")
+    blocks = re.findall(r"(<!-- snippet: skip[^\n]*-->\n)?```python\n(.*?)```", text, re.S)
+    runnable = [code for skip, code in blocks if not skip]
+    assert runnable, "docs/ray.md should show a runnable example"
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {}
+    for code in runnable:
+        exec(compile(code, str(page), "exec"), namespace)  # noqa: S102 - our own docs

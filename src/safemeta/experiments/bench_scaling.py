@@ -6,8 +6,8 @@
 - ``env_steps_per_second[family][workers]``: agent-steps per second of wall time of whole
   ``sample`` calls (one meta-policy, ``tasks`` tasks × ``episodes_per_task`` episodes × the
   horizon), median over ``repeats`` calls after a warm-up call that builds the environments,
-  for 1 and 2 workers (``local`` has none: reported under ``"1"``) on ``humanoid-dir`` and
-  ``half-cheetah-vel``;
+  for 1 and 2 workers (``local`` has none: reported under ``"1"``) on ``humanoid-dir`` (without
+  early termination, see :data:`OVERRIDES`) and ``half-cheetah-vel``;
 - ``speedup_2_workers[family]``: the 2-worker rate over the 1-worker rate of the same back-end,
   and ``speedup_vs_local[family]``: the 2-worker rate over the local sampler's;
 - ``seconds_by_tasks[family][K]``: seconds per call for K = 2, 4, 8 tasks (2 workers), with a
@@ -27,6 +27,10 @@ import time
 from typing import Any
 
 FAMILIES = ("humanoid-dir", "half-cheetah-vel")
+#: Family overrides: the humanoid of a random policy falls within about 20 steps, which would
+#: make every call a few hundred steps of start-up overhead; without the early termination
+#: every episode runs the full horizon (the simulation cost per step is the same).
+OVERRIDES = {"humanoid-dir": {"env_kwargs": {"terminate_when_unhealthy": False}}}
 TASK_COUNTS = (2, 4, 8)
 WORKER_COUNTS = (1, 2)
 
@@ -92,7 +96,7 @@ def _bench_backend(backend: str, s: dict[str, int]) -> dict[str, Any]:
         "seconds_by_tasks": {},
     }
     for name in FAMILIES:
-        family = task_api.make(name, horizon=s["horizon"])
+        family = task_api.make(name, horizon=s["horizon"], **OVERRIDES.get(name, {}))
         policy = _policy(family)
         tasks = family.sample_train(max(s["tasks"], max(TASK_COUNTS)), seed=0)
         rates: dict[str, float] = {}
@@ -139,7 +143,12 @@ def bench_scaling(quick: bool = False) -> dict[str, Any]:
     s = _settings(quick)
     result: dict[str, Any] = {
         "suite": "scaling",
-        "settings": {**s, "families": list(FAMILIES), "task_counts": list(TASK_COUNTS)},
+        "settings": {
+            **s,
+            "families": list(FAMILIES),
+            "family_overrides": OVERRIDES,
+            "task_counts": list(TASK_COUNTS),
+        },
         "machine": {**_machine(), "load_average_before": list(os.getloadavg())},
         "backends": {},
     }

@@ -60,7 +60,8 @@ def _sampler_overrides(args) -> dict:
 
 
 def _run_errors(func):
-    """Report a failed run as one line with its exit code (see the module docstring)."""
+    """Report a failed run as one line with its exit code (see the module docstring); user
+    errors too (exit 2), whose messages may quote values holding line breaks."""
     import functools
 
     @functools.wraps(func)
@@ -80,6 +81,8 @@ def _run_errors(func):
             return report("infeasible (Assumption 1 fails)", exc, EXIT_INFEASIBLE)
         except WorkerError as exc:
             return report("sampling worker failed", exc, EXIT_WORKER_FAILED)
+        except UserError as exc:  # as the CLI does, but always on one line
+            return report("error", exc, 2)
 
     return wrapper
 
