@@ -2,8 +2,10 @@
 
 Every command is a thin shell around the Python API. User errors (bad flags, bad configs, unknown
 task families, missing optional extras) print one line ``safemeta: error: ...`` on stderr and exit
-with code 2, never a traceback. Exit codes: 0 success, 1 the run finished but a check it reports
-failed (documented per command), 2 user error, 130 interrupted (Ctrl-C, after saving).
+with code 2, never a traceback. Exit codes: 0 success, 2 user error, 3 an environment returned
+NaN or inf (task, step and signal named), 4 no safe policy was found (the paper's Assumption 1
+appears to fail), 5 a sampling worker died twice on the same tasks, 130 interrupted (Ctrl-C,
+after saving a checkpoint).
 """
 
 from __future__ import annotations
