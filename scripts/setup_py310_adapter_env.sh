@@ -42,7 +42,7 @@ echo "*" > "$VENV/.gitignore"
 "$VENV/bin/python" -m pip install --quiet --upgrade pip
 # safety-gymnasium 1.0.0 pins gymnasium 0.28.1, mujoco 2.3.3 and (through gymnasium-robotics
 # 1.2.2) numpy < 1.24, so numpy 1.23.5 is installed.
-"$VENV/bin/python" -m pip install --quiet "safety-gymnasium==1.0.0" "numpy<2" pytest
+"$VENV/bin/python" -m pip install --quiet "safety-gymnasium==1.0.0" "numpy<2" pytest pytest-timeout
 # safemeta with no extras: only its core dependencies, never torch. If pyproject.toml asks for
 # numpy >= 1.24, pip reports a "dependency conflict" with numpy 1.23.5 here; the adapter, the task
 # layer and their tests work with it (checked by the adapter test).
