@@ -15,8 +15,36 @@ from typing import Any
 
 import numpy as np
 
+from safemeta.config import option
 from safemeta.errors import UserError
 from safemeta.rollouts.estimate import AdaptationBatch
+
+
+# --- options shared by the rules' configs ------------------------------------------------------
+def cost_estimate_option():
+    """Config field: how Ĵ_c(π_k) is estimated from the batch (see :func:`cost_estimate`)."""
+    return option(
+        "mean",
+        "Ĵ_c(π_k): `mean` over episodes or `ucb` (one-sided upper confidence bound).",
+        choices=("mean", "ucb"),
+    )
+
+
+def ucb_confidence_option():
+    """Config field: the confidence level of the `ucb` cost estimate."""
+    return option(
+        0.9, "Confidence level of the `ucb` cost estimate.", low=0.5, high=1.0, high_open=True
+    )
+
+
+def visitation_option():
+    """Config field: the base measure of the samples (see :func:`visitation_weights`)."""
+    return option(
+        "discounted",
+        "Base measure of the samples: `discounted` (γ^t, the ν of the theory) or `uniform`.",
+        choices=("discounted", "uniform"),
+    )
+
 
 # The input of every rule is the shared estimator's per-task bundle.
 AdaptationData = AdaptationBatch

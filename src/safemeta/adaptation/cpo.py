@@ -53,8 +53,11 @@ from safemeta.adaptation.base import (
     AdaptationData,
     ConstraintSpec,
     cost_estimate,
+    cost_estimate_option,
     horizon_factor,
     register_rule,
+    ucb_confidence_option,
+    visitation_option,
 )
 from safemeta.adaptation.pg import (
     centred_advantages,
@@ -92,19 +95,9 @@ class CPOConfig:
     require_improvement: bool = option(
         True, "The line search also asks that the objective surrogate improve (when π_k is safe)."
     )
-    cost_estimate: str = option(
-        "mean",
-        "Ĵ_c(π_k): `mean` over episodes or `ucb` (one-sided upper confidence bound).",
-        choices=("mean", "ucb"),
-    )
-    ucb_confidence: float = option(
-        0.9, "Confidence level of the `ucb` cost estimate.", low=0.5, high=1.0, high_open=True
-    )
-    visitation: str = option(
-        "discounted",
-        "Sample weights w: `discounted` (γ^t, the ν of the theory, as `dual`) or `uniform`.",
-        choices=("discounted", "uniform"),
-    )
+    cost_estimate: str = cost_estimate_option()
+    ucb_confidence: float = ucb_confidence_option()
+    visitation: str = visitation_option()
 
 
 # --- the sub-problem (pure numpy) -------------------------------------------------------------

@@ -32,8 +32,11 @@ from safemeta.adaptation.base import (
     AdaptationData,
     ConstraintSpec,
     cost_estimate,
+    cost_estimate_option,
     horizon_factor,
     register_rule,
+    ucb_confidence_option,
+    visitation_option,
 )
 from safemeta.adaptation.cpo import fisher_subsample, line_search, weighted_fvp
 from safemeta.adaptation.pg import (
@@ -68,19 +71,9 @@ class CRPOConfig:
     backtrack_ratio: float = option(
         0.8, "β: shrink factor per backtrack.", low=0.0, high=1.0, low_open=True, high_open=True
     )
-    cost_estimate: str = option(
-        "mean",
-        "Ĵ_c(π_k): `mean` over episodes or `ucb` (one-sided upper confidence bound).",
-        choices=("mean", "ucb"),
-    )
-    ucb_confidence: float = option(
-        0.9, "Confidence level of the `ucb` cost estimate.", low=0.5, high=1.0, high_open=True
-    )
-    visitation: str = option(
-        "discounted",
-        "Sample weights w: `discounted` (γ^t, as `dual`) or `uniform`.",
-        choices=("discounted", "uniform"),
-    )
+    cost_estimate: str = cost_estimate_option()
+    ucb_confidence: float = ucb_confidence_option()
+    visitation: str = visitation_option()
 
 
 @dataclasses.dataclass(frozen=True)

@@ -37,8 +37,11 @@ from safemeta.adaptation.base import (
     AdaptationData,
     ConstraintSpec,
     cost_estimate,
+    cost_estimate_option,
     horizon_factor,
     register_rule,
+    ucb_confidence_option,
+    visitation_option,
     visitation_weights,
 )
 from safemeta.adaptation.dual_math import DualProblem, DualSolution, solve_dual
@@ -116,19 +119,9 @@ class DualConfig:
     require_improvement: bool = option(
         True, "Certification also asks that the surrogate objective be ≥ 0 (monotonicity)."
     )
-    cost_estimate: str = option(
-        "mean",
-        "Ĵ_c(π_k): `mean` over episodes or `ucb` (one-sided upper confidence bound).",
-        choices=("mean", "ucb"),
-    )
-    ucb_confidence: float = option(
-        0.9, "Confidence level of the `ucb` cost estimate.", low=0.5, high=1.0, high_open=True
-    )
-    visitation: str = option(
-        "discounted",
-        "Base measure of the samples: `discounted` (γ^t, the ν of the theory) or `uniform`.",
-        choices=("discounted", "uniform"),
-    )
+    cost_estimate: str = cost_estimate_option()
+    ucb_confidence: float = ucb_confidence_option()
+    visitation: str = visitation_option()
 
 
 @dataclasses.dataclass(frozen=True)

@@ -39,8 +39,10 @@ from safemeta.adaptation.base import (
     AdaptationData,
     ConstraintSpec,
     cost_estimate,
+    cost_estimate_option,
     horizon_factor,
     register_rule,
+    ucb_confidence_option,
 )
 from safemeta.adaptation.pg import (
     centred_advantages,
@@ -75,14 +77,8 @@ class FOCOPSConfig:
     normalize_advantages: bool = option(
         True, "Standardise Â and Â_c (each) over the batch before forming B."
     )
-    cost_estimate: str = option(
-        "mean",
-        "Ĵ_c(π_k): `mean` over episodes or `ucb` (one-sided upper confidence bound).",
-        choices=("mean", "ucb"),
-    )
-    ucb_confidence: float = option(
-        0.9, "Confidence level of the `ucb` cost estimate.", low=0.5, high=1.0, high_open=True
-    )
+    cost_estimate: str = cost_estimate_option()
+    ucb_confidence: float = ucb_confidence_option()
     seed: int = option(0, "Seed of the minibatch shuffling.", low=0)
 
 

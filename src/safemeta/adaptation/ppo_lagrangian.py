@@ -33,8 +33,10 @@ from safemeta.adaptation.base import (
     AdaptationData,
     ConstraintSpec,
     cost_estimate,
+    cost_estimate_option,
     horizon_factor,
     register_rule,
+    ucb_confidence_option,
 )
 from safemeta.adaptation.pg import (
     centred_advantages,
@@ -73,14 +75,8 @@ class PPOLagrangianConfig:
     multiplier_max: float = option(
         100.0, "λ_max: the multiplier is clipped to [0, λ_max].", low=0.0
     )
-    cost_estimate: str = option(
-        "mean",
-        "Ĵ_c(π_k): `mean` over episodes or `ucb` (one-sided upper confidence bound).",
-        choices=("mean", "ucb"),
-    )
-    ucb_confidence: float = option(
-        0.9, "Confidence level of the `ucb` cost estimate.", low=0.5, high=1.0, high_open=True
-    )
+    cost_estimate: str = cost_estimate_option()
+    ucb_confidence: float = ucb_confidence_option()
     seed: int = option(0, "Seed of the minibatch shuffling.", low=0)
 
 
