@@ -9,11 +9,16 @@ algorithms).
 from __future__ import annotations
 
 import dataclasses
+import time
 from collections.abc import Callable
 from typing import Any, Protocol
 
-from safemeta.config import option
+import numpy as np
+
+from safemeta.adaptation.base import ConstraintSpec, get_rule
+from safemeta.config import from_dict, option, to_dict
 from safemeta.errors import UserError
+from safemeta.rollouts.estimate import estimate
 
 
 @dataclasses.dataclass
@@ -72,6 +77,116 @@ class MetaLearner(Protocol):
     def state_dict(self) -> dict[str, Any]: ...
 
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
+
+
+_TIMING_KEYS = ("sampling_seconds", "estimation_seconds", "adaptation_seconds", "update_seconds")
+
+
+class LearnerBase:
+    """What every meta-learner shares: construction, adaptation, metrics, checkpoints.
+
+    Same constructor as :class:`~safemeta.meta.safe_meta_dual.SafeMetaDual`:
+    ``(family, policy, sampler, adaptation, meta, *, gae_lambda, critic)``; ``adaptation`` is the
+    config (dict or dataclass) of the learner's rule ``rule_name``, which is also its meta-test
+    rule. The constraints are the family's thresholds d with δ = 0 and no margin.
+    """
+
+    name = ""
+    rule_name = ""
+
+    def __init__(
+        self,
+        family,
+        policy,
+        sampler,
+        adaptation: Any = None,
+        meta: MetaConfig | None = None,
+        *,
+        gae_lambda: float = 0.95,
+        critic: str = "linear",
+    ):
+        self.family = family
+        self.policy = policy
+        self.sampler = sampler
+        self.rule, rule_cfg_cls = get_rule(self.rule_name)
+        if adaptation is None or isinstance(adaptation, dict):
+            adaptation = from_dict(rule_cfg_cls, adaptation or {}, prefix="adaptation.")
+        self.adaptation = adaptation
+        self.meta = meta or MetaConfig()
+        self.gae_lambda = float(gae_lambda)
+        self.critic = critic
+        self.thresholds = np.asarray(family.thresholds, dtype=np.float64)
+
+    # --- adaptation (meta-training inner loop and the meta-test evaluator) -------------------
+    def constraints(self) -> ConstraintSpec:
+        return ConstraintSpec.make(self.thresholds)
+
+    def adapt(self, policies, datas, state=None):
+        """One step of the rule per task. ``state``: the per-task rule states (or None);
+        returns (new_policies, infos, new_states)."""
+        cons = self.constraints()
+        states = list(state) if state is not None else [None] * len(policies)
+        out, infos, new_states = [], [], []
+        for pol, data, st in zip(policies, datas, states):
+            new, info = self.rule(pol, data, cons, self.adaptation, st)
+            out.append(new)
+            infos.append(info)
+            new_states.append(getattr(info, "state", None))
+        return out, infos, new_states
+
+    # --- helpers of one meta-iteration -------------------------------------------------------
+    @staticmethod
+    def _timings() -> dict[str, float]:
+        return dict.fromkeys(_TIMING_KEYS, 0.0)
+
+    def _collect(self, tasks, policies, timings):
+        """Sample and estimate: one AdaptationBatch per task (timings accumulated)."""
+        t = time.perf_counter()
+        batches = self.sampler.sample(tasks, policies)
+        timings["sampling_seconds"] += time.perf_counter() - t
+        t = time.perf_counter()
+        datas = [estimate(b, lam=self.gae_lambda, critic=self.critic) for b in batches]
+        timings["estimation_seconds"] += time.perf_counter() - t
+        return datas
+
+    def _metrics(self, iteration, branch, datas, datas2, infos, step, timings, t_start, **extra):
+        meta_costs = np.stack([d.cost_returns.double().numpy() for d in datas])  # (K, p)
+        adapted_costs = np.stack([d.cost_returns.double().numpy() for d in datas2])
+        d = self.thresholds
+        unsafe_meta = np.any(meta_costs > d, axis=1)
+        unsafe_adapted = np.any(adapted_costs > d, axis=1)
+        n_meta = np.array([x.num_samples for x in datas])
+        n_adapted = np.array([x.num_samples for x in datas2])
+        unsafe = (n_meta[unsafe_meta].sum() + n_adapted[unsafe_adapted].sum()) / max(
+            n_meta.sum() + n_adapted.sum(), 1
+        )
+        certs = [getattr(i, "certification", "accepted") for i in infos]
+        return {
+            "iteration": int(iteration),
+            "branch": branch,
+            "meta_reward_mean": float(np.mean([x.reward_return for x in datas])),
+            "meta_cost_per_task": meta_costs.tolist(),
+            "meta_cost_max": meta_costs.max(axis=0).tolist(),
+            "adapted_reward_mean": float(np.mean([x.reward_return for x in datas2])),
+            "adapted_cost_max": adapted_costs.max(axis=0).tolist(),
+            "adaptation_gain": float(
+                np.mean([b.reward_return - a.reward_return for a, b in zip(datas, datas2)])
+            ),
+            "unsafe_sample_fraction": float(unsafe),
+            "adaptation_kl_mean": float(np.mean([float(i.kl) for i in infos])),
+            "certification": {k: certs.count(k) for k in ("accepted", "backtracked", "rejected")},
+            "meta_step": step,
+            **extra,
+            **timings,
+            "iteration_seconds": time.perf_counter() - t_start,
+        }
+
+    # --- checkpoints ---------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        return {"policy": self.policy.state_dict(), "adaptation": to_dict(self.adaptation)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.policy.load_state_dict(state["policy"])
 
 
 _LEARNERS: dict[str, Callable[..., MetaLearner]] = {}

@@ -31,20 +31,18 @@ import torch
 from safemeta.adaptation.base import (
     ConstraintSpec,
     cost_estimate,
-    get_rule,
     horizon_factor,
     visitation_weights,
 )
-from safemeta.config import from_dict, to_dict
+from safemeta.config import to_dict
 from safemeta.errors import InfeasibleError
-from safemeta.meta.base import MetaConfig, register_learner
+from safemeta.meta.base import LearnerBase, MetaConfig, register_learner
 from safemeta.meta.calibration import MarginCalibrator
 from safemeta.policies.params import flat_grad
 from safemeta.policies.trust_region import trpo_step
-from safemeta.rollouts.estimate import estimate
 
 
-class SafeMetaDual:
+class SafeMetaDual(LearnerBase):
     """Algorithm 2 with the ``dual`` adaptation rule (see the module docstring).
 
     Args:
@@ -71,17 +69,9 @@ class SafeMetaDual:
         gae_lambda: float = 0.95,
         critic: str = "linear",
     ):
-        self.family = family
-        self.policy = policy
-        self.sampler = sampler
-        self.rule, rule_cfg_cls = get_rule(self.rule_name)
-        if adaptation is None or isinstance(adaptation, dict):
-            adaptation = from_dict(rule_cfg_cls, adaptation or {}, prefix="adaptation.")
-        self.adaptation = adaptation
-        self.meta = meta or MetaConfig()
-        self.gae_lambda = float(gae_lambda)
-        self.critic = critic
-        self.thresholds = np.asarray(family.thresholds, dtype=np.float64)
+        super().__init__(
+            family, policy, sampler, adaptation, meta, gae_lambda=gae_lambda, critic=critic
+        )
         allowance = getattr(self.adaptation, "violation_allowance", 0.0)
         self.allowance = np.broadcast_to(np.asarray(allowance, np.float64), self.thresholds.shape)
         self.calibrator = MarginCalibrator(
@@ -113,34 +103,16 @@ class SafeMetaDual:
         self.calibrator.update(pred, np.asarray(realised_costs))
 
     # --- one meta-iteration ----------------------------------------------------------------
-    def _estimate(self, batches):
-        return [estimate(b, lam=self.gae_lambda, critic=self.critic) for b in batches]
-
     def iteration(self, tasks, iteration: int) -> dict[str, Any]:
         t_start = time.perf_counter()
-        timings = dict.fromkeys(
-            ("sampling_seconds", "estimation_seconds", "adaptation_seconds", "update_seconds"),
-            0.0,
-        )
-
-        t = time.perf_counter()
-        batches = self.sampler.sample(tasks, self.policy)
-        timings["sampling_seconds"] += time.perf_counter() - t
-        t = time.perf_counter()
-        datas = self._estimate(batches)
-        timings["estimation_seconds"] += time.perf_counter() - t
+        timings = self._timings()
+        datas = self._collect(tasks, self.policy, timings)  # D_k with π_φ
 
         t = time.perf_counter()
         adapted, infos, _ = self.adapt([self.policy] * len(tasks), datas)
         timings["adaptation_seconds"] += time.perf_counter() - t
 
-        t = time.perf_counter()
-        batches2 = self.sampler.sample(tasks, adapted)
-        timings["sampling_seconds"] += time.perf_counter() - t
-        t = time.perf_counter()
-        datas2 = self._estimate(batches2)
-        timings["estimation_seconds"] += time.perf_counter() - t
-
+        datas2 = self._collect(tasks, adapted, timings)  # D'_k with π_{τ_k}
         meta_costs = np.stack([d.cost_returns.double().numpy() for d in datas])  # (K, p)
         adapted_costs = np.stack([d.cost_returns.double().numpy() for d in datas2])
         self.observe(infos, adapted_costs)
@@ -176,40 +148,20 @@ class SafeMetaDual:
             step = self._objective_step(datas, datas2, meta_costs, limit)
         timings["update_seconds"] += time.perf_counter() - t
 
-        d = self.thresholds
-        unsafe_meta = np.any(meta_costs > d, axis=1)
-        unsafe_adapted = np.any(adapted_costs > d, axis=1)
-        n_meta = np.array([x.num_samples for x in datas])
-        n_adapted = np.array([x.num_samples for x in datas2])
-        unsafe_fraction = float(
-            (n_meta[unsafe_meta].sum() + n_adapted[unsafe_adapted].sum())
-            / max(n_meta.sum() + n_adapted.sum(), 1)
+        statuses = [i.status for i in infos]
+        return self._metrics(
+            iteration,
+            branch,
+            datas,
+            datas2,
+            infos,
+            step,
+            timings,
+            t_start,
+            kl_coef_mean=float(np.mean([i.kl_coef for i in infos])),
+            dual_status={k: statuses.count(k) for k in ("ok", "unconstrained", "recovery")},
+            margin=self.calibrator.margin().tolist(),
         )
-        certs = [i.certification for i in infos]
-        metrics = {
-            "iteration": int(iteration),
-            "branch": branch,
-            "meta_reward_mean": float(np.mean([x.reward_return for x in datas])),
-            "meta_cost_per_task": meta_costs.tolist(),
-            "meta_cost_max": meta_costs.max(axis=0).tolist(),
-            "adapted_reward_mean": float(np.mean([x.reward_return for x in datas2])),
-            "adapted_cost_max": adapted_costs.max(axis=0).tolist(),
-            "adaptation_gain": float(
-                np.mean([b.reward_return - a.reward_return for a, b in zip(datas, datas2)])
-            ),
-            "unsafe_sample_fraction": unsafe_fraction,
-            "adaptation_kl_mean": float(np.mean([i.kl for i in infos])),
-            "kl_coef_mean": float(np.mean([i.kl_coef for i in infos])),
-            "certification": {k: certs.count(k) for k in ("accepted", "backtracked", "rejected")},
-            "dual_status": {
-                s: [i.status for i in infos].count(s) for s in ("ok", "unconstrained", "recovery")
-            },
-            "margin": self.calibrator.margin().tolist(),
-            "meta_step": step,
-            **timings,
-            "iteration_seconds": time.perf_counter() - t_start,
-        }
-        return metrics
 
     # --- the two branches ------------------------------------------------------------------
     def _meta_cost_surrogate(self, policy, datas, meta_costs):
