@@ -317,15 +317,9 @@ class Sampler:
                 policy_s += t1 - t0
                 env_s += t2 - t1
                 obs, rew, cost = np.asarray(obs), np.asarray(rew), np.asarray(cost)
-                if t == 0:
-                    cost = _check_step_shapes(obs, rew, cost, N, obs_dim, p)
-                elif cost.ndim == 1:
-                    cost = cost.reshape(N, p)
-                check(rew, alive, t + 1, "reward")
-                check(cost, alive, t + 1, "cost")
-                np.copyto(rew_np[t], rew, where=alive)
-                np.copyto(cost_np[t], cost, where=alive[:, None])
-                alive = alive & ~(np.asarray(term, dtype=bool) | np.asarray(trunc, dtype=bool))
+                alive = _record_step(
+                    t, obs, rew, cost, term, trunc, alive, rew_np, cost_np, N, obs_dim, p, check
+                )
                 if t + 1 == T or not alive.any():
                     break
                 check(obs, alive, t + 1, "observation")
@@ -432,6 +426,24 @@ def _num_threads(n: int | None):
         yield
     finally:
         torch.set_num_threads(before)
+
+
+def _record_step(t, obs, rew, cost, term, trunc, alive, rew_np, cost_np, n, obs_dim, p, check):
+    """Check step ``t``'s signals and store reward and costs of the alive copies (in place).
+
+    Shapes are validated on the first step; ``check(signal, alive, step, name)`` raises on NaN
+    or inf among alive copies. Returns the copies still alive after this step. Shared by the
+    local sampler and the process / Ray workers, so every back-end records steps identically.
+    """
+    if t == 0:
+        cost = _check_step_shapes(obs, rew, cost, n, obs_dim, p)
+    elif cost.ndim == 1:
+        cost = cost.reshape(n, p)
+    check(rew, alive, t + 1, "reward")
+    check(cost, alive, t + 1, "cost")
+    np.copyto(rew_np[t], rew, where=alive)
+    np.copyto(cost_np[t], cost, where=alive[:, None])
+    return alive & ~(np.asarray(term, dtype=bool) | np.asarray(trunc, dtype=bool))
 
 
 def _check_step_shapes(obs, rew, cost, N: int, obs_dim: int, p: int) -> np.ndarray:

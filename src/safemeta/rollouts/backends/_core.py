@@ -53,8 +53,8 @@ from safemeta.errors import EnvironmentSignalError, UserError
 from safemeta.rollouts.batch import EpisodeBatch
 from safemeta.rollouts.sampler import (
     Sampler,
-    _check_step_shapes,
     _num_threads,
+    _record_step,
     _SignalCheck,
 )
 from safemeta.seeding import int_seed
@@ -249,15 +249,9 @@ class RolloutWorker:
                 obs, rew, cost, term, trunc = (
                     np.concatenate([np.asarray(o[j]) for o in outs]) for j in range(5)
                 )
-                if t == 0:
-                    cost = _check_step_shapes(obs, rew, cost, n, obs_dim, p)
-                elif cost.ndim == 1:
-                    cost = cost.reshape(n, p)
-                check(rew, alive, t + 1, "reward")
-                check(cost, alive, t + 1, "cost")
-                np.copyto(rew_np[t], rew, where=alive)
-                np.copyto(cost_np[t], cost, where=alive[:, None])
-                alive = alive & ~(np.asarray(term, dtype=bool) | np.asarray(trunc, dtype=bool))
+                alive = _record_step(
+                    t, obs, rew, cost, term, trunc, alive, rew_np, cost_np, n, obs_dim, p, check
+                )
                 if t + 1 == T or not alive.any():
                     last_step = t
                     break
