@@ -149,6 +149,18 @@ def add_commands(sub, *, positive_int, nonneg_int) -> None:
     p.set_defaults(func=cmd_bench)
 
     _add_compare_command(sub, positive_int=positive_int, nonneg_int=nonneg_int)
+    import importlib
+
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).add_commands(
+            sub, positive_int=positive_int, nonneg_int=nonneg_int
+        )
+
+
+#: Modules that add further sub-commands: each defines
+#: ``add_commands(sub, *, positive_int, nonneg_int)`` (one module per command group, so that the
+#: command groups stay apart).
+COMMAND_MODULES: tuple[str, ...] = ()
 
 
 def _overrides(args) -> dict:
