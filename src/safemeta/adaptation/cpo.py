@@ -69,7 +69,6 @@ from safemeta.adaptation.pg import (
     sample_weights,
 )
 from safemeta.config import option
-from safemeta.policies.gaussian import gaussian_kl
 from safemeta.policies.params import flat_grad, flat_params, set_flat_params
 from safemeta.policies.trust_region import conjugate_gradient
 
@@ -320,9 +319,8 @@ def weighted_fvp(policy, obs: torch.Tensor, weights: torch.Tensor, damping: floa
     """
     params = list(policy.parameters())
     with torch.no_grad():
-        old_mean, old_log_std = policy(obs)
-    mean, log_std = policy(obs)
-    kl = weights @ gaussian_kl(old_mean, old_log_std, mean, log_std).to(weights.dtype)
+        old = policy(obs)
+    kl = weights @ policy.dist_kl(old, policy(obs)).to(weights.dtype)
     grad_kl = flat_grad(kl, params, create_graph=True)
 
     def fvp(v: torch.Tensor) -> torch.Tensor:

@@ -47,7 +47,6 @@ from safemeta.adaptation.base import (
 from safemeta.adaptation.dual_math import DualProblem, DualSolution, solve_dual
 from safemeta.config import option
 from safemeta.errors import UserError
-from safemeta.policies.gaussian import gaussian_kl, gaussian_log_prob
 from safemeta.policies.params import flat_grad, flat_params, set_flat_params
 from safemeta.policies.trust_region import conjugate_gradient, fisher_vector_product
 
@@ -203,13 +202,13 @@ def tune_kl_coef(
     return float(np.exp(log_lam)), solve(log_lam)
 
 
-def _surrogates(policy, data, nu_t, adv_t, cadv_t, old_mean, old_log_std, h):
+def _surrogates(policy, data, nu_t, adv_t, cadv_t, old_dist, h):
     """(objective part E_ν[ρÂ], cost parts E_ν[ρÂ_c] (p,), E_ν KL) of ``policy``, no grad."""
     with torch.no_grad():
-        mean, log_std = policy(data.obs)
-        logp = gaussian_log_prob(mean, log_std, data.actions)
+        params = policy(data.obs)
+        logp = policy.dist_log_prob(params, data.actions)
         ratio = torch.exp(logp - data.log_probs)
-        kl = gaussian_kl(mean, log_std, old_mean, old_log_std)
+        kl = policy.dist_kl(params, old_dist)
         w = nu_t * ratio
         return (
             float(w @ adv_t),
@@ -268,7 +267,6 @@ def certify(
     if old_dist is None:
         with torch.no_grad():
             old_dist = policy(data.obs)
-    old_mean, old_log_std = old_dist
     jc = np.asarray(cost_returns, dtype=np.float64)
     lam_c = np.asarray(cost_kl_coef, dtype=np.float64)
     phi = flat_params(policy).detach()
@@ -276,7 +274,7 @@ def certify(
     for j in range(max_backtracks + 1):
         set_flat_params(candidate, phi + backtrack_ratio**j * (theta - phi))
         obj_lin, cost_lin, kl = _surrogates(
-            candidate, data, nu_t, advantages, cost_advantages, old_mean, old_log_std, h
+            candidate, data, nu_t, advantages, cost_advantages, old_dist, h
         )
         costs = jc + h * cost_lin + lam_c * kl
         objective = obj_lin - kl_coef * kl
@@ -339,13 +337,13 @@ def dual_step(
     adv_t = torch.as_tensor(prob.advantages, dtype=dtype)
     cadv_t = torch.as_tensor(prob.cost_advantages, dtype=dtype)
     with torch.no_grad():
-        old_mean, old_log_std = policy(data.obs)
-    new = _project(policy, data, prob, sol, cfg, nu_t, old_mean, old_log_std)
+        old_dist = policy(data.obs)
+    new = _project(policy, data, prob, sol, cfg, nu_t, old_dist)
     if cfg.coef_mode != "fixed" and cfg.kl_rule == "policy":
         # The KL rule on the step itself: the Gaussian class captures only part of the tilt, so
         # the tilt's target is raised by the measured ratio and λ re-tuned once (secant step in
         # the tilt target), then projected again.
-        kl1 = _mean_kl(new, data.obs, nu_t, old_mean, old_log_std)
+        kl1 = _mean_kl(new, data.obs, nu_t, old_dist)
         if kl1 > 0 and abs(kl1 / cfg.target_kl - 1.0) > 0.25:
             tilt_target = float(np.clip(cfg.target_kl**2 / kl1, cfg.target_kl, cfg.max_tilt_kl))
             base = dataclasses.replace(
@@ -354,7 +352,7 @@ def dual_step(
             lam, sol = tune_kl_coef(base, tilt_target, cfg.cost_kl_ratio)
             lam_c = np.full(p, cfg.cost_kl_ratio * lam)
             prob = dataclasses.replace(prob, kl_coef=lam, cost_kl_coef=lam_c)
-            new = _project(policy, data, prob, sol, cfg, nu_t, old_mean, old_log_std)
+            new = _project(policy, data, prob, sol, cfg, nu_t, old_dist)
     t2 = time.perf_counter()
 
     # --- certification ----------------------------------------------------------------------
@@ -374,7 +372,7 @@ def dual_step(
         require_improvement=cfg.require_improvement,
         max_backtracks=cfg.max_backtracks,
         backtrack_ratio=cfg.backtrack_ratio,
-        old_dist=(old_mean, old_log_std),
+        old_dist=old_dist,
     )
     new = cert.policy
     t3 = time.perf_counter()
@@ -416,13 +414,12 @@ def _natural_projection(new, data, nu_t, target, cfg: DualConfig) -> None:
     set_flat_params(new, flat_params(new) + x)
 
 
-def _mean_kl(new, obs, nu_t, old_mean, old_log_std) -> float:
+def _mean_kl(new, obs, nu_t, old_dist) -> float:
     with torch.no_grad():
-        mean, log_std = new(obs)
-        return float(nu_t @ gaussian_kl(mean, log_std, old_mean, old_log_std))
+        return float(nu_t @ new.dist_kl(new(obs), old_dist))
 
 
-def _project(policy, data, prob, sol, cfg: DualConfig, nu_t, old_mean, old_log_std):
+def _project(policy, data, prob, sol, cfg: DualConfig, nu_t, old_dist):
     """π_θ ≈ π_{u*} in the policy class, θ starting at φ (step 3 of the module docstring)."""
     dtype = data.obs.dtype
     target = torch.as_tensor(sol.scores / sol.eta, dtype=dtype)
@@ -436,14 +433,14 @@ def _project(policy, data, prob, sol, cfg: DualConfig, nu_t, old_mean, old_log_s
         weights = torch.as_tensor(w if w is not None else _recovery_weights(prob, sol), dtype=dtype)
     for _ in range(cfg.projection_steps):
         opt.zero_grad(set_to_none=True)
-        mean, log_std = new(data.obs)
+        params = new(data.obs)
         if cfg.projection == "kl":
-            logp = gaussian_log_prob(mean, log_std, data.actions)
+            logp = new.dist_log_prob(params, data.actions)
             ratio = torch.exp(logp - data.log_probs)
-            kl = gaussian_kl(mean, log_std, old_mean, old_log_std)
+            kl = new.dist_kl(params, old_dist)
             loss = nu_t @ kl - (nu_t * ratio) @ target
         else:
-            loss = -(weights @ gaussian_log_prob(mean, log_std, data.actions))
+            loss = -(weights @ new.dist_log_prob(params, data.actions))
         loss.backward()
         opt.step()
     return new

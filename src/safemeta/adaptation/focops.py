@@ -53,7 +53,6 @@ from safemeta.adaptation.pg import (
     standardise,
 )
 from safemeta.config import option
-from safemeta.policies.gaussian import gaussian_kl, gaussian_log_prob
 from safemeta.seeding import int_seed
 
 
@@ -116,9 +115,9 @@ def focops_target_log_weights(scores: torch.Tensor, temperature: float, base_log
 
 def focops_loss(new, obs, actions, old_log_probs, old_dist, scores, temperature, kl_bound):
     """The masked projection loss of the module docstring on one minibatch (scalar)."""
-    mean, log_std = new(obs)
-    kl = gaussian_kl(mean, log_std, *old_dist)
-    ratio = torch.exp(gaussian_log_prob(mean, log_std, actions) - old_log_probs)
+    params = new(obs)
+    kl = new.dist_kl(params, old_dist)
+    ratio = torch.exp(new.dist_log_prob(params, actions) - old_log_probs)
     mask = (kl <= kl_bound).to(kl.dtype).detach()
     return ((kl - ratio * scores / temperature) * mask).mean()
 
@@ -178,7 +177,7 @@ def focops_step(
     scores = focops_scores(adv, cadv, nu).detach()
 
     with torch.no_grad():
-        old_mean, old_log_std = policy(data.obs)
+        old_dist = policy(data.obs)
     old_logp = data.log_probs.to(data.obs.dtype)
     new = policy.clone()
     opt = torch.optim.Adam(new.parameters(), lr=cfg.lr)
@@ -197,7 +196,7 @@ def focops_step(
                 data.obs[idx],
                 data.actions[idx],
                 old_logp[idx],
-                (old_mean[idx], old_log_std[idx]),
+                tuple(x[idx] for x in old_dist),
                 scores[idx],
                 cfg.temperature,
                 cfg.kl_bound,
@@ -207,13 +206,13 @@ def focops_step(
             opt.step()
         epochs += 1
         with torch.no_grad():
-            kl_all = gaussian_kl(*new(data.obs), old_mean, old_log_std)
+            kl_all = new.dist_kl(new(data.obs), old_dist)
         if float(kl_all.mean()) > cfg.kl_bound:
             break
     t1 = time.perf_counter()
     w = sample_weights(data)
     a_nu, c_nu = centred_advantages(data, w)
-    d = diagnostics(new, data, w, a_nu, c_nu, jc, horizon_factor(data), (old_mean, old_log_std))
+    d = diagnostics(new, data, w, a_nu, c_nu, jc, horizon_factor(data), old_dist)
     info = FOCOPSInfo(
         certification="accepted",
         multipliers=nu.copy(),

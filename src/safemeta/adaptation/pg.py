@@ -37,7 +37,6 @@ from safemeta.adaptation.base import (
 )
 from safemeta.config import option
 from safemeta.errors import UserError
-from safemeta.policies.gaussian import gaussian_kl, gaussian_log_prob
 from safemeta.policies.params import flat_grad, flat_params, set_flat_params
 
 # --- shared helpers ------------------------------------------------------------------------------
@@ -98,6 +97,10 @@ def functional_policy(policy) -> Callable[[torch.Tensor, torch.Tensor], tuple]:
             offset += size
         return functional_call(policy, params, (obs,))
 
+    # the policy class's distribution functions travel with the functional form
+    dist.log_prob = policy.dist_log_prob
+    dist.kl = policy.dist_kl
+
     return dist
 
 
@@ -129,11 +132,11 @@ def diagnostics(
     """:class:`Diagnostics` of ``new`` against π_k (whose (mean, log_std) on ``data.obs`` is
     ``old_dist``), with centred advantages ``adv`` (N,), ``cadv`` (N, p) and weights ``nu``."""
     with torch.no_grad():
-        mean, log_std = new(data.obs)
-        ratio = torch.exp(gaussian_log_prob(mean, log_std, data.actions) - data.log_probs)
+        params = new(data.obs)
+        ratio = torch.exp(new.dist_log_prob(params, data.actions) - data.log_probs)
         wr = nu * ratio.to(nu.dtype)
-        kl = float(nu @ gaussian_kl(mean, log_std, *old_dist).to(nu.dtype))
-        kl_on = float(nu @ gaussian_kl(*old_dist, mean, log_std).to(nu.dtype))
+        kl = float(nu @ new.dist_kl(params, old_dist).to(nu.dtype))
+        kl_on = float(nu @ new.dist_kl(old_dist, params).to(nu.dtype))
         costs = np.asarray(cost_returns, np.float64) + h * (wr @ cadv).double().cpu().numpy()
         return Diagnostics(float(wr @ adv), costs, kl, kl_on)
 

@@ -47,7 +47,6 @@ from safemeta.adaptation.pg import (
     standardise,
 )
 from safemeta.config import option
-from safemeta.policies.gaussian import gaussian_kl, gaussian_log_prob
 from safemeta.seeding import int_seed
 
 ADAM_BETAS = (0.9, 0.999)
@@ -163,8 +162,8 @@ def clipped_ppo_epochs(
         perm = torch.randperm(n, generator=generator)
         for start in range(0, n, size):
             idx = perm[start : start + size]
-            mean, log_std = new(data.obs[idx])
-            ratio = torch.exp(gaussian_log_prob(mean, log_std, data.actions[idx]) - old_logp[idx])
+            logp = new.dist_log_prob(new(data.obs[idx]), data.actions[idx])
+            ratio = torch.exp(logp - old_logp[idx])
             a = score[idx]
             loss = -torch.min(ratio * a, ratio.clamp(1 - clip, 1 + clip) * a).mean()
             opt.zero_grad(set_to_none=True)
@@ -173,7 +172,7 @@ def clipped_ppo_epochs(
         run += 1
         if target_kl > 0:
             with torch.no_grad():
-                kl = float(gaussian_kl(*old_dist, *new(data.obs)).mean())
+                kl = float(new.dist_kl(old_dist, new(data.obs)).mean())
             if kl > 1.5 * target_kl:
                 break
     return run

@@ -44,7 +44,6 @@ from safemeta.adaptation.pg import (
     pg_surrogate,
 )
 from safemeta.meta.base import LearnerBase, register_learner
-from safemeta.policies.gaussian import gaussian_kl, gaussian_log_prob
 from safemeta.policies.params import flat_params, set_flat_params
 from safemeta.policies.trust_region import backtracking_line_search, conjugate_gradient
 
@@ -78,8 +77,7 @@ def inner_parameters(dist, phi, datas, prepared, lr: float, create_graph: bool):
     """
     thetas = []
     for data, (w, score) in zip(datas, prepared):
-        mean, log_std = dist(phi, data.obs)
-        surrogate = pg_surrogate(gaussian_log_prob(mean, log_std, data.actions), data, w, score)
+        surrogate = pg_surrogate(dist.log_prob(dist(phi, data.obs), data.actions), data, w, score)
         (grad,) = torch.autograd.grad(surrogate, phi, create_graph=create_graph)
         thetas.append(phi + lr * grad)
     return thetas
@@ -100,8 +98,7 @@ def outer_objective(dist, thetas, datas2, scores2) -> torch.Tensor:
     """F = mean_k mean_n exp(log π_θk(a'_n|s'_n) − log p'_n) Ã'_n (scalar)."""
     total = 0.0
     for theta, d2, score in zip(thetas, datas2, scores2):
-        mean, log_std = dist(theta, d2.obs)
-        logp = gaussian_log_prob(mean, log_std, d2.actions)
+        logp = dist.log_prob(dist(theta, d2.obs), d2.actions)
         total = total + (torch.exp(logp - d2.log_probs.to(logp.dtype)) * score).mean()
     return total / len(thetas)
 
@@ -154,8 +151,8 @@ class MAML(BaselineLearner):
 
         def mean_kl(ths):
             total = 0.0
-            for th, o, (m0, s0) in zip(ths, kl_obs, old):
-                total = total + gaussian_kl(m0, s0, *dist(th, o)).mean()
+            for th, o, old_params in zip(ths, kl_obs, old):
+                total = total + dist.kl(old_params, dist(th, o)).mean()
             return total / len(ths)
 
         (grad_kl,) = torch.autograd.grad(mean_kl(thetas), phi, create_graph=True)

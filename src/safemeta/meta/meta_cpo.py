@@ -64,7 +64,6 @@ from safemeta.adaptation.cpo import (
 from safemeta.adaptation.pg import functional_policy, policy_with
 from safemeta.meta.base import register_learner
 from safemeta.meta.maml import BaselineLearner, step_record
-from safemeta.policies.gaussian import gaussian_kl, gaussian_log_prob
 from safemeta.policies.params import flat_grad, flat_params
 from safemeta.policies.trust_region import conjugate_gradient
 
@@ -77,9 +76,9 @@ def fisher_bilinear(dist, phi, obs, weights, u, x) -> torch.Tensor:
     """
     s = torch.zeros((), dtype=phi.dtype, requires_grad=True)
     t = torch.zeros((), dtype=phi.dtype, requires_grad=True)
-    mean0, log_std0 = dist(phi, obs)
-    mean, log_std = dist(phi + s * u.detach() + t * x.detach(), obs)
-    kl = weights @ gaussian_kl(mean0, log_std0, mean, log_std).to(weights.dtype)
+    params0 = dist(phi, obs)
+    params = dist(phi + s * u.detach() + t * x.detach(), obs)
+    kl = weights @ dist.kl(params0, params).to(weights.dtype)
     (ds,) = torch.autograd.grad(kl, s, create_graph=True)
     (dst,) = torch.autograd.grad(ds, t, create_graph=True)
     return dst
@@ -91,8 +90,7 @@ def surrogates_at(dist, phi, data, dirn: CPODirection):
     L = E_w[ρ_φ Â] and C_i = Ĵ_{c_i} + h E_w[ρ_φ Â_{c_i}] on the fixed batch, with the weights and
     centred advantages the direction ``dirn`` was computed with (so ∇L = g, ∇C = B there).
     """
-    mean, log_std = dist(phi, data.obs)
-    logp = gaussian_log_prob(mean, log_std, data.actions)
+    logp = dist.log_prob(dist(phi, data.obs), data.actions)
     wr = dirn.weights * torch.exp(logp - data.log_probs.to(logp.dtype))
     jc = torch.as_tensor(dirn.cost_returns, dtype=logp.dtype)
     return wr @ dirn.advantages, jc + dirn.h * (wr @ dirn.cost_advantages)
@@ -249,7 +247,7 @@ class MetaCPO(BaselineLearner):
 
         def evaluate(candidate):
             with torch.no_grad():
-                kl = float(weights @ gaussian_kl(*old, *candidate(obs)).to(weights.dtype))
+                kl = float(weights @ candidate.dist_kl(old, candidate(obs)).to(weights.dtype))
                 pred = []
                 for data, d in zip(datas, dirns):
                     logp = candidate.log_prob(data.obs, data.actions)
@@ -294,7 +292,7 @@ class _InnerInfo:
 
 def _kl(policy, adapted, data) -> float:
     with torch.no_grad():
-        return float(gaussian_kl(*adapted(data.obs), *policy(data.obs)).mean())
+        return float(policy.dist_kl(adapted(data.obs), policy(data.obs)).mean())
 
 
 register_learner("meta-cpo", MetaCPO)

@@ -37,7 +37,6 @@ import torch
 from safemeta.errors import UserError
 from safemeta.meta.base import register_learner
 from safemeta.meta.maml import BaselineLearner, step_record
-from safemeta.policies.gaussian import gaussian_kl
 from safemeta.policies.params import flat_params, set_flat_params
 from safemeta.policies.trust_region import trpo_step
 
@@ -100,8 +99,8 @@ class MetaCRPO(BaselineLearner):
 
             def loss_fn(policy):
                 total = 0.0
-                for (m, s), o in zip(targets, torch.split(obs, sizes)):
-                    total = total + gaussian_kl(m, s, *policy(o)).mean()
+                for target, o in zip(targets, torch.split(obs, sizes)):
+                    total = total + policy.dist_kl(target, policy(o)).mean()
                 return total / len(targets)
 
             info = trpo_step(
@@ -128,7 +127,7 @@ class MetaCRPO(BaselineLearner):
         for _ in range(self.meta.line_search_steps + 1):
             set_flat_params(self.policy, phi + beta * direction)
             with torch.no_grad():
-                kl = float(gaussian_kl(*old, *self.policy(obs)).mean())
+                kl = float(self.policy.dist_kl(old, self.policy(obs)).mean())
             if kl <= self.meta.max_kl:
                 break
             beta *= 0.5

@@ -125,6 +125,21 @@ class GaussianMLPPolicy(nn.Module):
             self.log_std = nn.Parameter(torch.full((self.act_dim,), self.init_log_std))
 
     # --- distribution ---------------------------------------------------------------------
+    # The distribution interface every policy class offers to the rules and learners:
+    # ``forward(obs)`` returns the per-state distribution parameters (a tuple), and the two static
+    # methods below evaluate log-probabilities and KLs from such tuples, so that rules never
+    # assume a particular family (see also ``safemeta.policies.categorical``).
+    @staticmethod
+    def dist_log_prob(params: tuple[torch.Tensor, ...], actions: torch.Tensor) -> torch.Tensor:
+        """log π(a_n|s_n) from ``params = forward(obs)`` = (μ, log σ), shape ``(N,)``."""
+        mean, log_std = params
+        return gaussian_log_prob(mean, log_std, actions)
+
+    @staticmethod
+    def dist_kl(params_p: tuple[torch.Tensor, ...], params_q: tuple[torch.Tensor, ...]):
+        """Per-state KL(p ‖ q) from two parameter tuples of ``forward``, shape ``(N,)``."""
+        return gaussian_kl(params_p[0], params_p[1], params_q[0], params_q[1])
+
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """μ_θ(s) and log σ_θ(s), both ``(N, act_dim)``, for ``obs`` of shape ``(N, obs_dim)``.
 

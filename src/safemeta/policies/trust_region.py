@@ -9,9 +9,10 @@ by the natural-gradient step  θ = θ_old − β^j · sqrt(2·max_kl / xᵀFx) �
 and the backtracking exponent j chosen by a line search that checks the KL and the actual decrease
 of L. Used for the meta-policy update of Algorithm 2 (method.md §3) and by the CPO/CRPO baselines.
 
-A *policy* here is an ``nn.Module`` whose ``forward(obs)`` returns ``(mean, log_std)`` of a
-diagonal Gaussian, e.g. :class:`safemeta.policies.GaussianMLPPolicy`; all its parameters are
-optimised (they must all require gradients).
+A *policy* here is an ``nn.Module`` whose ``forward(obs)`` returns its per-state distribution
+parameters (``(mean, log_std)`` of a diagonal Gaussian for
+:class:`safemeta.policies.GaussianMLPPolicy`) and which offers ``dist_kl(params_p, params_q)``;
+all its parameters are optimised (they must all require gradients).
 """
 
 from __future__ import annotations
@@ -23,7 +24,6 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
-from safemeta.policies.gaussian import gaussian_kl
 from safemeta.policies.params import flat_grad, flat_params, set_flat_params
 
 Avp = Callable[[torch.Tensor], torch.Tensor]
@@ -78,9 +78,8 @@ def fisher_vector_product(policy: nn.Module, obs: torch.Tensor, damping: float =
     """
     params = list(policy.parameters())
     with torch.no_grad():
-        old_mean, old_log_std = policy(obs)
-    mean, log_std = policy(obs)
-    kl = gaussian_kl(old_mean, old_log_std, mean, log_std).mean()
+        old = policy(obs)
+    kl = policy.dist_kl(old, policy(obs)).mean()
     grad_kl = flat_grad(kl, params, create_graph=True)
 
     def fvp(v: torch.Tensor) -> torch.Tensor:
@@ -220,7 +219,7 @@ def trpo_step(
     params = list(policy.parameters())
     theta_old = flat_params(params)
     with torch.no_grad():
-        old_mean, old_log_std = policy(obs)
+        old_dist = policy(obs)
     if gradient is None:
         loss = loss_fn(policy)
         g = flat_grad(loss, params)
@@ -254,8 +253,7 @@ def trpo_step(
     def f(theta: torch.Tensor) -> float:
         set_flat_params(params, theta)
         with torch.no_grad():
-            mean, log_std = policy(obs)
-            last_kl["kl"] = float(gaussian_kl(old_mean, old_log_std, mean, log_std).mean())
+            last_kl["kl"] = float(policy.dist_kl(old_dist, policy(obs)).mean())
             return float(loss_fn(policy))
 
     def accept(theta: torch.Tensor, improvement: float, expected: float) -> bool:
