@@ -87,16 +87,6 @@ class SafeMetaDual(LearnerBase):
         margin = self.calibrator.margin() if calibrated else 0.0
         return ConstraintSpec.make(self.thresholds, self.allowance, margin)
 
-    def adapt(self, policies, datas, state=None):
-        """One adaptation step per task: π_{k+1} = A^s(π_k). Returns (policies, infos, state)."""
-        cons = self.constraints()
-        out, infos = [], []
-        for pol, data in zip(policies, datas):
-            new, info = self.rule(pol, data, cons, self.adaptation)
-            out.append(new)
-            infos.append(info)
-        return out, infos, state
-
     def observe(self, infos, realised_costs) -> None:
         """Record predicted vs realised costs of adapted policies (calibration, §2.4)."""
         pred = np.stack([np.asarray(i.predicted_costs) for i in infos])
