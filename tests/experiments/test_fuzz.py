@@ -26,6 +26,7 @@ from safemeta.experiments.config import TrainConfig
 FUZZ = settings(
     max_examples=60,
     deadline=None,
+    derandomize=True,  # the same examples on every run: a failure is reproducible
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
 )
 
@@ -88,6 +89,16 @@ def configs(draw):
     if isinstance(iters, int) and not isinstance(iters, bool) and iters >= 0:
         data["iterations"] = 0
     return data
+
+
+@pytest.fixture(autouse=True)
+def _keep_torch_threads():
+    """A fuzzed config may set torch_threads: restore the test process's thread count."""
+    import torch
+
+    before = torch.get_num_threads()
+    yield
+    torch.set_num_threads(before)
 
 
 def _train(text: str, capsys, *extra: str) -> tuple[int, str]:
@@ -165,7 +176,7 @@ def cmdp_inputs(draw):
     return parts
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=150, deadline=None, derandomize=True)
 @given(parts=cmdp_inputs())
 def test_tabular_cmdp_raises_value_error_or_works(parts):
     from safemeta.tabular import TabularCMDP, evaluate
@@ -193,3 +204,16 @@ def test_tabular_gamma_outside_the_open_interval_is_a_value_error(gamma):
             gamma=gamma,
             thresholds=[1.0],
         )
+
+
+@pytest.mark.parametrize(
+    "value, ok", [(549217923126.0, False), (10**12, False), (1025, False), (0, False), (1, True)]
+)
+def test_torch_threads_is_bounded(value, ok, capsys):
+    """A fuzz case: torch_threads 549217923126.0 passed validation and overflowed in run.py."""
+    rc, err = _train(yaml.safe_dump({"torch_threads": value, "iterations": 0}), capsys)
+    _check(rc, err)
+    if ok:
+        assert rc == 0, err
+    else:
+        assert rc == 2 and "torch_threads" in err, err

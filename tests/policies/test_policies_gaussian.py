@@ -40,7 +40,7 @@ def test_gaussian_kl_matches_torch_distributions_and_is_zero_on_itself():
     assert torch.allclose(gaussian_kl(mp, lp, mp, lp), torch.zeros(4, dtype=torch.float64))
 
 
-@settings(max_examples=50, deadline=None)
+@settings(max_examples=50, deadline=None, derandomize=True)
 @given(st.integers(0, 10_000))
 def test_gaussian_kl_nonnegative_and_asymmetric_formula(seed):
     mp, lp, mq, lq = params(seed, n=2, d=2)

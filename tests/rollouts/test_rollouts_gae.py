@@ -82,7 +82,7 @@ def test_horizon_end_is_terminal():
     assert np.allclose(adv.numpy()[:, 0], G - 7.0)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=40, deadline=None, derandomize=True)
 @given(
     seed=st.integers(0, 10_000),
     T=st.integers(1, 12),

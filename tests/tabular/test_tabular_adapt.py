@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import scipy.optimize
 
 from safemeta.errors import UserError
 from safemeta.tabular import (
@@ -33,42 +32,36 @@ def _instances(n, seed, n_costs=1, slack=0.02, n_states=(2, 4), n_actions=(2, 3)
     return family.sample_instances(n, seed, "test")
 
 
-def _slsqp_solution(problem):
-    """Problem (1) solved generically over the policy simplex (no closed form, no dual)."""
-    s, a = problem.logits.shape
-    old = np.exp(problem.log_probs)
+def _kkt_certificate(problem, new_logits, v):
+    """Optimality of ``new_logits`` for problem (1), checked from the KKT conditions alone.
+
+    Problem (1) over the policy simplex is convex (linear terms plus λ·KL in the objective,
+    linear terms plus λ_c·KL in the constraints), so a policy π that satisfies the KKT conditions
+    with some multipliers v is a global optimum, however π and v were found. Written here from
+    the problem's raw arrays (no closed form, no dual, no solver of the library): with
+    L = log(π/π_φ), stationarity in π(·|s) says that A − λL − Σ_i v_i (A_{c_i}/(1−γ) + λ_{c_i} L)
+    is constant over the actions of every visited state s. Together with v ≥ 0, primal
+    feasibility and complementary slackness this is the certificate. Exact up to rounding:
+    nothing depends on the BLAS thread count (the SLSQP reference it replaces stopped with
+    "Positive directional derivative for linesearch" under OMP_NUM_THREADS=1).
+
+    Returns (objective, costs (p,), max over visited states of the stationarity spread).
+    """
     nu, gamma = problem.visitation, problem.gamma
-
-    def unpack(x):
-        return np.clip(x.reshape(s, a), 1e-300, None)
-
-    def kl(x):
-        pi = unpack(x)
-        return float(nu @ np.sum(pi * (np.log(pi) - problem.log_probs), axis=1))
-
-    def objective(x):
-        pi = unpack(x)
-        return -(float(nu @ np.sum(pi * problem.advantages, axis=1)) - problem.kl_coef * kl(x))
-
-    def slack(x):
-        pi = unpack(x)
-        lin = np.sum(problem.cost_advantages * pi[None], axis=2) @ nu / (1 - gamma)
-        return problem.limits - (problem.cost_returns + lin + problem.cost_kl_coef * kl(x))
-
-    cons = [
-        {"type": "eq", "fun": lambda x: unpack(x).sum(axis=1) - 1.0},
-        {"type": "ineq", "fun": slack},
-    ]
-    res = scipy.optimize.minimize(
-        objective,
-        old.reshape(-1),
-        method="SLSQP",
-        bounds=[(1e-12, 1.0)] * (s * a),
-        constraints=cons,
-        options={"ftol": 1e-14, "maxiter": 1000},
-    )
-    assert res.success, res.message
-    return -res.fun, problem.limits - slack(res.x)
+    logp = new_logits - np.log(np.sum(np.exp(new_logits), axis=1, keepdims=True))
+    pi = np.exp(logp)
+    ratio_log = logp - problem.log_probs
+    kl = float(nu @ np.sum(pi * ratio_log, axis=1))
+    objective = float(nu @ np.sum(pi * problem.advantages, axis=1)) - problem.kl_coef * kl
+    lin = np.einsum("s,isa,sa->i", nu, problem.cost_advantages, pi) / (1 - gamma)
+    costs = problem.cost_returns + lin + problem.cost_kl_coef * kl
+    grad = problem.advantages - problem.kl_coef * ratio_log
+    for i, vi in enumerate(np.asarray(v, dtype=np.float64)):
+        grad = grad - vi * (
+            problem.cost_advantages[i] / (1 - gamma) + problem.cost_kl_coef[i] * ratio_log
+        )
+    spread = np.ptp(grad, axis=1)[nu > 1e-12]
+    return objective, costs, float(np.max(spread))
 
 
 @pytest.mark.parametrize("n_costs", [1, 2])
@@ -78,9 +71,18 @@ def test_closed_form_and_dual_equal_a_generic_solver(n_costs):
         problem = adaptation_problem(inst.cmdp, inst.start_logits, 0.3, 0.3)
         new_logits, info = solve_adaptation(problem)
         assert info.status == "ok"
-        ref_objective, ref_costs = _slsqp_solution(problem)
-        assert info.objective == pytest.approx(ref_objective, abs=1e-6)
-        assert np.allclose(info.predicted_costs, ref_costs, atol=1e-6)
+        # the reported multipliers u, in the KKT convention v = (1 − γ) u of the closed form
+        # (see test_closed_form_logits_is_proposition_1)
+        v = (1 - problem.gamma) * np.asarray(info.multipliers)
+        ref_objective, ref_costs, spread = _kkt_certificate(problem, new_logits, v)
+        scale = max(1.0, float(np.max(np.abs(problem.advantages))))
+        assert spread <= 1e-9 * scale  # stationarity
+        assert np.all(v >= 0)  # dual feasibility
+        slack = problem.limits - ref_costs
+        assert np.all(slack >= -1e-12)  # primal feasibility
+        assert np.all(np.abs(v * slack) <= 1e-9)  # complementary slackness
+        assert info.objective == pytest.approx(ref_objective, abs=1e-12)
+        assert np.allclose(info.predicted_costs, ref_costs, rtol=0, atol=1e-12)
         # the surrogate constraints hold in floating point, and the reported numbers are those
         # of the returned policy
         assert np.all(info.predicted_costs <= problem.limits)

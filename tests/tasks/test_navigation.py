@@ -292,7 +292,7 @@ def test_circle_centre_on_robot_is_finite():
     assert np.isfinite(obs).all() and obs[0, 4:20].sum() == pytest.approx(1.0)
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=100, deadline=None, derandomize=True)
 @given(
     dx=st.floats(-4, 4),
     dy=st.floats(-4, 4),

@@ -97,7 +97,9 @@ class TrainConfig:
     iterations: int = option(100, "Meta-iterations T.", low=0)
     tasks_per_iteration: int = option(10, "Training tasks sampled per meta-iteration K.", low=1)
     episodes_per_task: int = option(10, "Episodes per task batch (D and D').", low=1)
-    torch_threads: int = option(1, "torch intra-op threads (1 is fastest for small MLPs).", low=1)
+    torch_threads: int = option(
+        1, "torch intra-op threads (1 is fastest for small MLPs).", low=1, high=1024
+    )
     sampler: SamplerConfig = option(default_factory=SamplerConfig, help="")
     policy: PolicyConfig = option(default_factory=PolicyConfig, help="")
     estimation: EstimationConfig = option(default_factory=EstimationConfig, help="")

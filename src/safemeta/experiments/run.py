@@ -27,6 +27,7 @@ from safemeta._io import append_jsonl, atomic_write_bytes, atomic_write_json, at
 from safemeta.config import dump_yaml, from_dict, load_yaml, merge, to_dict
 from safemeta.errors import ConfigError, MissingExtraError, UserError, require
 from safemeta.experiments.config import TrainConfig
+from safemeta.meta.safety_warnings import report_iteration
 from safemeta.seeding import int_seed
 
 CHECKPOINT_FORMAT = "safemeta-checkpoint-1"
@@ -269,6 +270,7 @@ def train(
                 config.tasks_per_iteration, seed=int_seed(config.seed, "iteration", it)
             )
             metrics = learner.iteration(tasks, it)
+            report_iteration(learner, metrics)  # margins > d/2, >= 80% of steps stalled
             append_jsonl(metrics_path, metrics)
             last_done = snapshot(it, learner, sampler)
             if bar is not None:

@@ -161,6 +161,11 @@ class LearnerBase:
             n_meta.sum() + n_adapted.sum(), 1
         )
         certs = [getattr(i, "certification", "accepted") for i in infos]
+        stalled = sum(
+            1
+            for i, c in zip(infos, certs)
+            if c == "rejected" or getattr(i, "status", None) == "recovery"
+        )
         return {
             "iteration": int(iteration),
             "branch": branch,
@@ -175,6 +180,8 @@ class LearnerBase:
             "unsafe_sample_fraction": float(unsafe),
             "adaptation_kl_mean": float(np.mean([float(i.kl) for i in infos])),
             "certification": {k: certs.count(k) for k in ("accepted", "backtracked", "rejected")},
+            "stalled_steps": int(stalled),
+            "adaptation_steps": len(infos),
             "meta_step": step,
             **extra,
             **timings,

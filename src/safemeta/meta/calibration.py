@@ -1,12 +1,22 @@
-"""Calibrated safety margins (method.md §2.4, beyond the paper).
+"""Calibrated safety margins (method.md §2.4, beyond the paper): a split-conformal quantile.
 
-During meta-training every adapted policy π_{τ} has a *predicted* surrogate cost Û_i (certified
-by the adaptation step) and a *realised* cost Ĵ_{c_i}(π_τ; τ), measured on the batch D'_τ that
-Algorithm 2 collects anyway. The margin m_i is a split-conformal upper quantile of the gaps
-g = realised − predicted: with n gaps, m_i = the ⌈(n + 1)(1 − α)⌉-th smallest gap (clipped at 0),
-so that a fresh task's gap exceeds m_i with probability ≤ α when gaps are exchangeable. The
-``calibrated`` coefficient mode then tightens every constraint to d_i + δ_i − m_i. At meta-test the
-margin is re-checked as new batches arrive: every observed (predicted, realised) pair is appended.
+During meta-training every adapted policy π_τ has a *predicted* surrogate cost Û_i (certified by
+the adaptation step on the batch D of π_φ) and a *realised* cost Ĵ_{c_i}(π_τ; τ), measured on the
+batch D'_τ that Algorithm 2 collects anyway: data the learner has. The margin m_i is the
+split-conformal upper quantile of the gaps g = realised − predicted: with n gaps and level α',
+
+    m_i = the ⌈(n + 1)(1 − α')⌉-th smallest gap   (+∞ when that rank exceeds n),
+
+clipped below at 0, so that a fresh step's gap exceeds m_i with probability ≤ α' when the gaps
+are exchangeable. The miss rate α is spent over the p constraints (α' = α / p, a union bound), so
+that P(some constraint's gap exceeds its margin) ≤ α for one step. With too few gaps for α'
+(n < ⌈(1 − α')/α'⌉, e.g. fewer than 19 at α' = 0.05) the margin is +∞: no finite margin is
+valid yet. What the learner does then is its decision (``safe-meta-dual``: meta-training adapts
+without a margin while it collects its first gaps; a meta-test takes no step).
+
+The ``calibrated`` coefficient mode tightens every constraint to d_i + δ_i − m_i. The margin is
+fitted on meta-training data only: the meta-test never adds gaps (its evaluation episodes are
+measurements, not data of the learner).
 """
 
 from __future__ import annotations
@@ -16,40 +26,87 @@ import math
 import numpy as np
 
 
+def conformal_rank(n: int, alpha: float) -> int:
+    """⌈(n + 1)(1 − α)⌉: the rank of the split-conformal quantile among n scores (may be > n)."""
+    if not 0.0 < alpha < 1.0:
+        raise ValueError(f"alpha must be in (0, 1), got {alpha}")
+    return math.ceil((int(n) + 1) * (1.0 - float(alpha)))
+
+
+def conformal_quantile(scores, alpha: float) -> float:
+    """The split-conformal upper quantile of ``scores`` at miss rate α: the
+    ⌈(n+1)(1−α)⌉-th smallest score, +∞ when that rank exceeds n (also for n = 0).
+
+    For a new score exchangeable with the n given, P(new > quantile) ≤ α.
+    """
+    s = np.sort(np.asarray(scores, dtype=np.float64).reshape(-1))
+    rank = conformal_rank(s.size, alpha)
+    if rank > s.size:
+        return math.inf
+    return float(s[rank - 1])
+
+
+def min_scores(alpha: float) -> int:
+    """The fewest scores for which :func:`conformal_quantile` at α is finite."""
+    n = max(0, math.floor((1.0 - alpha) / alpha) - 1)
+    while conformal_rank(n, alpha) > n:
+        n += 1
+    return n
+
+
 class MarginCalibrator:
-    """Keeps the most recent gaps per constraint and returns the conformal margin m (p,).
+    """Keeps the most recent gaps and returns the conformal margin m (p,) (see the module doc).
 
     Args:
         num_costs: p.
-        miss_rate: α, the target probability that a new gap exceeds the margin.
-        window: how many most recent gaps are kept (the meta-policy changes during training).
+        miss_rate: α, the target probability that a new step's gap exceeds the margin on some
+            constraint (spent as α / p per constraint).
+        window: how many most recent gap vectors are kept (the meta-policy changes during
+            training, so old gaps stop being exchangeable with new ones).
     """
 
     def __init__(self, num_costs: int, miss_rate: float = 0.05, window: int = 500):
         if not 0.0 < miss_rate < 1.0:
             raise ValueError(f"miss_rate must be in (0, 1), got {miss_rate}")
+        if int(window) < 1:
+            raise ValueError(f"window must be >= 1, got {window}")
         self.num_costs = int(num_costs)
         self.miss_rate = float(miss_rate)
         self.window = int(window)
         self.gaps = np.zeros((0, self.num_costs))
 
+    @property
+    def level(self) -> float:
+        """α' = α / p: the miss rate of each constraint's margin."""
+        return self.miss_rate / max(self.num_costs, 1)
+
+    @property
+    def min_gaps(self) -> int:
+        """The fewest gaps for which the margin is finite (``min_scores(α / p)``)."""
+        return min_scores(self.level)
+
+    @property
+    def ready(self) -> bool:
+        """True when the margin is finite (enough gaps for the level)."""
+        return self.gaps.shape[0] >= self.min_gaps
+
     def update(self, predicted: np.ndarray, realised: np.ndarray) -> None:
-        """Add gaps realised − predicted, each of shape (n, p) or (p,)."""
+        """Add gaps realised − predicted, each of shape (n, p) or (p,); non-finite rows are
+        dropped; only the last ``window`` rows are kept."""
         g = np.asarray(realised, np.float64) - np.asarray(predicted, np.float64)
         g = g.reshape(-1, self.num_costs)
         g = g[np.all(np.isfinite(g), axis=1)]
         self.gaps = np.concatenate([self.gaps, g])[-self.window :]
 
     def margin(self) -> np.ndarray:
-        """m (p,): the conformal quantile of the gaps, ≥ 0 (0 while no gap is known)."""
-        n = self.gaps.shape[0]
-        if n == 0:
-            return np.zeros(self.num_costs)
-        k = math.ceil((n + 1) * (1.0 - self.miss_rate))
-        if k > n:  # too few gaps for this α: the largest seen, a conservative choice
-            k = n
-        q = np.sort(self.gaps, axis=0)[k - 1]
-        return np.maximum(q, 0.0)
+        """m (p,): each constraint's conformal quantile of its gaps at α / p, clipped at 0;
+        +∞ while fewer than :attr:`min_gaps` gaps are known."""
+        return np.array(
+            [
+                max(conformal_quantile(self.gaps[:, i], self.level), 0.0)
+                for i in range(self.num_costs)
+            ]
+        )
 
     def state_dict(self) -> dict:
         return {"miss_rate": self.miss_rate, "window": self.window, "gaps": self.gaps.tolist()}
@@ -58,4 +115,4 @@ class MarginCalibrator:
         self.miss_rate = float(state["miss_rate"])
         self.window = int(state["window"])
         gaps = np.asarray(state["gaps"], dtype=np.float64)
-        self.gaps = gaps.reshape(-1, self.num_costs)
+        self.gaps = gaps.reshape(-1, self.num_costs)[-self.window :]

@@ -42,6 +42,29 @@ from safemeta.policies.params import flat_grad
 from safemeta.policies.trust_region import trpo_step
 
 
+@dataclasses.dataclass(frozen=True)
+class UncalibratedStep:
+    """The info of a step not taken because the calibrated margin is still +∞ (π_{k+1} = π_k)."""
+
+    status: str
+    certification: str
+    kl: float
+    kl_coef: float
+    predicted_costs: np.ndarray
+    cost_returns: np.ndarray
+
+    @staticmethod
+    def of(data) -> UncalibratedStep:
+        jc = data.cost_returns.detach().double().cpu().numpy()
+        return UncalibratedStep("uncalibrated", "rejected", 0.0, float("nan"), jc.copy(), jc)
+
+    def as_dict(self) -> dict:
+        return {
+            k: (v.tolist() if isinstance(v, np.ndarray) else v)
+            for k, v in dataclasses.asdict(self).items()
+        }
+
+
 class SafeMetaDual(LearnerBase):
     """Algorithm 2 with the ``dual`` adaptation rule (see the module docstring).
 
@@ -79,16 +102,44 @@ class SafeMetaDual(LearnerBase):
         )
         self._violation_streak = 0
         self._best_violation = np.inf
+        self._training = False
 
     # --- adaptation (used in meta-training and by the meta-test evaluator) -----------------
+    @property
+    def calibrated(self) -> bool:
+        """True in the ``calibrated`` coefficient mode (constraints tightened by the margin)."""
+        return getattr(self.adaptation, "coef_mode", "") == "calibrated"
+
+    def margin(self) -> np.ndarray:
+        """The margin m (p,) the adaptation uses: the calibrator's conformal quantile in the
+        ``calibrated`` mode (+∞ while too few gaps are known), else 0."""
+        if not self.calibrated:
+            return np.zeros(len(self.thresholds))
+        return self.calibrator.margin()
+
     def constraints(self) -> ConstraintSpec:
-        """d, δ and (in the ``calibrated`` mode) the calibrated margin m."""
-        calibrated = getattr(self.adaptation, "coef_mode", "") == "calibrated"
-        margin = self.calibrator.margin() if calibrated else 0.0
-        return ConstraintSpec.make(self.thresholds, self.allowance, margin)
+        """d, δ and (in the ``calibrated`` mode) the calibrated margin m.
+
+        While the margin is still +∞ (fewer gaps than the miss rate needs), meta-training adapts
+        with the certificate alone (m = 0 for those constraints) to collect its first gaps; the
+        meta-test takes no step then (see :meth:`adapt`).
+        """
+        m = self.margin()
+        return ConstraintSpec.make(self.thresholds, self.allowance, np.where(np.isfinite(m), m, 0))
+
+    def adapt(self, policies, datas, state=None):
+        """One ``dual`` step per task (see :meth:`LearnerBase.adapt`). Outside meta-training, an
+        infinite calibrated margin (too few calibration gaps for the miss rate) certifies
+        nothing: every π_k is kept (certification ``rejected``, status ``uncalibrated``)."""
+        if self._training or np.all(np.isfinite(self.margin())):
+            return super().adapt(policies, datas, state)
+        infos = [UncalibratedStep.of(d) for d in datas]
+        states = list(state) if state is not None else [None] * len(policies)
+        return [p.clone() for p in policies], infos, states
 
     def observe(self, infos, realised_costs) -> None:
-        """Record predicted vs realised costs of adapted policies (calibration, §2.4)."""
+        """Record predicted vs realised costs of adapted policies (calibration, §2.4). Called by
+        meta-training with the costs measured on D'; the meta-test never calls it."""
         pred = np.stack([np.asarray(i.predicted_costs) for i in infos])
         self.calibrator.update(pred, np.asarray(realised_costs))
 
@@ -99,7 +150,12 @@ class SafeMetaDual(LearnerBase):
         datas = self._collect(tasks, self.policy, timings)  # D_k with π_φ
 
         t = time.perf_counter()
-        adapted, infos, _ = self.adapt([self.policy] * len(tasks), datas)
+        calibrating = self.calibrated and not self.calibrator.ready
+        self._training = True
+        try:
+            adapted, infos, _ = self.adapt([self.policy] * len(tasks), datas)
+        finally:
+            self._training = False
         timings["adaptation_seconds"] += time.perf_counter() - t
 
         datas2 = self._collect(tasks, adapted, timings)  # D'_k with π_{τ_k}
@@ -150,7 +206,8 @@ class SafeMetaDual(LearnerBase):
             t_start,
             kl_coef_mean=float(np.mean([i.kl_coef for i in infos])),
             dual_status={k: statuses.count(k) for k in ("ok", "unconstrained", "recovery")},
-            margin=self.calibrator.margin().tolist(),
+            margin=[float(x) if np.isfinite(x) else None for x in self.margin()],
+            calibrating=bool(calibrating),
         )
 
     # --- the two branches ------------------------------------------------------------------
