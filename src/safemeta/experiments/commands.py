@@ -160,7 +160,7 @@ def add_commands(sub, *, positive_int, nonneg_int) -> None:
 #: Modules that add further sub-commands: each defines
 #: ``add_commands(sub, *, positive_int, nonneg_int)`` (one module per command group, so that the
 #: command groups stay apart).
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = ("safemeta.experiments.commands_reproduce",)
 
 
 def _overrides(args) -> dict:

@@ -158,9 +158,9 @@ def _finished(run_dir: Path, steps: int) -> bool:
 
 
 @contextlib.contextmanager
-def _lock(out: Path):
-    """One ``compare`` at a time per directory: ``DIR/.compare.lock`` holds the owner's pid."""
-    path = out / ".compare.lock"
+def _lock(out: Path, command: str = "compare"):
+    """One ``command`` at a time per directory: ``DIR/.<command>.lock`` holds the owner's pid."""
+    path = out / f".{command}.lock"
     for _ in range(2):
         try:
             fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
@@ -175,11 +175,11 @@ def _lock(out: Path):
             except PermissionError:
                 pass
             raise UserError(
-                f"another safemeta compare (pid {pid}) is writing to '{out}'; wait for it or "
+                f"another safemeta {command} (pid {pid}) is writing to '{out}'; wait for it or "
                 "use another --out"
             ) from None
     else:  # pragma: no cover - the stale lock reappeared at once
-        raise UserError(f"cannot lock '{out}'; remove {path} if no compare is running")
+        raise UserError(f"cannot lock '{out}'; remove {path} if no {command} is running")
     with os.fdopen(fd, "w") as f:
         f.write(str(os.getpid()))
     try:
@@ -482,6 +482,72 @@ class RuleAdapter:
         return out, infos, new_states
 
 
+def rule_meta_test(
+    run_dir: str | Path,
+    rule: str,
+    options: dict | None = None,
+    *,
+    steps: int | None = None,
+    num_tasks: int | None = None,
+    through_learner: bool | None = None,
+    wrap=None,
+) -> dict[str, Any]:
+    """Adapt the meta-policy of ``run_dir`` with ``rule`` on the run's test tasks.
+
+    The shared evaluator (:func:`safemeta.meta.evaluator.meta_test`) with the run's test settings
+    (test tasks, sampler seed, exploration and evaluation episodes), so every rule sees the same
+    tasks and the same first batch. ``through_learner``: adapt through a freshly loaded learner
+    (its calibration state, margin and allowance; ``options`` then override its rule config);
+    ``None`` (the default of ``safemeta compare --rules``) means "when ``rule`` is the run's own
+    rule and no ``options`` are given". Any other rule runs as a :class:`RuleAdapter` with the
+    family's thresholds. ``wrap(adapter) -> adapter`` may wrap what the evaluator adapts with
+    (e.g. to record the policies π_k). Returns ``meta_test``'s dict plus ``algo`` (the rule),
+    ``via_learner`` and ``options``.
+    """
+    from safemeta.experiments.run import load_run
+    from safemeta.meta.evaluator import meta_test
+    from safemeta.seeding import int_seed
+
+    config, family, learner = load_run(run_dir)
+    tc = config.test
+    own_rule = rule == getattr(learner, "rule_name", None)
+    if through_learner is None:
+        through_learner = own_rule and not options
+    if through_learner:
+        if not own_rule:
+            raise UserError(
+                f"rule '{rule}' is not the rule of the run's algorithm {config.algo} "
+                f"({getattr(learner, 'rule_name', None)}); it cannot run through the learner"
+            )
+        adapter = learner
+        if options:
+            from safemeta.adaptation.base import get_rule
+
+            _, cls = get_rule(rule)
+            merged = merge(to_dict(learner.adaptation), dict(options))
+            learner.adaptation = from_dict(cls, merged, prefix=f"rules.{rule}.")
+    else:
+        adapter = RuleAdapter(learner.policy, rule, options, family.thresholds)
+    if wrap is not None:
+        adapter = wrap(adapter)
+    tasks = family.sample("test", tc.num_tasks if num_tasks is None else num_tasks, tc.seed)
+    result = meta_test(
+        adapter,
+        family,
+        tasks,
+        steps=tc.steps if steps is None else int(steps),
+        explore_episodes=tc.explore_episodes,
+        eval_episodes=tc.eval_episodes,
+        seed=int_seed(tc.seed, "meta-test-sampler"),
+        gae_lambda=config.estimation.gae_lambda,
+        critic=config.estimation.critic,
+    )
+    result["algo"] = rule
+    result["via_learner"] = bool(through_learner)
+    result["options"] = dict(options or {})
+    return result
+
+
 def compare_rules(
     run_dir: str | Path,
     rules: list[str],
@@ -494,8 +560,6 @@ def compare_rules(
     """Every rule in ``rules`` from the meta-policy of ``run_dir`` on the same test tasks."""
     from safemeta.adaptation.base import rules as known_rules
     from safemeta.experiments.run import load_run
-    from safemeta.meta.evaluator import meta_test
-    from safemeta.seeding import int_seed
 
     if log is None:
 
@@ -520,7 +584,6 @@ def compare_rules(
     steps = tc.steps if steps is None else int(steps)
     out = Path(out) if out is not None else run_dir / "rule-comparison"
     (out / "rules").mkdir(parents=True, exist_ok=True)
-    tasks = family.sample("test", tc.num_tasks, tc.seed)
     settings = {
         "run": str(run_dir),
         "steps": steps,
@@ -539,24 +602,7 @@ def compare_rules(
                 results[rule] = old
                 continue
         log(f"adapt   rule {rule}")
-        own = rule == getattr(learner, "rule_name", None) and not rule_cfgs.get(rule)
-        if own:
-            _, _, adapter = load_run(run_dir)  # a fresh learner (its calibration state) per rule
-        else:
-            adapter = RuleAdapter(learner.policy, rule, rule_cfgs.get(rule), family.thresholds)
-        result = meta_test(
-            adapter,
-            family,
-            tasks,
-            steps=steps,
-            explore_episodes=tc.explore_episodes,
-            eval_episodes=tc.eval_episodes,
-            seed=int_seed(tc.seed, "meta-test-sampler"),
-            gae_lambda=config.estimation.gae_lambda,
-            critic=config.estimation.critic,
-        )
-        result["algo"] = rule
-        result["via_learner"] = bool(own)
+        result = rule_meta_test(run_dir, rule, rule_cfgs.get(rule), steps=steps)
         result["settings"] = {**settings, "options": rule_cfgs.get(rule) or {}}
         atomic_write_json(path, result)
         results[rule] = result
@@ -637,5 +683,6 @@ __all__ = [
     "compare_configs",
     "compare_rules",
     "ensure_run",
+    "rule_meta_test",
     "summarise",
 ]

@@ -1,0 +1,255 @@
+"""The grid runner: estimate, run every unfinished cell, record failures, resume, report.
+
+Layout of ``OUT`` (``--out``):
+
+- ``cells/<id>.json``: one record per finished (or failed) cell, written atomically when the cell
+  ends: ``{"id", "kind", "scenario", "status": "ok" | "failed" | "unavailable", "spec",
+  "spec_hash", "seconds", "estimated_seconds", "result" | "error"}``;
+- ``runs/<scenario>/<algo>/<setting>/s<seed>/``: the run directories of the training cells (their
+  checkpoints make an interrupted training resume where it stopped);
+- ``.reproduce.lock``: one ``reproduce`` at a time per ``OUT``.
+
+A cell whose record says ``ok`` with the same ``spec_hash`` is skipped; a failed cell is tried
+again on the next invocation; a cell whose spec changed (another budget, a knob key that now
+exists) runs again. The report (``index.html``, ``report.md``, figures, ``summary.json``) is
+rebuilt from the records at the end of every invocation, listing every cell that did not finish.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import subprocess
+import sys
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+from safemeta._io import atomic_write_json
+from safemeta.errors import UserError
+from safemeta.experiments.reproduce import estimate as est
+from safemeta.experiments.reproduce.plan import BUDGETS, KINDS, Cell, plan_cells
+
+
+def _stderr(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def cell_path(out: Path, cell: Cell) -> Path:
+    return out / "cells" / cell.file_name
+
+
+def read_record(out: Path, cell: Cell) -> dict[str, Any] | None:
+    path = cell_path(out, cell)
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+
+
+def is_done(record: dict[str, Any] | None, cell: Cell) -> bool:
+    return (
+        bool(record) and record.get("status") == "ok" and record.get("spec_hash") == cell.spec_hash
+    )
+
+
+def format_seconds(s: float) -> str:
+    if s != s:  # nan
+        return "?"
+    if s < 90:
+        return f"{s:.0f} s"
+    if s < 5400:
+        return f"{s / 60:.0f} min"
+    return f"{s / 3600:.1f} h"
+
+
+def estimate_table(cells: list[Cell], budget, out: Path | None) -> tuple[str, dict[str, Any]]:
+    """The estimate printed before a run: cells and seconds per kind, done vs to run."""
+    rows: dict[str, dict[str, float]] = {}
+    unknown: set[str] = set()
+    for cell in cells:
+        seconds, exact = est.cell_seconds(cell, budget)
+        if not exact:
+            unknown.add(cell.scenario)
+        record = read_record(out, cell) if out is not None else None
+        r = rows.setdefault(cell.kind, {"cells": 0, "done": 0, "seconds": 0.0, "todo": 0.0})
+        r["cells"] += 1
+        r["seconds"] += seconds
+        if is_done(record, cell):
+            r["done"] += 1
+        else:
+            r["todo"] += seconds
+    total = sum(r["seconds"] for r in rows.values())
+    todo = sum(r["todo"] for r in rows.values())
+    lines = [
+        f"safemeta reproduce: budget '{budget.name}', {len(cells)} cells; estimated compute "
+        f"{format_seconds(total)} in all, {format_seconds(todo)} still to run (2-core machine "
+        "rates measured by `safemeta bench --suite algorithms`)",
+        f"{'kind':<15} {'cells':>6} {'done':>6} {'estimate':>10} {'to run':>10}",
+    ]
+    for kind in KINDS:
+        if kind in rows:
+            r = rows[kind]
+            lines.append(
+                f"{kind:<15} {int(r['cells']):>6} {int(r['done']):>6} "
+                f"{format_seconds(r['seconds']):>10} {format_seconds(r['todo']):>10}"
+            )
+    if unknown:
+        lines.append(
+            "guessed (no measured rate for these families; their sampling is assumed "
+            f"{est.UNMEASURED_SLOWDOWN:g}x slower than their kinematic stand-in): "
+            + ", ".join(sorted(unknown))
+        )
+    return "\n".join(lines), {"total_seconds": total, "todo_seconds": todo, "per_kind": rows}
+
+
+def _commit() -> str:
+    try:
+        root = Path(__file__).resolve().parents[4]
+        out = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+        if out.returncode == 0:
+            return out.stdout.strip() + (" (with uncommitted changes)" if dirty.stdout else "")
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return "unknown"
+
+
+def machine() -> dict[str, Any]:
+    import os
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+    }
+
+
+def reproduce(
+    scenarios: list[str],
+    *,
+    budget: str = "small",
+    seeds: int | None = None,
+    out: str | Path = "runs/reproduce",
+    report_dir: str | Path | None = None,
+    dry_run: bool = False,
+    only: tuple[str, ...] = KINDS,
+    command: str | None = None,
+    log=_stderr,
+) -> dict[str, Any]:
+    """Run (or resume) the grid and write the report; see the module docstring.
+
+    Returns ``{"estimate": ..., "cells": {id: status}, "failed": [ids], "report": path}``
+    (``report`` is ``None`` for a dry run).
+    """
+    if budget not in BUDGETS:
+        raise UserError(f"unknown budget '{budget}'; choose from {', '.join(BUDGETS)}")
+    b = BUDGETS[budget]
+    cells = plan_cells(scenarios, b, seeds, only)
+    out = Path(out)
+    text, estimate = estimate_table(cells, b, out)
+    log(text)
+    if dry_run:
+        return {"estimate": estimate, "cells": {c.id: "planned" for c in cells}, "report": None}
+    from safemeta.experiments.compare import _lock
+    from safemeta.experiments.reproduce.cells import CellUnavailable, run_cell
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "cells").mkdir(exist_ok=True)
+    started = time.time()
+    statuses: dict[str, str] = {}
+    actual = predicted = 0.0
+    with _lock(out, "reproduce"):
+        todo = [c for c in cells if not is_done(read_record(out, c), c)]
+        remaining = sum(est.cell_seconds(c, b)[0] for c in todo)
+        log(f"{len(cells) - len(todo)} cells already done; running {len(todo)}")
+        for n, cell in enumerate(todo, 1):
+            guess = est.cell_seconds(cell, b)[0]
+            log(f"[{n}/{len(todo)}] {cell.kind:<14} {cell.id}  (estimate {format_seconds(guess)})")
+            record: dict[str, Any] = {
+                "id": cell.id,
+                "kind": cell.kind,
+                "scenario": cell.scenario,
+                "spec": cell.spec,
+                "spec_hash": cell.spec_hash,
+                "estimated_seconds": guess,
+                "budget": b.name,
+            }
+            t0 = time.perf_counter()
+            try:
+                result, seconds = run_cell(cell, out, log)
+                record.update(status="ok", seconds=seconds, result=result)
+            except KeyboardInterrupt:
+                log(f"interrupted in cell {cell.id}; run the same command again to resume")
+                raise
+            except Exception as exc:  # noqa: BLE001 - every failure is recorded, never hidden
+                status = "unavailable" if isinstance(exc, CellUnavailable) else "failed"
+                record.update(
+                    status=status,
+                    seconds=time.perf_counter() - t0,
+                    error=f"{type(exc).__name__}: {' '.join(str(exc).split())}",
+                    traceback=traceback.format_exc(limit=8)[-4000:],
+                )
+            atomic_write_json(cell_path(out, cell), record)
+            statuses[cell.id] = record["status"]
+            actual += record["seconds"]
+            predicted += guess
+            remaining -= guess
+            scale = actual / predicted if predicted > 0 else 1.0
+            word = "ok" if record["status"] == "ok" else record["status"].upper()
+            extra = "" if record["status"] == "ok" else f": {record['error'][:300]}"
+            log(
+                f"    {word} in {format_seconds(record['seconds'])}{extra}; remaining ≈ "
+                f"{format_seconds(max(remaining, 0.0) * scale)} (estimates × {scale:.2f} so far)"
+            )
+    records = {c.id: read_record(out, c) for c in cells}
+    for cid, rec in records.items():
+        statuses.setdefault(cid, rec.get("status", "missing") if rec else "missing")
+    failed = [cid for cid, s in statuses.items() if s != "ok"]
+    from safemeta.experiments.reproduce.report import write_report
+
+    meta = {
+        "budget": b.name,
+        "budget_settings": {k: v for k, v in vars(b).items()},
+        "scenarios": scenarios,
+        "seeds": seeds if seeds is not None else b.seeds,
+        "only": list(only),
+        "command": command,
+        "commit": _commit(),
+        "machine": machine(),
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "wall_seconds_this_invocation": time.time() - started,
+        "compute_seconds_all_cells": sum(
+            float(r.get("seconds", 0.0)) for r in records.values() if r
+        ),
+        "estimate": estimate,
+    }
+    report = write_report(
+        cells, records, meta, Path(report_dir) if report_dir else out / "report", log
+    )
+    if failed:
+        log(f"{len(failed)} cell(s) did not finish: " + ", ".join(failed))
+    log(f"report: {report}")
+    return {"estimate": estimate, "cells": statuses, "failed": failed, "report": str(report)}
