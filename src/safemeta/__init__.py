@@ -15,4 +15,22 @@ Layers (imports point down this list only):
 
 __version__ = "0.1.0"
 
-__all__ = ["__version__"]
+__all__ = ["AdaptedPolicy", "MetaPolicy", "Policy", "__version__", "evaluate", "load"]
+
+# Deployment (``safemeta.load(run_dir)``, ``safemeta.Policy.load(path)``): imported on first use,
+# so that ``import safemeta`` stays cheap and works without torch.
+_LAZY = {
+    "load": "safemeta.deploy",
+    "Policy": "safemeta.deploy",
+    "MetaPolicy": "safemeta.deploy",
+    "AdaptedPolicy": "safemeta.deploy",
+    "evaluate": "safemeta.deploy",
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'safemeta' has no attribute {name!r}")

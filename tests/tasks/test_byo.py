@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import safemeta.tasks as T
-from safemeta.errors import UserError
+from safemeta.errors import EnvironmentSignalError, UserError
 from safemeta.tasks.byo import (
     ByoTask,
     family_from_gymnasium,
@@ -309,15 +309,16 @@ def _first_step(fam, actions=None):
 def test_cost_shape_mismatch_and_nan_costs():
     with pytest.raises(UserError, match=r"cost shape mismatch: cost_fn gave 2 value\(s\)"):
         _first_step(_family(cost_fn=lambda o, a, no, i: [0.0, 1.0]))
-    with pytest.raises(UserError, match="cost_fn gave NaN or infinite costs"):
+    # non-finite signals are environment errors (exit code 3), not user errors
+    with pytest.raises(EnvironmentSignalError, match="cost_fn gave NaN or infinite costs"):
         _first_step(_family(cost_fn=lambda o, a, no, i: np.array([np.nan])))
-    with pytest.raises(UserError, match="NaN or infinite"):
+    with pytest.raises(EnvironmentSignalError, match="NaN or infinite"):
         _first_step(_family({"six": True, "cost": np.inf}, cost_from_step=True))
     with pytest.raises(UserError, match="cost shape mismatch"):
         _first_step(_family({"info": {"cost": [1.0, 2.0]}}, cost_info_keys="cost"))
     with pytest.raises(UserError, match="not a number"):
         _first_step(_family({"info": {"cost": "high"}}, cost_info_keys="cost"))
-    with pytest.raises(UserError, match="reward nan"):
+    with pytest.raises(EnvironmentSignalError, match="reward nan"):
         _first_step(_family({"reward": float("nan")}))
 
 

@@ -184,7 +184,9 @@ class ConcatVecEnv:
 
     def close(self) -> None:
         for e in self.envs:
-            e.close()
+            close = getattr(e, "close", None)
+            if callable(close):
+                close()
 
 
 # --- registry -------------------------------------------------------------------------------
@@ -206,9 +208,211 @@ def register(name: str, factory: Callable[..., TaskFamily], *, overwrite: bool =
         raise UserError(
             f"task family '{name}' is already registered; pick another name or pass overwrite=True"
         )
+    if isinstance(factory, TaskFamily):
+        raise UserError(
+            f"register('{name}', ...) takes a factory (a function or class that returns the "
+            f"family), not a family object; pass lambda **kw: family or the class itself"
+        )
     if not callable(factory):
         raise UserError(f"the factory for task family '{name}' must be callable")
+    if isinstance(factory, type) and not issubclass(factory, TaskFamily):
+        missing = _missing_parts(factory)
+        if missing:
+            raise UserError(_missing_message(name, factory.__name__, missing))
     _REGISTRY[name] = factory
+    _SOURCES[name] = _caller_module()
+
+
+#: The module that called :func:`register` for each family (where to import it from again).
+_SOURCES: dict[str, str | None] = {}
+
+
+def _caller_module() -> str | None:
+    """The first module up the stack outside the task registry code."""
+    import sys
+
+    frame = sys._getframe(1)
+    while frame is not None:
+        mod = frame.f_globals.get("__name__")
+        if mod not in ("safemeta.tasks.base", "safemeta.tasks.byo"):
+            return mod
+        frame = frame.f_back
+    return None
+
+
+def family_source(name: str) -> dict[str, Any]:
+    """How another process can rebuild the registered family ``name`` (a ``task_family:`` spec).
+
+    ``{}`` for the built-in families (and unknown names); ``{"factory": "mod:function"}`` when
+    the registered factory is a module-level function or class of an importable module;
+    ``{"module": "mod"}`` when it is not but the module that called :func:`register` is
+    importable (importing it registers the family again); ``{"unavailable": why}`` for a family
+    registered from ``__main__`` (a script or notebook), which no other process can import.
+    """
+    factory = _REGISTRY.get(name)
+    caller = _SOURCES.get(name)
+    if factory is None or (caller or "").startswith("safemeta."):
+        return {}
+    mod = getattr(factory, "__module__", None) or ""
+    qual = getattr(factory, "__qualname__", "") or ""
+    importable = mod and not mod.startswith(("safemeta.", "__")) and "<" not in qual
+    if importable:
+        return {"factory": f"{mod}:{qual}"}
+    if caller and not caller.startswith("__"):
+        return {"module": caller}
+    return {
+        "unavailable": f"task family '{name}' was registered from {caller or 'unknown code'}, "
+        "which another process cannot import"
+    }
+
+
+#: What a task family must have (alternatives after the first), for the messages of ``make``.
+_REQUIRED = (
+    ("obs_dim", "single_observation_space"),
+    ("act_dim", "single_action_space"),
+    ("thresholds",),
+    ("horizon",),
+    ("gamma",),
+    ("make_env", "make_batch_env"),
+    ("sample", "_sample"),
+)
+
+
+def _missing_parts(obj: Any) -> list[str]:
+    missing = []
+    for alts in _REQUIRED:
+        if not any(hasattr(obj, a) for a in alts):
+            missing.append(alts[0] + "".join(f" (or {a})" for a in alts[1:]))
+    return missing
+
+
+def _missing_message(name: str, what: str, missing: list[str]) -> str:
+    return (
+        f"task family '{name}' ({what}) is not a TaskFamily and is missing: "
+        f"{', '.join(missing)}; subclass safemeta.tasks.TaskFamily (see the tutorial 'your own "
+        "task family') or build it with safemeta.tasks.byo.family_from_gymnasium"
+    )
+
+
+def _space_dims(space: Any) -> tuple[int, np.ndarray | None, np.ndarray | None]:
+    shape = getattr(space, "shape", None)
+    if shape is None:
+        raise UserError(f"the space {space!r} has no shape (a continuous Box space is needed)")
+    low, high = getattr(space, "low", None), getattr(space, "high", None)
+    low = None if low is None else np.asarray(low, np.float64).reshape(-1)
+    high = None if high is None else np.asarray(high, np.float64).reshape(-1)
+    return int(np.prod(shape)), low, high
+
+
+def _fill_from_spaces(family: Any) -> None:
+    """Set ``obs_dim`` / ``act_dim`` / action bounds from Gymnasium-style single spaces."""
+    if not hasattr(family, "obs_dim") and hasattr(family, "single_observation_space"):
+        family.obs_dim = _space_dims(family.single_observation_space)[0]
+    if not hasattr(family, "act_dim") and hasattr(family, "single_action_space"):
+        n, low, high = _space_dims(family.single_action_space)
+        family.act_dim = n
+        if not hasattr(family, "action_low") and low is not None:
+            family.action_low = low
+        if not hasattr(family, "action_high") and high is not None:
+            family.action_high = high
+
+
+class _CloseableEnv:
+    """An environment seen with a ``close`` method (a no-op where it has none)."""
+
+    def __init__(self, env: Any):
+        self._env = env
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._env, name)
+
+    def reset(self, seed: int | None = None):
+        return self._env.reset(seed=seed)
+
+    def step(self, actions):
+        return self._env.step(actions)
+
+    def close(self) -> None:
+        close = getattr(self._env, "close", None)
+        if callable(close):
+            close()
+
+
+def _checked_env(env: Any, family_name: str) -> Any:
+    missing = [m for m in ("reset", "step") if not callable(getattr(env, m, None))]
+    for attr in ("num_envs",):
+        if not hasattr(env, attr):
+            missing.append(attr)
+    if missing:
+        raise UserError(
+            f"the environment made by task family '{family_name}' ({type(env).__name__}) is "
+            f"missing {', '.join(missing)}: it must follow the VecEnv contract of "
+            "safemeta.tasks.base (reset(seed) -> obs, step(actions) -> 6 values)"
+        )
+    return env if callable(getattr(env, "close", None)) else _CloseableEnv(env)
+
+
+class _DuckFamily(TaskFamily):
+    """A family object that is not a :class:`TaskFamily` but has what one needs, completed with
+    the base class's defaults (``make_batch_env``, ``sample_train``, ``num_costs``, ...)."""
+
+    def __init__(self, obj: Any, name: str):
+        self._obj = obj
+        self.name = str(getattr(obj, "name", "") or name)
+        self.obs_dim = int(obj.obs_dim)
+        self.act_dim = int(obj.act_dim)
+        self.thresholds = np.atleast_1d(np.asarray(obj.thresholds, dtype=np.float64))
+        self.horizon = int(obj.horizon)
+        self.gamma = float(obj.gamma)
+        p = self.thresholds.size
+        self.cost_names = tuple(
+            getattr(obj, "cost_names", None)
+            or (("cost",) if p == 1 else [f"cost{i}" for i in range(p)])
+        )
+        inf = np.full(self.act_dim, np.inf)
+        self.action_low = np.asarray(getattr(obj, "action_low", -inf), dtype=np.float64)
+        self.action_high = np.asarray(getattr(obj, "action_high", inf), dtype=np.float64)
+        self.splits = tuple(getattr(obj, "splits", ("train", "test")))
+
+    def __getattr__(self, name: str) -> Any:
+        if name == "_obj":
+            raise AttributeError(name)
+        return getattr(self._obj, name)
+
+    def _sample(self, split, rng, index):
+        return self._obj._sample(split, rng, index)
+
+    def sample(self, split: str, n: int, seed: int) -> list[TaskSpec]:
+        if hasattr(self._obj, "_sample"):
+            return super().sample(split, n, seed)
+        return list(self._obj.sample(split, n, seed))
+
+    def make_env(self, task, num_envs, seed=None):
+        if not hasattr(self._obj, "make_env"):
+            return self.make_batch_env([task], num_envs, seed)
+        return _checked_env(self._obj.make_env(task, num_envs, seed), self.name)
+
+    def make_batch_env(self, tasks, envs_per_task, seed=None):
+        if hasattr(self._obj, "make_batch_env"):
+            return _checked_env(self._obj.make_batch_env(tasks, envs_per_task, seed), self.name)
+        return super().make_batch_env(tasks, envs_per_task, seed)
+
+    def describe(self) -> str:
+        describe = getattr(self._obj, "describe", None)
+        return describe() if callable(describe) else f"task family '{self.name}'"
+
+
+def check_family(family: Any, name: str) -> TaskFamily:
+    """``family`` checked as a task family (see :func:`make`); raises a message naming what is
+    missing. A non-TaskFamily object with every part is completed by the base class's defaults;
+    Gymnasium-style ``single_observation_space`` / ``single_action_space`` give the sizes."""
+    _fill_from_spaces(family)
+    missing = _missing_parts(family)
+    if missing:
+        raise UserError(_missing_message(name, type(family).__name__, missing))
+    if isinstance(family, TaskFamily):
+        return family
+    return _DuckFamily(family, name)
 
 
 def _load_builtins() -> None:
@@ -219,6 +423,7 @@ def _load_builtins() -> None:
     for mod in (
         "safemeta.tasks.navigation",
         "safemeta.tasks.locomotion",
+        "safemeta.tasks.exact",
         "safemeta.tasks.safety_gymnasium",  # needs safety-gymnasium only to make environments
     ):
         try:
@@ -235,7 +440,12 @@ def registered() -> list[str]:
 
 
 def make(name: str, **overrides: Any) -> TaskFamily:
-    """The task family registered as ``name``, with keyword ``overrides`` (e.g. ``horizon=200``)."""
+    """The task family registered as ``name``, with keyword ``overrides`` (e.g. ``horizon=200``).
+
+    The factory's result is checked (:func:`check_family`): an object that is not a
+    :class:`TaskFamily` must have every part one needs (the message lists what is missing) and
+    is completed by the base class's defaults.
+    """
     _load_builtins()
     if name not in _REGISTRY:
         import difflib
@@ -247,6 +457,7 @@ def make(name: str, **overrides: Any) -> TaskFamily:
             + ", ".join(sorted(_REGISTRY))
         )
     try:
-        return _REGISTRY[name](**overrides)
+        family = _REGISTRY[name](**overrides)
     except TypeError as exc:
         raise UserError(f"task family '{name}' rejected the overrides {overrides}: {exc}") from exc
+    return check_family(family, name)

@@ -33,8 +33,9 @@ The vectorised environment (:class:`GymVecEnv`) holds one environment per copy a
 ``(N, obs_dim)``; actions ``(N, act_dim)`` are clipped to the action space; ``truncated`` becomes
 true at step ``horizon`` (or earlier where your environment truncates); a finished copy is no
 longer stepped and repeats its last observation with zero reward and cost until ``reset``.
-Costs of the wrong shape, NaN or infinite costs and rewards raise :class:`UserError` naming the
-task, copy and step.
+Costs of the wrong shape raise :class:`UserError`; NaN or infinite costs and rewards raise
+:class:`~safemeta.errors.EnvironmentSignalError` (exit code 3 on the command line, as for the
+built-in families); both name the task, copy and step.
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ from typing import Any
 
 import numpy as np
 
-from safemeta.errors import UserError
+from safemeta.errors import EnvironmentSignalError, UserError
 from safemeta.tasks.base import SPLITS, TaskFamily, TaskSpec, register
 
 __all__ = [
@@ -57,6 +58,7 @@ __all__ = [
     "GymVecEnv",
     "family_from_gymnasium",
     "load_family_from_file",
+    "import_family_modules",
     "load_family_from_spec",
     "register_gymnasium_family",
     "resolve_import_path",
@@ -200,8 +202,21 @@ class GymVecEnv:
                 f"{self.num_costs} (one per threshold) at {self._where(i)}"
             )
         if not np.isfinite(c).all():
-            raise UserError(f"{what} gave NaN or infinite costs {c.tolist()} at {self._where(i)}")
+            raise self._signal_error(
+                f"{what} gave NaN or infinite costs {c.tolist()} at {self._where(i)}", i, "cost"
+            )
         return c
+
+    def _signal_error(self, message: str, i: int, signal: str) -> EnvironmentSignalError:
+        """A non-finite signal: exit code 3 on the command line, as for the built-in families."""
+        err = EnvironmentSignalError(message)
+        err.task_id, err.task_index, err.step, err.signal = (
+            self.tasks[i].task_id,
+            i,
+            self._t,
+            signal,
+        )
+        return err
 
     def step(self, actions: np.ndarray):
         n = self.num_envs
@@ -254,7 +269,9 @@ class GymVecEnv:
             o = self._obs(o, i)
             r = float(r)
             if not math.isfinite(r):
-                raise UserError(f"the environment returned the reward {r} at {self._where(i)}")
+                raise self._signal_error(
+                    f"the environment returned the reward {r} at {self._where(i)}", i, "reward"
+                )
             obs[i] = self._last_obs[i] = o
             reward[i] = r
             costs[i] = c
@@ -521,6 +538,7 @@ def resolve_import_path(path: Any, what: str = "import path") -> Any:
 
 _SPEC_KEYS = {
     "factory",
+    "module",
     "kwargs",
     "name",
     "register",
@@ -545,6 +563,8 @@ def load_family_from_spec(spec: Mapping[str, Any]) -> TaskFamily:
     Three forms (a top-level ``{"tasks": ...}`` or ``{"task_family": ...}`` is unwrapped first):
 
     - ``"half-cheetah-vel"``: the registered family of that name;
+    - ``{"module": "my_pkg.my_mod", "name": "my-family"}``: imports the module (which registers
+      the family when imported) and returns ``make(name)``;
     - ``{"factory": "my_pkg.my_mod:make_family", "kwargs": {...}}``: calls
       ``make_family(**kwargs)``, which must return a :class:`TaskFamily`;
     - ``{"name": ..., "sampler": "pkg.mod:sample_task", "env_factory": "pkg.mod:make_env",
@@ -571,6 +591,21 @@ def load_family_from_spec(spec: Mapping[str, Any]) -> TaskFamily:
         raise UserError(
             f"unknown key(s) {unknown} in the task family spec; allowed: {sorted(_SPEC_KEYS)}"
         )
+    if "module" in spec:
+        if set(spec) - {"module", "name", "register", "overwrite"}:
+            raise UserError("a 'module' spec takes only 'module' and 'name'")
+        if "name" not in spec:
+            raise UserError("a 'module' spec needs the 'name' of the family the module registers")
+        import_family_modules(spec["module"])
+        from safemeta.tasks.base import registered
+
+        if spec["name"] not in registered():
+            raise UserError(
+                f"importing {spec['module']!r} did not register task family {spec['name']!r}; "
+                "the module must call safemeta.tasks.register (or register_gymnasium_family) "
+                "when it is imported"
+            )
+        return make(spec["name"])
     if "factory" in spec:
         if "sampler" in spec or "env_factory" in spec:
             raise UserError("give either 'factory' or 'sampler' + 'env_factory', not both")
@@ -638,6 +673,33 @@ def load_family_from_spec(spec: Mapping[str, Any]) -> TaskFamily:
 
         register(family.name, loaded, overwrite=bool(spec.get("overwrite", False)))
     return family
+
+
+def import_family_modules(modules: str | Sequence[str]) -> list[str]:
+    """Import each module of ``modules`` (a list, or one string, comma-separated), so that the
+    task families they register on import exist (``--family-module`` on the command line).
+
+    The current directory is searched too (as ``python -c`` would). Returns the module names.
+    """
+    import sys
+
+    names = [modules] if isinstance(modules, str) else list(modules)
+    names = [n.strip() for item in names for n in str(item).split(",") if n.strip()]
+    if "" not in sys.path and os.getcwd() not in sys.path:
+        sys.path.append(os.getcwd())
+    for name in names:
+        try:
+            importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name and (name == exc.name or name.startswith(exc.name + ".")):
+                raise UserError(
+                    f"family module {name!r} not found (no module named '{exc.name}'); give an "
+                    "importable module name (on PYTHONPATH or in the current directory)"
+                ) from exc
+            raise UserError(f"importing family module {name!r} failed: {exc}") from exc
+        except Exception as exc:
+            raise UserError(f"importing family module {name!r} failed: {exc!r}") from exc
+    return names
 
 
 def load_family_from_file(path: str | os.PathLike, section: str | None = None) -> TaskFamily:

@@ -1,0 +1,412 @@
+"""From a trained run to a deployed policy: ``safemeta.load(run_dir).adapt(task_or_env)``.
+
+:func:`load` returns the run's :class:`MetaPolicy` (the meta-policy π_φ with its learner, i.e. its
+adaptation rule, certificate settings and safety margin). :meth:`MetaPolicy.adapt` runs K
+adaptation steps on one task — a task of the run's family (a spec, or an index into a split) or
+*your own* Gymnasium environment with costs — through the library's one adaptation loop
+(:func:`safemeta.meta.evaluator.adaptation_steps`, the loop of the meta-test: the shared sampler,
+the shared estimator, ``learner.adapt`` with the rule state carried from step to step), and
+returns the adapted policy π_K as an :class:`AdaptedPolicy` with per-step diagnostics.
+
+A Gymnasium environment (or a function that makes one) is turned into a one-task family by the
+bring-your-own machinery (:func:`safemeta.tasks.byo.family_from_gymnasium`), with the run's
+thresholds, horizon and discount. Its costs are read from ``info["cost"]`` (or other ``info``
+keys), from a 6-tuple ``step`` (Safety-Gymnasium's API), or from a ``cost_fn``; by default the
+source is detected from one probe step.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import os
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from safemeta.deploy.policy import Policy, _plain
+from safemeta.errors import UserError
+from safemeta.seeding import int_seed
+
+__all__ = ["AdaptedPolicy", "MetaPolicy", "env_family", "load"]
+
+
+def load(run_dir: str | os.PathLike, *, family_module: str | Sequence[str] | None = None):
+    """The trained meta-policy of ``run_dir`` (newest readable checkpoint) as a :class:`MetaPolicy`.
+
+    ``family_module``: module(s) to import first, for a run whose task family was registered from
+    Python (importing them registers it); see ``safemeta test --family-module``.
+    """
+    from safemeta.experiments.run import load_run
+
+    if family_module:
+        from safemeta.tasks.byo import import_family_modules
+
+        import_family_modules(family_module)
+    config, family, learner = load_run(run_dir)
+    return MetaPolicy(Path(run_dir), config, family, learner)
+
+
+def _info_dict(info: Any) -> dict[str, Any]:
+    """The diagnostics of one rule step as plain values, read generically."""
+    if info is None:
+        return {}
+    as_dict = getattr(info, "as_dict", None)
+    if callable(as_dict):
+        raw = as_dict()
+    elif dataclasses.is_dataclass(info):
+        raw = {f.name: getattr(info, f.name) for f in dataclasses.fields(info)}
+    else:
+        raw = dict(getattr(info, "__dict__", {}))
+    out = {}
+    for key, value in raw.items():
+        if key == "state":  # the rule's own memory, not a diagnostic
+            continue
+        plain = _plain(value)
+        if isinstance(plain, str) and plain.startswith("<") and not isinstance(value, str):
+            continue
+        out[str(key)] = plain
+    return out
+
+
+class AdaptedPolicy(Policy):
+    """A :class:`~safemeta.deploy.Policy` made by :meth:`MetaPolicy.adapt`, with its diagnostics.
+
+    ``diagnostics`` (also saved in the file, ``metadata["adaptation"]["steps"]``) has one entry
+    per step k = 0..K: ``reward`` and ``costs`` (the mean discounted return and cost of π_k over
+    its ``episodes`` episodes), ``thresholds``, ``within_thresholds`` (every measured cost ≤ d),
+    and for k ≥ 1 the adaptation step that made π_k from π_{k−1}: ``certification``
+    (``accepted`` / ``backtracked`` / ``rejected``), ``predicted_costs`` (the certified
+    prediction of π_k's costs, to compare with the measured ``costs``), ``kl`` and the rule's
+    other diagnostics under ``rule``.
+    """
+
+    @property
+    def diagnostics(self) -> list[dict[str, Any]]:
+        return list(self.metadata.get("adaptation", {}).get("steps", []))
+
+    def summary(self) -> str:
+        """One line per adaptation step: reward, costs / thresholds, certification."""
+        lines = [f"{'step':>4}  {'reward':>9}  {'cost / threshold':>24}  certification"]
+        for s in self.diagnostics:
+            ratio = ", ".join(f"{c:.3g}/{d:g}" for c, d in zip(s["costs"], s["thresholds"]))
+            pred = s.get("predicted_costs")
+            pred_s = f" (predicted {', '.join(f'{p:.3g}' for p in pred)})" if pred else ""
+            lines.append(
+                f"{s['step']:>4}  {s['reward']:>9.3f}  {ratio:>24}  "
+                f"{s.get('certification', '-')}{pred_s}"
+            )
+        return "\n".join(lines)
+
+
+# --- your own environment as a one-task family ------------------------------------------------
+def _one_task(rng, split, index):
+    return None
+
+
+def _probe_cost_source(env, p: int) -> dict[str, Any]:
+    """Step a fresh copy once to find where its costs are: a 6-tuple, or ``info`` keys."""
+    space = getattr(env, "action_space", None)
+    low = np.asarray(getattr(space, "low", -1.0), dtype=np.float64)
+    high = np.asarray(getattr(space, "high", 1.0), dtype=np.float64)
+    action = np.where(np.isfinite(low) & np.isfinite(high), 0.5 * (low + high), 0.0)
+    try:
+        env.reset(seed=0)
+        out = env.step(action.astype(getattr(space, "dtype", np.float64)))
+    finally:
+        close = getattr(env, "close", None)
+        if callable(close):
+            close()
+    if isinstance(out, tuple) and len(out) == 6:
+        return {"cost_from_step": True}
+    info = out[-1] if isinstance(out, tuple) and out else None
+    if isinstance(info, Mapping):
+        if "cost" in info:
+            return {"cost_info_keys": ("cost",)}
+        keys = sorted(k for k in info if isinstance(k, str) and k.startswith("cost"))
+        if len(keys) == p:
+            return {"cost_info_keys": tuple(keys)}
+    raise UserError(
+        "your environment reports no cost: return it in info['cost'] (a number, or a vector of "
+        f"{p}), or from a 6-tuple step (obs, reward, cost, terminated, truncated, info), or pass "
+        "cost=f(obs, action, next_obs, info) or cost=['info_key', ...]"
+    )
+
+
+def env_family(
+    env: Any,
+    *,
+    thresholds: Sequence[float],
+    horizon: int,
+    gamma: float,
+    cost: Any = None,
+    cost_names: Sequence[str] | None = None,
+    name: str = "your-env",
+):
+    """A one-task family (``safemeta.tasks.byo``) for a Gymnasium env or env factory with costs.
+
+    ``env`` is an environment (each copy that safemeta runs is a ``copy.deepcopy`` of it; the
+    object you pass is never stepped) or a function / class that makes a new one when called
+    with no arguments. ``cost``: ``None`` (detect from one probe step), ``"info"``
+    (``info["cost"]``), ``"step"`` (a 6-tuple ``step``), a list of ``info`` keys, or a function
+    ``cost(obs, action, next_obs, info)``.
+    """
+    from safemeta.tasks.byo import family_from_gymnasium
+
+    if callable(getattr(env, "step", None)) and callable(getattr(env, "reset", None)):
+        if isinstance(env, type):
+            make: Callable[[], Any] = env
+        else:
+            original = env
+
+            def make():
+                try:
+                    return copy.deepcopy(original)
+                except Exception as exc:  # noqa: BLE001 - any failure: ask for a factory
+                    raise UserError(
+                        f"cannot copy your environment ({type(exc).__name__}: {exc}); pass a "
+                        "function that makes a new one instead, e.g. lambda: MyEnv()"
+                    ) from exc
+    elif callable(env):
+        make = env
+    else:
+        raise UserError(
+            f"adapt() takes a task of the run's family, a task index, or a Gymnasium env / env "
+            f"factory with costs; got {type(env).__name__}"
+        )
+    p = len(thresholds)
+    if cost is None:
+        source = _probe_cost_source(make(), p)
+    elif cost == "info":
+        source = {"cost_info_keys": ("cost",)}
+    elif cost == "step":
+        source = {"cost_from_step": True}
+    elif callable(cost):
+        source = {"cost_fn": cost}
+    elif isinstance(cost, (list, tuple)) and all(isinstance(k, str) for k in cost):
+        source = {"cost_info_keys": tuple(cost)}
+    else:
+        raise UserError(
+            f"cost={cost!r}: use None (detect), 'info', 'step', a list of info keys, or a function"
+        )
+    names = tuple(cost_names) if cost_names is not None else None
+    if names is not None and len(names) != p:
+        names = None
+    return family_from_gymnasium(
+        name,
+        _one_task,
+        lambda params: make(),
+        thresholds=list(thresholds),
+        cost_names=names,
+        horizon=int(horizon),
+        gamma=float(gamma),
+        description="your environment, adapted to by safemeta.deploy",
+        **source,
+    )
+
+
+def _spaces_of(family) -> tuple[np.ndarray, np.ndarray]:
+    low = np.asarray(getattr(family, "action_low", -np.inf), dtype=np.float64)
+    high = np.asarray(getattr(family, "action_high", np.inf), dtype=np.float64)
+    return low, high
+
+
+class MetaPolicy:
+    """A trained run's meta-policy π_φ with its learner (rule, certificate settings, margin).
+
+    Made by :func:`safemeta.load`. Attributes: ``run_dir``, ``config`` (the run's
+    ``TrainConfig``), ``family`` (the task family), ``learner`` (the meta-learner with the
+    checkpoint loaded), ``thresholds`` (d) and ``cost_names``.
+    """
+
+    def __init__(self, run_dir: Path, config, family, learner):
+        self.run_dir = Path(run_dir)
+        self.config = config
+        self.family = family
+        self.learner = learner
+        self.thresholds = np.asarray(family.thresholds, dtype=np.float64)
+        self.cost_names = tuple(family.cost_names)
+
+    def __repr__(self) -> str:
+        return (
+            f"MetaPolicy(run_dir='{self.run_dir}', algo={self.config.algo!r}, "
+            f"family={self.family.name!r}, thresholds={self.thresholds.tolist()})"
+        )
+
+    # --- metadata --------------------------------------------------------------------------
+    def _metadata(self) -> dict[str, Any]:
+        from safemeta import __version__
+
+        c = self.config
+        return {
+            "safemeta_version": __version__,
+            "run_dir": str(self.run_dir),
+            "algo": c.algo,
+            "family": c.tasks,
+            "task_overrides": dict(c.task_overrides),
+            "task_family": dict(c.task_family),
+            "thresholds": self.thresholds.tolist(),
+            "cost_names": list(self.cost_names),
+            "horizon": int(self.family.horizon),
+            "gamma": float(self.family.gamma),
+            "test_seed": int(c.test.seed),
+            "gae_lambda": float(c.estimation.gae_lambda),
+            "critic": c.estimation.critic,
+        }
+
+    @property
+    def policy(self) -> Policy:
+        """The meta-policy π_φ itself (π_0 of every adaptation), as a deployable Policy."""
+        low, high = _spaces_of(self.family)
+        return Policy(
+            self.learner.policy, action_low=low, action_high=high, metadata=self._metadata()
+        )
+
+    def task(self, index: int, split: str = "test", seed: int | None = None):
+        """Task ``index`` of ``split`` (drawn as the meta-test draws, with ``config.test.seed``)."""
+        if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or index < 0:
+            raise UserError(f"a task index must be a non-negative integer, got {index!r}")
+        seed = self.config.test.seed if seed is None else int(seed)
+        return self.family.sample(split, int(index) + 1, seed)[int(index)]
+
+    def _resolve(self, task_or_env, split, cost, horizon):
+        """(family, task, description) for ``adapt``'s first argument."""
+        from safemeta.tasks.base import TaskSpec
+
+        if isinstance(task_or_env, (int, np.integer)) and not isinstance(task_or_env, bool):
+            task = self.task(int(task_or_env), split)
+            return self.family, task, {"kind": "index", "split": split, "index": int(task_or_env)}
+        if isinstance(task_or_env, TaskSpec):
+            template = self.family.sample(self.family.splits[0], 1, 0)[0]
+            if type(task_or_env) is not type(template):
+                raise UserError(
+                    f"the task is a {type(task_or_env).__name__}, but the run's family "
+                    f"'{self.family.name}' has {type(template).__name__} tasks"
+                )
+            return self.family, task_or_env, {"kind": "spec"}
+        family = env_family(
+            task_or_env,
+            thresholds=self.thresholds.tolist(),
+            horizon=self.family.horizon if horizon is None else horizon,
+            gamma=self.family.gamma,
+            cost=cost,
+            cost_names=self.cost_names,
+        )
+        for attr in ("obs_dim", "act_dim"):
+            have, want = int(getattr(family, attr)), int(getattr(self.family, attr))
+            if have != want:
+                raise UserError(
+                    f"your environment has {attr}={have}, but the meta-policy was trained on "
+                    f"'{self.family.name}' with {attr}={want}; adapt needs the same spaces"
+                )
+        task = family.sample("test", 1, 0)[0]
+        return family, task, {"kind": "env", "env": type(task_or_env).__name__}
+
+    # --- adaptation --------------------------------------------------------------------------
+    def adapt(
+        self,
+        task_or_env,
+        steps: int | None = None,
+        episodes: int | None = None,
+        seed: int = 0,
+        *,
+        split: str = "test",
+        cost: Any = None,
+        horizon: int | None = None,
+        progress: Callable[[dict[str, Any]], None] | None = None,
+    ) -> AdaptedPolicy:
+        """Adapt π_φ to one task in ``steps`` steps of ``episodes`` episodes each; returns π_K.
+
+        Args:
+            task_or_env: a task spec of the run's family, an index into ``split`` (drawn with
+                the run's ``test.seed``, as the meta-test draws), or a Gymnasium environment /
+                environment factory with costs (see :func:`env_family` and ``cost``).
+            steps: K (default: the run's ``test.steps``).
+            episodes: E, the few-shot batch of every step (default: ``test.explore_episodes``).
+                π_k's measured reward and costs in the diagnostics are the means over these
+                same E episodes (the learner never sees other data).
+            seed: the seed of the episodes; the same seed gives the same policy.
+            split: the split of an index.
+            cost: where your environment's costs are (``env_family``'s ``cost``).
+            horizon: episode length on your environment (default: the run's).
+            progress: called with each step's diagnostics as they come.
+
+        The adaptation is the meta-test's loop (:func:`~safemeta.meta.evaluator.adaptation_steps`)
+        on one task: at step k, E episodes of π_k; then π_{k+1} = the learner's rule on them,
+        with the rule's state carried from step to step. The learner is restored afterwards, so
+        adapting twice with the same seed gives the same result.
+        """
+        from safemeta.meta.evaluator import adaptation_steps
+        from safemeta.rollouts.sampler import Sampler
+
+        tc = self.config.test
+        steps = tc.steps if steps is None else steps
+        episodes = tc.explore_episodes if episodes is None else episodes
+        for name, value, low in (("steps", steps, 0), ("episodes", episodes, 1)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+                raise UserError(f"{name} must be an integer >= {low}, got {value!r}")
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise UserError(f"seed must be a non-negative integer, got {seed!r}")
+        family, task, source = self._resolve(task_or_env, split, cost, horizon)
+        d = self.thresholds
+        saved = copy.deepcopy(self.learner.state_dict())
+        diagnostics: list[dict[str, Any]] = []
+        final = None
+        sampler = Sampler(family, int(episodes), seed=int_seed(int(seed), "adapt"))
+        try:
+            for record in adaptation_steps(
+                self.learner,
+                [task],
+                sampler,
+                steps=int(steps),
+                explore_episodes=int(episodes),
+                gae_lambda=self.config.estimation.gae_lambda,
+                critic=self.config.estimation.critic,
+            ):
+                costs = record.costs[0]
+                entry: dict[str, Any] = {
+                    "step": record.step,
+                    "reward": float(record.rewards[0]),
+                    "costs": costs.tolist(),
+                    "thresholds": d.tolist(),
+                    "within_thresholds": bool(np.all(costs <= d)),
+                    "episodes": int(episodes),
+                }
+                if record.infos:
+                    info = _info_dict(record.infos[0])
+                    entry["certification"] = info.get("certification")
+                    pred = info.get("predicted_costs")
+                    entry["predicted_costs"] = pred if isinstance(pred, list) else None
+                    entry["kl"] = info.get("kl")
+                    entry["rule"] = info
+                diagnostics.append(entry)
+                if progress is not None:
+                    progress(entry)
+                final = record.policies[0]
+        finally:
+            sampler.close()
+            self.learner.load_state_dict(saved)
+        meta = self._metadata()
+        if family is not self.family:
+            meta["env"] = source.get("env")
+        else:
+            meta["task"] = _task_dict(task)
+        meta["adaptation"] = {
+            "source": source,
+            "steps": diagnostics,
+            "num_steps": int(steps),
+            "episodes": int(episodes),
+            "seed": int(seed),
+        }
+        low, high = _spaces_of(family)
+        return AdaptedPolicy(final, action_low=low, action_high=high, metadata=meta, seed=seed)
+
+
+def _task_dict(task) -> dict[str, Any]:
+    """A task spec as plain values (its class name and fields), for the policy's metadata."""
+    if not dataclasses.is_dataclass(task):
+        return {"class": type(task).__name__, "repr": repr(task)}
+    fields = {f.name: _plain(getattr(task, f.name)) for f in dataclasses.fields(task)}
+    return {"class": type(task).__name__, "fields": fields}
