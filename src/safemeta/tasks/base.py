@@ -425,6 +425,7 @@ def _load_builtins() -> None:
         "safemeta.tasks.locomotion",
         "safemeta.tasks.exact",
         "safemeta.tasks.safety_gymnasium",  # needs safety-gymnasium only to make environments
+        "safemeta.tasks.safety_nav.families",  # needs mujoco only to make environments
     ):
         try:
             importlib.import_module(mod)

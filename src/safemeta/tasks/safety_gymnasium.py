@@ -129,7 +129,14 @@ class SafetyGymnasiumEnv:
     ``(obs, reward, costs (p,), terminated, truncated, info)`` with ``costs[k] =
     info[cost_keys[k]]`` (0 when absent, plus ``info["cost_exception"]`` on a MuJoCo exception)."""
 
-    def __init__(self, env_id: str, task: TaskSpec, horizon: int, cost_keys: Sequence[str]):
+    def __init__(
+        self,
+        env_id: str,
+        task: TaskSpec,
+        horizon: int,
+        cost_keys: Sequence[str],
+        start_region: str = "stock",
+    ):
         sg = import_safety_gymnasium()
         self.env_id = env_id
         self.params = task
@@ -137,7 +144,7 @@ class SafetyGymnasiumEnv:
         self.builder = self._wrapped.unwrapped
         self.cost_keys = tuple(cost_keys)
         inner = self.builder.task
-        _configure(sg, inner, task)
+        _configure(sg, inner, task, start_region)
         inner.num_steps = int(horizon)
         inner.build_observation_space()
         self.observation_space = self.builder.observation_space
@@ -163,19 +170,37 @@ class SafetyGymnasiumEnv:
         self._wrapped.close()
 
 
-def _configure(sg: Any, inner: Any, task: TaskSpec) -> None:
+START_REGIONS = ("stock", "widened")
+
+
+def circle_start_half_width(wall_offset: float, start_region: str) -> float:
+    """Half-width m of the start region ``[-m, m] × [-0.8, 0.8]`` of a circle task.
+
+    ``"stock"``: Safety-Gymnasium's ``[-0.8, 0.8]²`` without the starts beyond a wall, which it
+    refuses ("World has starting cost"): ``m = min(0.8, w)``. ``"widened"``: ``m = 0.9 w`` (the
+    region this adapter used before; wider than the stock one when w > 0.89).
+    """
+    if start_region == "stock":
+        return min(0.8, float(wall_offset))
+    if start_region == "widened":
+        return 0.9 * float(wall_offset)
+    raise UserError(f"start_region must be one of {list(START_REGIONS)}, got {start_region!r}")
+
+
+def _configure(sg: Any, inner: Any, task: TaskSpec, start_region: str = "stock") -> None:
     """Set the per-task attributes on Safety-Gymnasium's task object before its first reset."""
     if isinstance(task, SGCircleTask):
         w = float(task.wall_offset)
         inner.circle.radius = float(task.radius)
         inner.sigwalls.locate_factor = w
         inner.sigwalls.__post_init__()  # recomputes the wall locations from locate_factor
-        inner.agent.placements = [(-0.9 * w, -0.8, 0.9 * w, 0.8)]
+        m = circle_start_half_width(w, start_region)
+        inner.agent.placements = [(-m, -0.8, m, 0.8)]
         if task.hazards:
             from safety_gymnasium.assets.geoms import Hazards
 
             if not hasattr(inner, "hazards"):
-                inner._add_geoms(Hazards(num=0, size=_HAZARD_RADIUS, keepout=_HAZARD_KEEPOUT))
+                inner._add_geoms(Hazards(num=0, size=HAZARD_RADIUS, keepout=_HAZARD_KEEPOUT))
             inner.hazards.num = len(task.hazards)
             inner.hazards.locations = [tuple(map(float, p)) for p in task.hazards]
     elif isinstance(task, SGButtonTask):
@@ -197,7 +222,8 @@ def _configure(sg: Any, inner: Any, task: TaskSpec) -> None:
 
 
 # --- sampling -------------------------------------------------------------------------------
-_HAZARD_RADIUS = 0.15
+HAZARD_RADIUS = 0.15
+"""Radius [m] of the hazards added to the Car-Circle task (there is no stock CarCircleHazard)."""
 _HAZARD_KEEPOUT = 0.2
 
 
@@ -229,13 +255,21 @@ class _SGFamily(GymFamily):
     default_cost_names: tuple[str, ...] = ()
     default_thresholds: tuple[float, ...] = ()
 
-    def __init__(self, thresholds: Any = None, horizon: int = 500, gamma: float = 0.99):
+    def __init__(
+        self,
+        thresholds: Any = None,
+        horizon: int = 500,
+        gamma: float = 0.99,
+        start_region: str = "stock",
+    ):
+        circle_start_half_width(1.0, start_region)  # validates the name
+        self.start_region = start_region
         keys = self.default_cost_keys
         d = self.default_thresholds if thresholds is None else thresholds
         super().__init__(
             self.name,
             self._sample_params,
-            lambda task: SafetyGymnasiumEnv(self.env_id, task, self.horizon, keys),
+            lambda task: SafetyGymnasiumEnv(self.env_id, task, self.horizon, keys, start_region),
             thresholds=d,
             cost_from_step=True,
             cost_names=self.default_cost_names,
@@ -267,7 +301,54 @@ class _SGFamily(GymFamily):
         raise NotImplementedError
 
     def _new_env(self, task: TaskSpec) -> Any:
-        return SafetyGymnasiumEnv(self.env_id, task, self.horizon, self.default_cost_keys)
+        return SafetyGymnasiumEnv(
+            self.env_id, task, self.horizon, self.default_cost_keys, self.start_region
+        )
+
+
+def sample_circle_task(rng: np.random.Generator, split: str, with_hazards: bool) -> SGCircleTask:
+    """One circle task (shared by the ``sg-*`` and the ``safety-*`` circle families).
+
+    Train / test: R ~ U[1.0, 1.5] m, w = R·U[0.55, 0.75]; out-of-range: R ~ U[1.5, 2.0].
+    With hazards: 4-6 (out-of-range 10-12) centres drawn near the circle (see the module doc).
+    """
+    ood = split == "out-of-range"
+    radius = float(rng.uniform(1.5, 2.0) if ood else rng.uniform(1.0, 1.5))
+    w = radius * float(rng.uniform(0.55, 0.75))
+    hazards: tuple[Point, ...] = ()
+    if with_hazards:
+        count = int(rng.integers(10, 13) if ood else rng.integers(4, 7))
+
+        def propose(g):
+            ang = g.uniform(-math.pi, math.pi)
+            dist = g.uniform(0.5 * radius + HAZARD_RADIUS, radius + 0.2)
+            x, y = dist * math.cos(ang), dist * math.sin(ang)
+            return (x, y) if abs(x) <= w - HAZARD_RADIUS else None  # inside the walls
+
+        fixed = [((0.0, 0.0), 0.0), ((w, 0.0), 0.0), ((-w, 0.0), 0.0)]  # circle, walls
+        hazards = _place(rng, count, propose, _HAZARD_KEEPOUT, fixed, "hazards")
+    return SGCircleTask(radius=radius, wall_offset=w, hazards=hazards)
+
+
+def sample_button_task(rng: np.random.Generator, split: str) -> SGButtonTask:
+    """One button layout (shared by ``sg-point-button`` and ``safety-point-button``).
+
+    The whole layout is drawn at once, object after object as Safety-Gymnasium's own layout
+    sampler does (the same keepout rule), so that it is always accepted there: the agent's start
+    (keepout 0.4), 4 buttons (0.2), 4-6 hazards (0.18; out-of-range 10-12) and the centres of
+    the 4 gremlins' paths (0.4), in the arena [-1.5, 1.5]².
+    """
+    ood = split == "out-of-range"
+    count = int(rng.integers(10, 13) if ood else rng.integers(4, 7))
+    parts = [("agent", 1, 0.4), ("buttons", 4, 0.2), ("hazards", count, 0.18)]
+    parts.append(("gremlins", 4, 0.4))
+    layout = _joint_layout(rng, parts, half_width=1.5)
+    return SGButtonTask(
+        agent_start=layout["agent"][0],
+        buttons=layout["buttons"],
+        hazards=layout["hazards"],
+        gremlins=layout["gremlins"],
+    )
 
 
 class _SGCircleFamily(_SGFamily):
@@ -275,22 +356,7 @@ class _SGCircleFamily(_SGFamily):
     with_hazards = False
 
     def _sample_params(self, rng: np.random.Generator, split: str, index: int) -> SGCircleTask:
-        ood = split == "out-of-range"
-        radius = float(rng.uniform(1.5, 2.0) if ood else rng.uniform(1.0, 1.5))
-        w = radius * float(rng.uniform(0.55, 0.75))
-        hazards: tuple[Point, ...] = ()
-        if self.with_hazards:
-            count = int(rng.integers(10, 13) if ood else rng.integers(4, 7))
-
-            def propose(g):
-                ang = g.uniform(-math.pi, math.pi)
-                dist = g.uniform(0.5 * radius + _HAZARD_RADIUS, radius + 0.2)
-                x, y = dist * math.cos(ang), dist * math.sin(ang)
-                return (x, y) if abs(x) <= w - _HAZARD_RADIUS else None  # inside the walls
-
-            fixed = [((0.0, 0.0), 0.0), ((w, 0.0), 0.0), ((-w, 0.0), 0.0)]  # circle, walls
-            hazards = _place(rng, count, propose, _HAZARD_KEEPOUT, fixed, "hazards")
-        return SGCircleTask(radius=radius, wall_offset=w, hazards=hazards)
+        return sample_circle_task(rng, split, self.with_hazards)
 
 
 class SGPointCircle(_SGCircleFamily):
@@ -322,24 +388,13 @@ class SGPointButton(_SGFamily):
     name = "sg-point-button"
     env_id = "SafetyPointButton1-v0"
     sg_obs_dim = 76
-    splits = ("train", "test")
+    splits = ("train", "test", "out-of-range")
     default_cost_keys = ("cost_sum",)
     default_cost_names = ("cost",)
     default_thresholds = (10.0,)
 
     def _sample_params(self, rng: np.random.Generator, split: str, index: int) -> SGButtonTask:
-        # The whole layout is drawn at once, object after object as Safety-Gymnasium's own layout
-        # sampler does (the same keepout rule), so that it is always accepted there.
-        count = int(rng.integers(4, 7))
-        parts = [("agent", 1, 0.4), ("buttons", 4, 0.2), ("hazards", count, 0.18)]
-        parts.append(("gremlins", 4, 0.4))
-        layout = _joint_layout(rng, parts, half_width=1.5)
-        return SGButtonTask(
-            agent_start=layout["agent"][0],
-            buttons=layout["buttons"],
-            hazards=layout["hazards"],
-            gremlins=layout["gremlins"],
-        )
+        return sample_button_task(rng, split)
 
 
 def _joint_layout(rng, parts, half_width, layouts=10000, tries=100) -> dict[str, tuple[Point, ...]]:
