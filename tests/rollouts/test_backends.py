@@ -359,6 +359,38 @@ def test_ray_backend_reports_nan(ray_cluster):
     assert (e.value.task_index, e.value.step, e.value.signal) == (1, 2, "reward")
 
 
+@needs_ray
+def test_meta_test_on_ray_equals_local(ray_cluster):
+    """The meta-test evaluator's episodes on Ray actors: the same result as locally."""
+    from safemeta.config import from_dict
+    from safemeta.experiments.config import TrainConfig
+    from safemeta.experiments.run import build
+    from safemeta.meta.evaluator import meta_test
+
+    config = from_dict(
+        TrainConfig,
+        {"task_overrides": {"horizon": 30}, "policy": {"hidden_sizes": [16]}, "seed": 3},
+    )
+    family, learner, sampler = build(config)
+    try:
+        learner.iteration(family.sample_train(2, seed=0), 0)  # calibrates the margin
+    finally:
+        sampler.close()
+
+    def strip_timings(result):
+        return {k: v for k, v in result.items() if not k.endswith("_seconds")} | {
+            "sampler_backend": None
+        }
+
+    tasks = family.sample_test(3, seed=1)
+    kw = dict(steps=2, explore_episodes=2, eval_episodes=3, seed=5)
+    local = meta_test(learner, family, tasks, **kw)
+    on_ray = meta_test(learner, family, tasks, backend="ray", workers=2, **kw)
+    assert on_ray["sampler_backend"] == "ray"
+    assert strip_timings(on_ray) == strip_timings(local)
+    assert ray_cluster.is_initialized()  # the session's cluster is left running
+
+
 def test_docs_ray_page_python_snippets_run(tmp_path, monkeypatch):
     """docs/ray.md's runnable Python blocks (the docs snippet runner leaves this page to us)."""
     import re

@@ -121,6 +121,7 @@ def add_commands(sub, *, positive_int, nonneg_int) -> None:
     )
     p.add_argument("--seed", type=nonneg_int, default=None, help="seed of the test tasks")
     p.add_argument("--split", default="test", help="task split (test or out-of-range)")
+    _add_sampler_args(p, positive_int)
     p.set_defaults(func=cmd_test)
 
     p = sub.add_parser(
@@ -201,12 +202,13 @@ def cmd_train(args: argparse.Namespace) -> int:
         train(config, run_dir)
     print(f"trained: {run_dir}")
     if not args.no_test:
-        result = run_meta_test(run_dir)
+        result = run_meta_test(run_dir, **_sampler_overrides(args).get("sampler", {}))
         print(format_meta_test_table(result))
         print(f"wrote {run_dir / 'meta_test.json'}")
     return 0
 
 
+@_run_errors
 def cmd_test(args: argparse.Namespace) -> int:
     from safemeta.experiments.run import format_meta_test_table, run_meta_test
 
@@ -217,6 +219,7 @@ def cmd_test(args: argparse.Namespace) -> int:
         episodes=args.episodes,
         seed=args.seed,
         split=args.split,
+        **_sampler_overrides(args).get("sampler", {}),
     )
     print(format_meta_test_table(result))
     print(f"wrote {Path(args.run) / 'meta_test.json'}")

@@ -377,12 +377,22 @@ def run_meta_test(
     seed: int | None = None,
     split: str = "test",
     verbose: bool | None = None,
+    backend: str | None = None,
+    workers: int | None = None,
+    address: str | None = None,
 ) -> dict[str, Any]:
-    """Meta-test the run's meta-policy on held-out tasks; writes ``meta_test.json``."""
+    """Meta-test the run's meta-policy on held-out tasks; writes ``meta_test.json``.
+
+    The episodes run on the back-end of the run's ``sampler:`` config, or on ``backend``
+    (``workers``, ``address``: as ``safemeta train``'s flags, in place of the config's; a
+    ``backend`` other than ``ray`` drops the config's Ray address, an ``address`` alone means
+    ``ray``). The same seed gives the same result on every back-end.
+    """
     from safemeta.meta.evaluator import meta_test
 
     run_dir = Path(run_dir)
     config, family, learner = load_run(run_dir)
+    sampler_kwargs = _test_sampler(config.sampler, backend, workers, address)
     tc = config.test
     steps = tc.steps if steps is None else steps
     num_tasks = tc.num_tasks if num_tasks is None else num_tasks
@@ -412,6 +422,7 @@ def run_meta_test(
         gae_lambda=config.estimation.gae_lambda,
         critic=config.estimation.critic,
         progress=progress,
+        **sampler_kwargs,
     )
     result["split"] = split
     result["seed"] = seed
@@ -419,6 +430,25 @@ def run_meta_test(
     result["config"] = to_dict(config)
     atomic_write_json(run_dir / "meta_test.json", result)
     return result
+
+
+def _test_sampler(sampler_config, backend, workers, address) -> dict[str, Any]:
+    """``meta_test``'s ``backend``, ``workers``, ``address``: the run's ``sampler:`` config with
+    the given values in place (see :func:`run_meta_test`), validated as the config is."""
+    from safemeta.experiments.config import SamplerConfig
+
+    data = to_dict(sampler_config)
+    if address is not None and backend is None:
+        backend = "ray"
+    if backend is not None:
+        data["backend"] = backend
+        if backend != "ray":
+            data["address"] = None  # the config's Ray address means nothing elsewhere
+    for key, value in (("workers", workers), ("address", address)):
+        if value is not None:
+            data[key] = value
+    cfg = from_dict(SamplerConfig, data, prefix="sampler.")
+    return {"backend": cfg.backend, "workers": cfg.workers, "address": cfg.address}
 
 
 def format_meta_test_table(result: dict[str, Any]) -> str:

@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from safemeta.errors import UserError
 from safemeta.rollouts.estimate import estimate
-from safemeta.rollouts.sampler import Sampler
 
 
 def _subset(batch, episodes: int):
@@ -44,15 +44,70 @@ def meta_test(
     gae_lambda: float = 0.95,
     critic: str = "linear",
     progress=None,
+    sampler=None,
+    backend: str = "local",
+    workers: int | None = None,
+    address: str | None = None,
 ) -> dict[str, Any]:
     """Run K adaptation steps on ``tasks`` and measure every π_k. Returns ``meta_test.json``'s dict.
 
     ``steps[k]`` has ``reward_mean`` / ``reward_std`` (over tasks), ``cost_mean`` / ``cost_max``
     (p, over tasks), ``violations`` (tasks whose measured cost exceeds a threshold), ``kl`` (mean
     over tasks of E KL(π_k ‖ π_{k−1}), 0 at k = 0), plus per-task values and diagnostics.
+
+    Where the episodes run: ``sampler`` (a :class:`~safemeta.rollouts.SamplerBackend` with
+    ``max(eval_episodes, explore_episodes)`` episodes per task; left open), or else a sampler of
+    ``backend`` (``local``, ``process`` or ``ray``; ``workers``, ``address`` as in
+    :func:`~safemeta.rollouts.backends.make_sampler`) with seed ``seed``, closed at the end. Every
+    back-end gives the same batches for the same seed, hence the same result (timings aside).
     """
+    from safemeta.rollouts.backends import make_sampler
+
     episodes = max(eval_episodes, explore_episodes)
-    sampler = Sampler(family, episodes, seed=seed)
+    owned = sampler is None
+    if owned:
+        sampler = make_sampler(
+            family, episodes, seed=seed, backend=backend, workers=workers, address=address
+        )
+    elif int(getattr(sampler, "episodes_per_task", episodes)) != episodes:
+        raise UserError(
+            f"the meta-test sampler runs {sampler.episodes_per_task} episodes per task; this "
+            f"meta-test needs max(eval_episodes, explore_episodes) = {episodes}"
+        )
+    try:
+        result = _meta_test(
+            learner,
+            family,
+            tasks,
+            sampler,
+            steps=steps,
+            explore_episodes=explore_episodes,
+            eval_episodes=eval_episodes,
+            gae_lambda=gae_lambda,
+            critic=critic,
+            progress=progress,
+        )
+    finally:
+        if owned:
+            sampler.close()
+    result["sampler_backend"] = getattr(sampler, "backend", "local")
+    return result
+
+
+def _meta_test(
+    learner,
+    family,
+    tasks,
+    sampler,
+    *,
+    steps,
+    explore_episodes,
+    eval_episodes,
+    gae_lambda,
+    critic,
+    progress,
+) -> dict[str, Any]:
+    """The body of :func:`meta_test` on an open sampler."""
     d = np.asarray(family.thresholds, dtype=np.float64)
     policies = [learner.policy.clone() for _ in tasks]
     state = None
