@@ -120,3 +120,57 @@ def cell_seconds(cell, budget: Budget) -> tuple[float, bool]:
         check = budget.test_tasks * budget.eval_episodes * h * rates["per_step"]
         return CELL_OVERHEAD + test + check, exact
     return CELL_OVERHEAD, False
+
+
+def measure_rates(families, algorithms=None, log=print) -> dict[str, dict[str, Any]]:
+    """Measure :data:`RATES` entries: one warm-up and one timed meta-iteration per algorithm at
+    10 tasks × 10 episodes (one torch thread), and one adaptation step per rule on the same
+    batches (``safemeta.experiments.bench_algorithms``). An algorithm that fails is recorded
+    under ``errors`` instead of stopping the measurement."""
+    import time
+
+    import torch
+
+    from safemeta.experiments.bench_algorithms import bench_adaptation_steps
+    from safemeta.experiments.reproduce.plan import ALGORITHMS
+    from safemeta.experiments.run import build, resolve_config
+
+    algorithms = tuple(algorithms or ALGORITHMS)
+    out: dict[str, dict[str, Any]] = {}
+    for fam in families:
+        entry: dict[str, Any] = {"iteration": {}, "errors": {}}
+        for algo in algorithms:
+            cfg = resolve_config(
+                None,
+                {
+                    "algo": algo,
+                    "tasks": fam,
+                    "tasks_per_iteration": 10,
+                    "episodes_per_task": 10,
+                    "torch_threads": 1,
+                },
+            )
+            try:
+                family, learner, sampler = build(cfg)
+                torch.set_num_threads(1)
+                try:
+                    for r in range(2):
+                        t = time.perf_counter()
+                        learner.iteration(family.sample_train(10, seed=10_000 + r), r)
+                        seconds = time.perf_counter() - t
+                finally:
+                    sampler.close()
+                entry["iteration"][algo] = seconds
+                entry["horizon"] = int(family.horizon)
+                log(f"{fam:<20} {algo:<16} {seconds:8.2f} s / meta-iteration")
+            except Exception as exc:  # noqa: BLE001 - reported, the others still measured
+                entry["errors"][algo] = f"{type(exc).__name__}: {exc}"
+                log(f"{fam:<20} {algo:<16} FAILED: {type(exc).__name__}: {exc}")
+        steps = bench_adaptation_steps(fam, 1)
+        entry["per_step"] = (
+            steps["shared_sampling_seconds"] + steps["shared_estimation_seconds"]
+        ) / steps["agent_steps_per_batch"]
+        entry["adapt_per_task"] = steps["adaptation_step_seconds_per_task"]
+        entry.setdefault("horizon", int(steps["agent_steps_per_batch"] // 100))
+        out[fam] = entry
+    return out

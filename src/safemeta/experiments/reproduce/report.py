@@ -872,7 +872,7 @@ def write_report(cells, records: dict[str, dict | None], meta: dict, out_dir: Pa
         page.figure(
             fig_sweep(delta_rows, "delta", "δ / d", "delta", fig_dir) if plots else None,
             "delta",
-            _sweep_words(delta_rows, "δ"),
+            _sweep_words(delta_rows, "delta"),
         )
         summary["delta"] = delta_rows
     else:
