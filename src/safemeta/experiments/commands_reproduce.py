@@ -52,6 +52,13 @@ def add_commands(sub, *, positive_int, nonneg_int) -> None:
         help=f"run only these cell kinds (comma list of {', '.join(KINDS)})",
     )
     p.add_argument(
+        "--shard",
+        default=None,
+        metavar="I/N",
+        help="run only every N-th cell, starting at I (0-based): one shard per machine sharing "
+        "--out; a last run without --shard finishes what is left and writes the full report",
+    )
+    p.add_argument(
         "--dry-run", action="store_true", help="print the plan and its estimated time only"
     )
     p.epilog = (
@@ -69,10 +76,18 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def _reproduce(args: argparse.Namespace) -> int:
+    from safemeta.errors import UserError
     from safemeta.experiments.reproduce import parse_only, parse_scenarios, reproduce
 
     scenarios = parse_scenarios(args.scenarios)
     only = parse_only(args.only)
+    shard = None
+    if args.shard is not None:
+        try:
+            i, n = (int(x) for x in args.shard.split("/"))
+        except ValueError:
+            raise UserError(f"--shard must be I/N (e.g. 0/4), got {args.shard!r}") from None
+        shard = (i, n)
     command = "safemeta " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv else None
     result = reproduce(
         scenarios,
@@ -83,6 +98,7 @@ def _reproduce(args: argparse.Namespace) -> int:
         dry_run=args.dry_run,
         only=only,
         command=command,
+        shard=shard,
     )
     if args.dry_run:
         return 0

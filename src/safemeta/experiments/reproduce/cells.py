@@ -393,11 +393,7 @@ def run_tabular(cell, out: Path, log) -> dict[str, Any]:
 #: first importable one is called as ``fn(instances=, steps=, episodes=, seed=)``. When none
 #: exists, the CLI command ``verify-sampled`` is used if the parser has it; otherwise the cell is
 #: reported as not available.
-VERIFY_SAMPLED_FUNCTIONS = (
-    ("safemeta.tabular.verify_sampled", "run_verify_sampled"),
-    ("safemeta.tabular.sampled", "run_verify_sampled"),
-    ("safemeta.experiments.verify_sampled", "run_verify_sampled"),
-)
+VERIFY_SAMPLED_FUNCTIONS = (("safemeta.experiments.verify_sampled", "run_verify_sampled"),)
 
 
 def find_verify_sampled():

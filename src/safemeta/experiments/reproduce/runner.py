@@ -157,17 +157,29 @@ def reproduce(
     dry_run: bool = False,
     only: tuple[str, ...] = KINDS,
     command: str | None = None,
+    shard: tuple[int, int] | None = None,
     log=_stderr,
 ) -> dict[str, Any]:
     """Run (or resume) the grid and write the report; see the module docstring.
 
     Returns ``{"estimate": ..., "cells": {id: status}, "failed": [ids], "report": path}``
     (``report`` is ``None`` for a dry run).
+
+    ``shard = (i, n)`` runs only the cells whose position in the plan is i mod n (several
+    machines sharing ``out``, e.g. the nodes of a cluster, each run one shard; a cell whose input
+    is in another shard not yet finished fails and is retried by the next run). Each shard holds
+    its own lock; the report is written by every run from whatever cells have finished.
     """
     if budget not in BUDGETS:
         raise UserError(f"unknown budget '{budget}'; choose from {', '.join(BUDGETS)}")
     b = BUDGETS[budget]
     cells = plan_cells(scenarios, b, seeds, only)
+    mine = cells
+    if shard is not None:
+        i, n = shard
+        if not (n >= 1 and 0 <= i < n):
+            raise UserError(f"--shard must be I/N with 0 <= I < N, got {i}/{n}")
+        mine = [c for k, c in enumerate(cells) if k % n == i]
     out = Path(out)
     text, estimate = estimate_table(cells, b, out)
     log(text)
@@ -181,10 +193,11 @@ def reproduce(
     started = time.time()
     statuses: dict[str, str] = {}
     actual = predicted = 0.0
-    with _lock(out, "reproduce"):
-        todo = [c for c in cells if not is_done(read_record(out, c), c)]
+    lock = "reproduce" if shard is None else f"reproduce-{shard[0]}of{shard[1]}"
+    with _lock(out, lock):
+        todo = [c for c in mine if not is_done(read_record(out, c), c)]
         remaining = sum(est.cell_seconds(c, b)[0] for c in todo)
-        log(f"{len(cells) - len(todo)} cells already done; running {len(todo)}")
+        log(f"{len(mine) - len(todo)} cells already done; running {len(todo)}")
         for n, cell in enumerate(todo, 1):
             guess = est.cell_seconds(cell, b)[0]
             log(f"[{n}/{len(todo)}] {cell.kind:<14} {cell.id}  (estimate {format_seconds(guess)})")
@@ -236,6 +249,7 @@ def reproduce(
         "scenarios": scenarios,
         "seeds": seeds if seeds is not None else b.seeds,
         "only": list(only),
+        "shard": list(shard) if shard else None,
         "command": command,
         "commit": _commit(),
         "machine": machine(),
