@@ -63,3 +63,87 @@ def toy():
     import types
 
     return types.SimpleNamespace(linear_policy=linear_policy, batch=batch)
+
+
+# --- a scripted one-step bandit sampler (Algorithm 2 and evaluator tests) -------------------------
+class BanditSampler:
+    """A stand-in for the shared sampler: one-step episodes of a contextual bandit.
+
+    Each call draws, for every task, E contexts x ~ U[−1, 1]^obs_dim and actions a ~ π(·|x) of
+    that task's policy, then asks ``reward_fn(call, x, a, task)`` (E,) and
+    ``cost_fn(call, x, a, task)`` (E, p) for the signals: the call index lets a test give the
+    meta-policy's batch D (call 0 of an iteration) and the adapted batch D' (call 1) different
+    rewards. Every call is recorded (``self.record``: (call, task, policy, batch)).
+    """
+
+    def __init__(self, episodes, reward_fn, cost_fn, *, seed=0, gamma=0.99, obs_dim=2):
+        self.episodes_per_task = int(episodes)
+        self.reward_fn, self.cost_fn = reward_fn, cost_fn
+        self.seed, self.gamma, self.obs_dim = int(seed), float(gamma), int(obs_dim)
+        self.calls = 0
+        self.record: list = []
+        self.backend = "bandit"
+
+    def sample(self, tasks, policies):
+        from safemeta.rollouts.batch import EpisodeBatch
+
+        if not isinstance(policies, (list, tuple)):
+            policies = [policies] * len(tasks)
+        out = []
+        for i, (task, pol) in enumerate(zip(tasks, policies)):
+            gen = torch.Generator().manual_seed(self.seed * 100_003 + self.calls * 1009 + i)
+            dtype = next(pol.parameters()).dtype
+            E = self.episodes_per_task
+            x = torch.rand(E, self.obs_dim, generator=gen, dtype=dtype) * 2 - 1
+            with torch.no_grad():
+                mean, log_std = pol(x)
+                a = mean + torch.exp(log_std) * torch.randn(mean.shape, generator=gen, dtype=dtype)
+                logp = pol.log_prob(x, a)
+            r = torch.as_tensor(self.reward_fn(self.calls, x, a, task), dtype=torch.float64)
+            c = torch.as_tensor(self.cost_fn(self.calls, x, a, task), dtype=torch.float64)
+            batch = EpisodeBatch(
+                obs=x[None].float(),
+                actions=a[None].float(),
+                log_probs=logp[None].float(),
+                rewards=r.reshape(1, E),
+                costs=c.reshape(1, E, -1),
+                mask=torch.ones(1, E),
+                task_index=i,
+                task_id=getattr(task, "task_id", str(i)),
+                gamma=self.gamma,
+                task=task,
+            )
+            self.record.append((self.calls, task, pol, batch))
+            out.append(batch)
+        self.calls += 1
+        return out
+
+    def close(self):
+        pass
+
+
+def bandit_family(thresholds=(1.0,), gamma=0.99):
+    """What the learners and the evaluator read from a family (thresholds d, p, γ)."""
+    import types
+
+    import numpy as np
+
+    d = np.asarray(thresholds, dtype=np.float64)
+    return types.SimpleNamespace(thresholds=d, num_costs=d.shape[0], gamma=gamma, name="bandit")
+
+
+def bandit_tasks(*bases):
+    """Tasks with a per-task cost offset ``base`` (tuple of p floats or one float)."""
+    import types
+
+    return [types.SimpleNamespace(task_id=f"t{i}", base=b) for i, b in enumerate(bases)]
+
+
+@pytest.fixture()
+def bandit():
+    """The bandit helpers above (``bandit.Sampler``, ``bandit.family``, ``bandit.tasks``)."""
+    import types
+
+    return types.SimpleNamespace(
+        Sampler=BanditSampler, family=bandit_family, tasks=bandit_tasks, linear_policy=linear_policy
+    )

@@ -1,0 +1,331 @@
+"""Algorithm 2 (``safe-meta-dual``) tested directly, on a scripted one-step bandit.
+
+The sampler (``conftest.BanditSampler``) gives every call its own reward and cost functions, so the
+true direction of each step is known: the constraint-first switch and the branch it picks, the
+objective step along the meta-gradient of the *adapted* batch D' (not the meta-policy's D), the
+objective step's line search that keeps the meta-policy's predicted cost within its limit,
+infeasibility detection (Assumption 1), and the calibrated margin (a split-conformal quantile of
+the gaps realised on D' minus predicted on D). Everything the tests compare against is computed
+here, independently of the learner's code.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from safemeta.errors import InfeasibleError
+from safemeta.meta.base import MetaConfig
+from safemeta.meta.safe_meta_dual import SafeMetaDual
+from safemeta.policies.gaussian import GaussianMLPPolicy
+from safemeta.rollouts.estimate import estimate
+
+
+def _policy(seed=0, obs_dim=2):
+    return GaussianMLPPolicy(obs_dim, 1, hidden_sizes=(), init_log_std=-0.5, seed=seed)
+
+
+def _bias(policy) -> float:
+    return float(policy.mean_head.bias.detach()[0])
+
+
+def _learner(bandit, sampler, thresholds=(1.0,), adaptation=None, **meta):
+    family = bandit.family(thresholds)
+    cfg = MetaConfig(**{"meta_cost_margin": 0.0, **meta})
+    return SafeMetaDual(family, _policy(), sampler, adaptation or {"coef_mode": "tuned"}, cfg)
+
+
+def _is_cost(policy, data, i=0) -> float:
+    """Ĵ_c + h·E_ν[ρ Â_c] of ``policy`` on ``data`` (one-step episodes: ν uniform, h = 1),
+    with Gaussian log-densities written out here."""
+    with torch.no_grad():
+        mean, log_std = policy(data.obs)
+        z = (data.actions - mean) / torch.exp(log_std)
+        logp = (-0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi)).sum(1)
+        rho = torch.exp(logp.double() - data.log_probs.double())
+        cadv = data.cost_advantages[:, i].double()
+        cadv = cadv - cadv.mean()
+        return float(data.cost_returns[i]) + float((rho * cadv).mean())
+
+
+def _datas_of_call(sampler, call, lam=0.95):
+    return [estimate(b, lam=lam) for c, _, _, b in sampler.record if c == call]
+
+
+def _cost(base_scale=1.0):
+    """c = base + a: lowering the mean action lowers the cost."""
+
+    def cost(call, x, a, task):
+        return task.base + base_scale * a[:, 0]
+
+    return cost
+
+
+def _reward(sign_d=1.0, sign_d2=1.0, scale=1.0):
+    """r = ±a: sign_d on the meta-policy's batches (even calls), sign_d2 on the adapted ones."""
+
+    def reward(call, x, a, task):
+        return scale * (sign_d if call % 2 == 0 else sign_d2) * a[:, 0]
+
+    return reward
+
+
+# --- the switch and the branch -----------------------------------------------------------------
+def test_constraint_branch_when_a_task_violates_and_it_lowers_that_cost(bandit):
+    sampler = bandit.Sampler(400, _reward(), _cost())
+    learner = _learner(bandit, sampler)
+    b0 = _bias(learner.policy)
+    # task 0 far above d = 1, task 1 far below: "any" violates
+    tasks = bandit.tasks(2.0 - b0, -1.0 - b0)
+    m = learner.iteration(tasks, 0)
+    assert m["branch"] == "constraint"
+    assert m["meta_cost_per_task"][0][0] > 1.0 > m["meta_cost_per_task"][1][0]
+    D = _datas_of_call(sampler, 0)
+    before = _is_cost(_policy(), D[0])
+    assert _is_cost(learner.policy, D[0]) < before - 1e-3  # the violated cost went down
+    assert _bias(learner.policy) < b0 - 1e-3  # ... by lowering the mean action (not the reward)
+
+
+def test_objective_branch_when_every_task_is_within_its_limit(bandit):
+    sampler = bandit.Sampler(400, _reward(), _cost())
+    learner = _learner(bandit, sampler)
+    b0 = _bias(learner.policy)
+    m = learner.iteration(bandit.tasks(-5.0 - b0, -4.0 - b0), 0)
+    assert m["branch"] == "objective"
+    assert _bias(learner.policy) > b0 + 1e-3  # reward = a: the meta-policy moves up
+
+
+def test_violation_rule_mean_and_the_meta_cost_margin(bandit):
+    # costs ≈ 1.3 and 0.3 around d = 1: "any" violates, the mean (0.8) does not
+    def run(**meta):
+        sampler = bandit.Sampler(400, _reward(), _cost())
+        learner = _learner(bandit, sampler, **meta)
+        b0 = _bias(learner.policy)
+        return learner.iteration(bandit.tasks(1.3 - b0, 0.3 - b0), 0)["branch"]
+
+    assert run(violation_rule="any") == "constraint"
+    assert run(violation_rule="mean") == "objective"
+    # a margin of 0.3 puts the limit at 0.7·d, below the mean: "mean" violates too
+    assert run(violation_rule="mean", meta_cost_margin=0.3) == "constraint"
+    # ... and just under the margin that would make it violate, it does not
+    assert run(violation_rule="mean", meta_cost_margin=0.1) == "objective"
+
+
+def test_meta_cost_margin_sets_the_limit_of_the_switch(bandit):
+    # one task with Ĵ_c ≈ 0.8: objective at margin 0 and 0.15 (limit 0.85), constraint at 0.25
+    for margin, branch in ((0.0, "objective"), (0.15, "objective"), (0.25, "constraint")):
+        sampler = bandit.Sampler(2000, _reward(), _cost())
+        learner = _learner(bandit, sampler, meta_cost_margin=margin)
+        b0 = _bias(learner.policy)
+        m = learner.iteration(bandit.tasks(0.8 - b0), 0)
+        assert abs(m["meta_cost_per_task"][0][0] - 0.8) < 0.05
+        assert m["branch"] == branch, margin
+
+
+# --- the objective step: the meta-gradient of D', and its line search ---------------------------
+def test_meta_gradient_comes_from_the_adapted_batch_not_the_meta_batch(bandit):
+    """r = +a on D (so the adapted policies move up), r = −a on D': eq. (6) uses D', so the
+    meta-policy must move *down*; the gradient of D would move it up."""
+    sampler = bandit.Sampler(400, _reward(sign_d=1.0, sign_d2=-1.0), _cost())
+    learner = _learner(bandit, sampler)
+    b0 = _bias(learner.policy)
+    m = learner.iteration(bandit.tasks(-5.0 - b0, -5.0 - b0), 0)
+    assert m["branch"] == "objective"
+    assert m["meta_step"]["accepted"]
+    adapted = [p for c, _, p, _ in sampler.record if c == 1]
+    assert all(_bias(p) > b0 for p in adapted)  # D pushed the adapted policies up
+    assert _bias(learner.policy) < b0 - 1e-3  # D' pushes the meta-policy down
+    # the same with the signs swapped moves it up: the direction is D''s, whatever D says
+    sampler = bandit.Sampler(400, _reward(sign_d=-1.0, sign_d2=1.0), _cost())
+    learner = _learner(bandit, sampler)
+    learner.iteration(bandit.tasks(-5.0 - b0, -5.0 - b0), 0)
+    assert _bias(learner.policy) > b0 + 1e-3
+
+
+def test_meta_gradient_is_eq6_on_the_adapted_batch(bandit):
+    """The step direction is F⁻¹ĝ with ĝ = mean_k mean_n ∇_φ log π_φ(a_n|s_n) Â'_n over D'
+    (written out for the linear-Gaussian policy): the parameter change is nearly parallel to the
+    natural gradient of that ĝ (CG with 10 iterations on 4 parameters is exact up to damping)."""
+    sampler = bandit.Sampler(300, _reward(sign_d=1.0, sign_d2=-1.0, scale=2.0), _cost())
+    learner = _learner(bandit, sampler, cg_damping=0.0)
+    phi = [p.detach().clone() for p in learner.policy.parameters()]
+    learner.iteration(bandit.tasks(-5.0, -5.0), 0)
+    step = torch.cat(
+        [(p.detach() - q).reshape(-1) for p, q in zip(learner.policy.parameters(), phi)]
+    )
+    D2 = _datas_of_call(sampler, 1)
+    meta = _policy()
+    w, b, log_std = (
+        meta.mean_head.weight.detach(),
+        meta.mean_head.bias.detach(),
+        meta.log_std.detach(),
+    )
+    sigma2 = float(torch.exp(2 * log_std))
+    grads = []
+    for data in D2:
+        s, a, adv = data.obs.double(), data.actions[:, 0].double(), data.advantages.double()
+        mu = s @ w[0].double() + b.double()
+        dlogp_dmu = (a - mu) / sigma2
+        dlogp_dlogstd = (a - mu) ** 2 / sigma2 - 1.0
+        # parameter order of the policy: log_std, mean_head.weight (2), mean_head.bias
+        feats = torch.cat([dlogp_dlogstd[:, None], s * dlogp_dmu[:, None], dlogp_dmu[:, None]], 1)
+        grads.append((feats * adv[:, None]).mean(0))
+    g = torch.stack(grads).mean(0)
+    # Fisher of the Gaussian on the states of D (where the learner measures the trust region):
+    # 2 for log σ, x xᵀ/σ² for the mean's (weight, bias), no cross terms
+    D = _datas_of_call(sampler, 0)
+    s = torch.cat([d.obs.double() for d in D])
+    x1 = torch.cat([s, torch.ones(len(s), 1, dtype=torch.float64)], 1)
+    F = torch.zeros(4, 4, dtype=torch.float64)
+    F[0, 0] = 2.0
+    F[1:, 1:] = x1.T @ x1 / len(s) / sigma2
+    direction = torch.linalg.solve(F, g)
+    assert [n for n, _ in learner.policy.named_parameters()] == [
+        "log_std",
+        "mean_head.weight",
+        "mean_head.bias",
+    ]
+    cos = float(torch.dot(step.double(), direction) / (step.double().norm() * direction.norm()))
+    assert cos > 0.999, cos
+
+
+def test_objective_line_search_keeps_the_predicted_meta_cost_within_the_limit(bandit):
+    """r = 10·a pushes the mean up; c = base + a with Ĵ_c(π_φ) 0.02 below d = 1. The full
+    TRPO step would raise the cost by ≈ 0.08; the line search must stop where the predicted
+    cost (importance-sampled on D, computed here) is still ≤ d, and still move."""
+    for seed in range(4):
+        sampler = bandit.Sampler(2000, _reward(scale=10.0), _cost(), seed=seed)
+        learner = _learner(bandit, sampler)
+        b0 = _bias(learner.policy)
+        # Ĵ_c of the first batch is ≈ base + b0 (E x = 0): put it 0.02 below the limit
+        m = learner.iteration(bandit.tasks(0.98 - b0), 0)
+        assert m["branch"] == "objective", m["meta_cost_per_task"]
+        D = _datas_of_call(sampler, 0)
+        predicted = _is_cost(learner.policy, D[0])
+        assert predicted <= 1.0 + 1e-6, (seed, predicted)
+        assert _bias(learner.policy) > b0 + 1e-3, seed  # a shortened step, not no step
+        assert m["meta_step"]["backtracks"] >= 1, seed  # the full step was cut back
+
+
+# --- Assumption 1 ------------------------------------------------------------------------------
+def test_infeasibility_is_detected_after_patience_iterations_without_progress(bandit):
+    """c = 5 whatever the action (d = 1): no policy is safe, the constraint step cannot lower
+    the cost, and after ``infeasible_patience`` constraint iterations without progress the
+    learner stops with the Assumption 1 message."""
+    sampler = bandit.Sampler(50, _reward(), lambda call, x, a, task: torch.full((len(a),), 5.0))
+    learner = _learner(bandit, sampler, infeasible_patience=3)
+    tasks = bandit.tasks(0.0)
+    for it in range(3):  # the first sets the best excess, then streaks 1, 2
+        assert learner.iteration(tasks, it)["branch"] == "constraint"
+    with pytest.raises(InfeasibleError, match="Assumption 1 appears to fail"):
+        learner.iteration(tasks, 3)  # streak 3 = patience
+
+
+def test_progress_in_the_constraint_branch_resets_the_patience(bandit):
+    """c = base + a above d: each constraint step lowers the cost, so no error is raised even
+    after more than ``infeasible_patience`` constraint iterations."""
+    sampler = bandit.Sampler(400, _reward(), _cost())
+    learner = _learner(bandit, sampler, infeasible_patience=2, max_kl=0.001)
+    b0 = _bias(learner.policy)
+    tasks = bandit.tasks(3.0 - b0)
+    for it in range(5):
+        assert learner.iteration(tasks, it)["branch"] == "constraint"
+    assert _bias(learner.policy) < b0 - 1e-3
+
+
+# --- the calibrated margin ---------------------------------------------------------------------
+def _conformal(gaps, alpha):
+    """The ⌈(n+1)(1−α)⌉-th smallest gap, +∞ when that rank exceeds n (written out)."""
+    g = sorted(gaps)
+    rank = math.ceil((len(g) + 1) * (1 - alpha))
+    return math.inf if rank > len(g) else g[rank - 1]
+
+
+def test_calibrated_limits_are_d_minus_the_conformal_quantile_of_observed_gaps(bandit):
+    sampler = bandit.Sampler(50, _reward(), _cost())
+    learner = _learner(bandit, sampler, adaptation={"coef_mode": "calibrated"})
+    rng = np.random.default_rng(0)
+    infos = [type("Info", (), {"predicted_costs": np.array([0.5])})() for _ in range(30)]
+    realised = 0.5 + rng.normal(0.05, 0.1, size=(30, 1))
+    learner.observe(infos[:10], realised[:10])
+    # 10 gaps < 19 needed at α = 0.05: no finite margin; meta-training then adapts with m = 0
+    assert np.isinf(learner.margin()).all()
+    assert np.allclose(learner.constraints().limits, [1.0])
+    learner.observe(infos[10:], realised[10:])
+    q = _conformal((realised[:, 0] - 0.5).tolist(), 0.05)
+    assert 0 < q < 1
+    assert np.allclose(learner.margin(), [q])
+    assert np.allclose(learner.constraints().limits, [1.0 - q])
+    # the tuned mode ignores the calibrator
+    learner.adaptation.coef_mode = "tuned"
+    assert np.allclose(learner.constraints().limits, [1.0])
+
+
+def test_training_records_the_gaps_of_the_adapted_batch_and_uses_the_margin(bandit):
+    sampler = bandit.Sampler(100, _reward(), _cost())
+    learner = _learner(bandit, sampler, adaptation={"coef_mode": "calibrated"})
+    seen = []
+    rule = learner.rule
+
+    def recording_rule(policy, data, constraints, config, state):
+        new, info = rule(policy, data, constraints, config, state)
+        seen.append((constraints.limits.copy(), np.asarray(info.predicted_costs)))
+        return new, info
+
+    learner.rule = recording_rule
+    b0 = _bias(learner.policy)
+    tasks = bandit.tasks(*[0.2 - b0 + 0.05 * i for i in range(10)])
+    gaps = []
+    for it in range(3):
+        start = len(sampler.record)
+        m = learner.iteration(tasks, it)
+        D2 = [b for c, _, _, b in sampler.record[start:] if c == 2 * it + 1]
+        realised = np.array([float(b.episode_costs().mean()) for b in D2])
+        predicted = np.array([p[0] for _, p in seen[-10:]])
+        gaps.extend((realised - predicted).tolist())
+        assert np.allclose(learner.calibrator.gaps[:, 0], gaps)
+        if it == 0:
+            assert m["calibrating"] and m["margin"] == [None]
+            assert all(np.allclose(lim, [1.0]) for lim, _ in seen[-10:])  # m = 0 while calibrating
+    # 30 gaps: the margin is the conformal quantile, and the steps of the next iteration use it
+    q = max(_conformal(gaps, 0.05), 0.0)
+    assert np.isfinite(q)
+    learner.iteration(tasks, 3)
+    assert all(np.allclose(lim, [1.0 - q]) for lim, _ in seen[-10:])
+    assert m["margin"] == [pytest.approx(q)] or q == 0.0
+
+
+def test_meta_test_with_an_infinite_margin_takes_no_step(bandit):
+    sampler = bandit.Sampler(20, _reward(), _cost())
+    learner = _learner(bandit, sampler, adaptation={"coef_mode": "calibrated"})
+    b0 = _bias(learner.policy)
+    datas = [estimate(b) for b in sampler.sample(bandit.tasks(0.0 - b0), learner.policy)]
+    new, infos, _ = learner.adapt([learner.policy], datas)
+    assert infos[0].certification == "rejected" and infos[0].status == "uncalibrated"
+    assert torch.equal(new[0].mean_head.bias, learner.policy.mean_head.bias)
+    assert new[0] is not learner.policy
+    # the same batch in meta-training (margin 0 while calibrating) does move
+    learner._training = True
+    moved, infos, _ = learner.adapt([learner.policy], datas)
+    learner._training = False
+    assert infos[0].certification != "rejected"
+    assert _bias(moved[0]) != pytest.approx(b0, abs=1e-6)
+
+
+def test_checkpoint_round_trip_keeps_the_calibration_and_the_patience(bandit):
+    sampler = bandit.Sampler(50, _reward(), _cost())
+    learner = _learner(bandit, sampler, adaptation={"coef_mode": "calibrated"})
+    tasks = bandit.tasks(*[0.0] * 10)
+    for it in range(2):
+        learner.iteration(tasks, it)
+    state = learner.state_dict()
+    fresh = _learner(
+        bandit, bandit.Sampler(50, _reward(), _cost()), adaptation={"coef_mode": "calibrated"}
+    )
+    fresh.load_state_dict(state)
+    assert np.array_equal(fresh.calibrator.gaps, learner.calibrator.gaps)
+    assert np.array_equal(fresh.margin(), learner.margin())
+    assert fresh._violation_streak == learner._violation_streak
