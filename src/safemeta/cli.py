@@ -48,9 +48,32 @@ def _nonneg_int(text: str) -> int:
 
 
 # --- commands ---------------------------------------------------------------------------------
+def _list_names(what: str) -> list[str]:
+    if what == "algos":
+        from safemeta.meta.base import learners
+
+        return learners()
+    if what == "rules":
+        from safemeta.adaptation.base import rules
+
+        return rules()
+    from safemeta import tasks
+
+    return tasks.registered()
+
+
 def cmd_list(args: argparse.Namespace) -> int:
     from safemeta import tasks
 
+    if args.what in ("algos", "rules"):
+        names = _list_names(args.what)
+        if args.json:
+            import json
+
+            print(json.dumps(names))
+        else:
+            print("\n".join(names))
+        return EXIT_OK
     names = tasks.registered()
     if args.json:
         import json
@@ -95,8 +118,21 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"safemeta {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
-    p = sub.add_parser("list", help="list the registered task families")
-    p.add_argument("--json", action="store_true", help="print the families' details as JSON")
+    p = sub.add_parser(
+        "list",
+        help="list the registered task families (or: list algos, list rules)",
+        description="Without an argument (or with `families`): the registered task families "
+        "with their costs, thresholds and horizon. `list algos`: the meta-learners (train "
+        "--algo); `list rules`: the adaptation rules (compare --rules).",
+    )
+    p.add_argument(
+        "what",
+        nargs="?",
+        default="families",
+        choices=["families", "algos", "rules"],
+        help="what to list (default: families)",
+    )
+    p.add_argument("--json", action="store_true", help="print the details as JSON")
     p.set_defaults(func=cmd_list)
 
     p = sub.add_parser(

@@ -23,6 +23,37 @@ DEMO_MARKER = ".safemeta-demo"
 EXIT_ENV_SIGNAL, EXIT_INFEASIBLE, EXIT_WORKER_FAILED = 3, 4, 5
 
 
+class HelpFormatter(argparse.HelpFormatter):
+    """Help that shows each option's default (``(default: X)``) where it has a real one."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if (
+            "%(default)" in text
+            or "default" in text
+            or default in (None, False, argparse.SUPPRESS)
+            or not action.option_strings
+        ):
+            return text
+        return f"{text} (default: %(default)s)"
+
+
+def _with_list_in_help(p, title: str, names) -> None:
+    """Append "title: a, b, c" to ``p --help``, computed when the help is shown (listing the
+    algorithms or rules imports them, which needs torch: not worth doing for every command)."""
+    fmt = p.format_help
+
+    def format_help() -> str:
+        try:
+            listed = ", ".join(names())
+        except Exception as exc:  # noqa: BLE001 - e.g. torch missing: say why
+            listed = f"(unavailable: {exc})"
+        return f"{fmt().rstrip()}\n\n{title}: {listed}\n"
+
+    p.format_help = format_help
+
+
 def _add_sampler_args(p, positive_int) -> None:
     """``--backend``, ``--workers``, ``--address``: where the rollouts run (config ``sampler:``)."""
     p.add_argument(
@@ -92,26 +123,86 @@ def add_commands(sub, *, positive_int, nonneg_int) -> None:
     p = sub.add_parser(
         "train",
         help="meta-train a meta-policy on a task family",
-        description="Meta-train (Algorithm 2 for safe-meta-dual) into a run directory.",
+        description=(
+            "Meta-train (Algorithm 2 for safe-meta-dual) into a run directory: config.yaml, "
+            "metrics.jsonl and metrics.csv, checkpoints/, report.md with training curves "
+            "(then meta-test unless --no-test). `safemeta list algos` lists the algorithms, "
+            "`safemeta list families` the task families."
+        ),
+        formatter_class=HelpFormatter,
     )
-    p.add_argument("--algo", default=None, help="meta-learner (default: safe-meta-dual)")
-    p.add_argument("--tasks", default=None, metavar="FAMILY", help="task family (safemeta list)")
+    p.add_argument(
+        "--algo", default=None, help="meta-learner (default: the config's, safe-meta-dual)"
+    )
+    p.add_argument(
+        "--tasks",
+        default=None,
+        metavar="FAMILY",
+        help="task family (default: the config's tasks, or the family of its task_family: "
+        "section, else point-circle)",
+    )
     p.add_argument("--config", default=None, metavar="FILE", help="YAML config file")
-    p.add_argument("--iterations", type=nonneg_int, default=None, help="meta-iterations")
-    p.add_argument("--seed", type=nonneg_int, default=None, help="random seed")
-    p.add_argument("--out", default=None, metavar="DIR", help="run directory (default runs/NAME)")
+    p.add_argument(
+        "--iterations",
+        type=nonneg_int,
+        default=None,
+        help="meta-iterations (default: the config's, 100); with --resume: the new total, to "
+        "extend a run",
+    )
+    p.add_argument("--seed", type=nonneg_int, default=None, help="random seed (default: 0)")
+    p.add_argument(
+        "--out", default=None, metavar="DIR", help="run directory (default: runs/ALGO-FAMILY-sS)"
+    )
     p.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR")
     p.add_argument("--no-test", action="store_true", help="skip the meta-test after training")
+    p.add_argument(
+        "--tensorboard",
+        action="store_true",
+        help="also log the metrics for TensorBoard into DIR/tensorboard (the tensorboard extra; "
+        "config logging.tensorboard: true)",
+    )
+    p.add_argument(
+        "--family-module",
+        default=None,
+        metavar="MODULE",
+        help="import MODULE first (it registers the task family; for families registered from "
+        "Python)",
+    )
     _add_sampler_args(p, positive_int)
+    _with_list_in_help(p, "algorithms (--algo)", _learner_names)
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser(
         "test",
         help="meta-test a trained run on held-out tasks (writes DIR/meta_test.json)",
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--run", required=True, metavar="DIR", help="run directory")
-    p.add_argument("--steps", type=nonneg_int, default=None, help="adaptation steps K")
-    p.add_argument("--tasks", type=positive_int, default=None, metavar="N", help="test tasks")
+    p.add_argument(
+        "--steps", type=nonneg_int, default=None, help="adaptation steps K (default: test.steps)"
+    )
+    p.add_argument(
+        "--num-tasks",
+        "--tasks",
+        dest="tasks",
+        type=positive_int,
+        default=None,
+        metavar="N",
+        help="number of test tasks (default: test.num_tasks; --tasks is the old spelling)",
+    )
+    p.add_argument(
+        "--out",
+        default=None,
+        metavar="FILE",
+        help="result file (default: DIR/meta_test.json, which training also writes)",
+    )
+    p.add_argument(
+        "--family-module",
+        default=None,
+        metavar="MODULE",
+        help="import MODULE first (it registers the run's task family; for families registered "
+        "from Python)",
+    )
     p.add_argument(
         "--episodes",
         type=positive_int,
@@ -127,15 +218,31 @@ def add_commands(sub, *, positive_int, nonneg_int) -> None:
     p = sub.add_parser(
         "demo",
         help="meta-train and meta-test on the default family; prints a table, writes report.md",
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--quick", action="store_true", help="a smaller budget (about a minute)")
-    p.add_argument("--out", default=None, metavar="DIR", help="output directory")
-    p.add_argument("--tasks", default="point-circle", metavar="FAMILY", help="task family")
-    p.add_argument("--seed", type=nonneg_int, default=0, help="random seed")
+    p.add_argument(
+        "--out", default=None, metavar="DIR", help="output directory (default: runs/demo-FAMILY)"
+    )
+    p.add_argument(
+        "--tasks",
+        default=None,
+        metavar="FAMILY",
+        help="task family (default: the config's, else point-circle)",
+    )
+    p.add_argument("--seed", type=nonneg_int, default=None, help="random seed (default: 0)")
+    p.add_argument(
+        "--config",
+        default=None,
+        metavar="FILE",
+        help="YAML config over the demo's budget (its keys win; --tasks and --seed win over it)",
+    )
     _add_sampler_args(p, positive_int)
     p.set_defaults(func=cmd_demo)
 
-    p = sub.add_parser("bench", help="run the benchmarks and write their JSON")
+    p = sub.add_parser(
+        "bench", help="run the benchmarks and write their JSON", formatter_class=HelpFormatter
+    )
     p.add_argument(
         "--suite",
         default="core",
@@ -161,7 +268,11 @@ def add_commands(sub, *, positive_int, nonneg_int) -> None:
 #: Modules that add further sub-commands: each defines
 #: ``add_commands(sub, *, positive_int, nonneg_int)`` (one module per command group, so that the
 #: command groups stay apart).
-COMMAND_MODULES: tuple[str, ...] = ("safemeta.experiments.commands_reproduce",)
+COMMAND_MODULES: tuple[str, ...] = (
+    "safemeta.experiments.commands_reproduce",
+    "safemeta.experiments.commands_verify",
+    "safemeta.experiments.commands_deploy",
+)
 
 
 def _overrides(args) -> dict:
@@ -170,7 +281,65 @@ def _overrides(args) -> dict:
         v = getattr(args, key, None)
         if v is not None:
             out[key] = v
+    if getattr(args, "tensorboard", False):
+        out["logging"] = {"tensorboard": True}
     return out
+
+
+def _learner_names() -> list[str]:
+    from safemeta.meta.base import learners
+
+    return learners()
+
+
+def _rule_names() -> list[str]:
+    from safemeta.adaptation.base import rules
+
+    return rules()
+
+
+def _import_family_module(args) -> None:
+    if getattr(args, "family_module", None):
+        from safemeta.tasks.byo import import_family_modules
+
+        import_family_modules(args.family_module)
+
+
+#: Flags that ``train --resume`` refuses: the run's config.yaml decides them.
+_RESUME_REFUSES = (("--tasks", "tasks"), ("--config", "config"), ("--algo", "algo"),
+                   ("--seed", "seed"), ("--out", "out"))  # fmt: skip
+
+
+def _resume_config(args):
+    """The config of ``train --resume DIR``: the run's ``config.yaml``, with the sampler flags and
+    (to extend a run) ``--iterations`` in place; every other run-defining flag is refused."""
+    from safemeta.config import from_dict, load_yaml, merge
+    from safemeta.experiments.config import TrainConfig
+
+    run_dir = Path(args.resume)
+    if not (run_dir / "config.yaml").is_file():
+        raise UserError(f"cannot resume: '{run_dir}' has no config.yaml")
+    given = [flag for flag, key in _RESUME_REFUSES if getattr(args, key, None) is not None]
+    if getattr(args, "tensorboard", False):
+        given.append("--tensorboard")
+    if given:
+        raise UserError(
+            f"--resume continues the run as its config.yaml says; {', '.join(given)} would be "
+            "ignored, so they are refused: drop them (use --iterations N to extend the run to N "
+            "iterations), or start a new run with --out"
+        )
+    data = merge(load_yaml(run_dir / "config.yaml"), _sampler_overrides(args))
+    if args.iterations is not None:
+        from safemeta.experiments.run import finished_iterations
+
+        done = finished_iterations(run_dir)
+        if args.iterations < done:
+            raise UserError(
+                f"--iterations {args.iterations} is fewer than the {done} iterations '{run_dir}' "
+                "has finished; give the new total (>= the finished ones)"
+            )
+        data["iterations"] = args.iterations
+    return run_dir, from_dict(TrainConfig, data)
 
 
 @_run_errors
@@ -182,17 +351,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         train,
     )
 
+    _import_family_module(args)
     if args.resume:
-        from safemeta.config import from_dict, load_yaml
-        from safemeta.experiments.config import TrainConfig
-
-        run_dir = Path(args.resume)
-        if not (run_dir / "config.yaml").is_file():
-            raise UserError(f"cannot resume: '{run_dir}' has no config.yaml")
-        from safemeta.config import merge
-
-        data = merge(load_yaml(run_dir / "config.yaml"), _sampler_overrides(args))
-        config = from_dict(TrainConfig, data)
+        run_dir, config = _resume_config(args)
         train(config, run_dir, resume=True)
     else:
         from safemeta.config import merge
@@ -205,6 +366,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         result = run_meta_test(run_dir, **_sampler_overrides(args).get("sampler", {}))
         print(format_meta_test_table(result))
         print(f"wrote {run_dir / 'meta_test.json'}")
+        from safemeta.experiments.report import write_training_report
+
+        print(f"report: {write_training_report(run_dir, meta_test=result)}")
     return 0
 
 
@@ -212,6 +376,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_test(args: argparse.Namespace) -> int:
     from safemeta.experiments.run import format_meta_test_table, run_meta_test
 
+    _import_family_module(args)
+    out = Path(args.out) if args.out else Path(args.run) / "meta_test.json"
     result = run_meta_test(
         args.run,
         steps=args.steps,
@@ -219,19 +385,26 @@ def cmd_test(args: argparse.Namespace) -> int:
         episodes=args.episodes,
         seed=args.seed,
         split=args.split,
+        out=out,
         **_sampler_overrides(args).get("sampler", {}),
     )
     print(format_meta_test_table(result))
-    print(f"wrote {Path(args.run) / 'meta_test.json'}")
+    print(f"wrote {out}")
     return 0
 
 
-def demo_config(family: str, quick: bool, seed: int):
-    from safemeta.config import merge
+def demo_config(family: str | None, quick: bool, seed: int | None, config_file=None):
+    """The demo's config: defaults < the demo budget < ``config_file`` < ``--tasks``/``--seed``."""
+    from safemeta.config import load_yaml, merge
     from safemeta.experiments.config import demo_overrides
     from safemeta.experiments.run import resolve_config
 
-    return resolve_config(None, merge({"tasks": family, "seed": seed}, demo_overrides(quick)))
+    data = merge(demo_overrides(quick), load_yaml(config_file) if config_file else {})
+    flags = {k: v for k, v in (("tasks", family), ("seed", seed)) if v is not None}
+    data = merge(data, flags)
+    if "tasks" not in data and "task_family" not in data:
+        data["tasks"] = "point-circle"
+    return resolve_config(None, data)
 
 
 @_run_errors
@@ -240,7 +413,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from safemeta.experiments.report import plot_meta_test, write_demo_report
     from safemeta.experiments.run import format_meta_test_table, run_meta_test, train
 
-    config = demo_config(args.tasks, args.quick, args.seed)
+    config = demo_config(args.tasks, args.quick, args.seed, args.config)
     if _sampler_overrides(args):
         import dataclasses
 
@@ -249,7 +422,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
         sampler = from_dict(SamplerConfig, _sampler_overrides(args)["sampler"], prefix="sampler.")
         config = dataclasses.replace(config, sampler=sampler)
-    out = Path(args.out or f"runs/demo-{args.tasks}{'-quick' if args.quick else ''}")
+    out = Path(args.out or f"runs/demo-{config.tasks}{'-quick' if args.quick else ''}")
     if out.exists() and any(out.iterdir()):
         if not (out / DEMO_MARKER).exists():
             raise UserError(
@@ -338,6 +511,7 @@ def _add_compare_command(sub, *, positive_int, nonneg_int) -> None:
             "RUN with every rule on the same test tasks and report per-step violations "
             "(rules_report.md, rules.json; DIR defaults to RUN/rule-comparison)."
         ),
+        formatter_class=HelpFormatter,
     )
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--algos", metavar="A,B,...", help="algorithms (safemeta train --algo)")
@@ -349,6 +523,8 @@ def _add_compare_command(sub, *, positive_int, nonneg_int) -> None:
     p.add_argument("--out", default=None, metavar="DIR", help="output directory")
     p.add_argument("--config", default=None, metavar="FILE", help="YAML budget / overrides")
     p.add_argument("--from-run", default=None, metavar="RUN", help="trained run (with --rules)")
+    _with_list_in_help(p, "algorithms (--algos)", _learner_names)
+    _with_list_in_help(p, "rules (--rules)", _rule_names)
     p.set_defaults(func=cmd_compare)
 
 

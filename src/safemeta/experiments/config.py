@@ -54,6 +54,17 @@ class CheckpointConfig:
 
 
 @dataclasses.dataclass
+class LoggingConfig:
+    """What training writes besides metrics.jsonl (always: metrics.csv, report.md)."""
+
+    tensorboard: bool = option(
+        False,
+        "Also write TensorBoard event files to DIR/tensorboard (needs the `tensorboard` extra; "
+        "`safemeta train --tensorboard`).",
+    )
+
+
+@dataclasses.dataclass
 class SamplerConfig:
     """Where the rollouts run (the same seed gives the same batches on every back-end)."""
 
@@ -110,6 +121,7 @@ class TrainConfig:
     meta: MetaConfig = option(default_factory=MetaConfig, help="")
     test: TestConfig = option(default_factory=TestConfig, help="")
     checkpoint: CheckpointConfig = option(default_factory=CheckpointConfig, help="")
+    logging: LoggingConfig = option(default_factory=LoggingConfig, help="")
 
     def validate(self) -> None:
         from safemeta.meta.base import learners

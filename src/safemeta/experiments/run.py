@@ -21,8 +21,6 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from safemeta._io import append_jsonl, atomic_write_bytes, atomic_write_json, atomic_write_text
 from safemeta.config import dump_yaml, from_dict, load_yaml, merge, to_dict
 from safemeta.errors import ConfigError, MissingExtraError, UserError, require
@@ -43,7 +41,22 @@ def resolve_config(
     """TrainConfig from an optional YAML file and command-line overrides (validated)."""
     data: dict[str, Any] = load_yaml(config_file) if config_file else {}
     data = merge(data, overrides or {})
+    if data.get("task_family") and "tasks" not in data:
+        data["tasks"] = _task_family_name(data["task_family"])
     return from_dict(TrainConfig, data)
+
+
+def _task_family_name(spec: Any) -> str:
+    """The name of the family a ``task_family:`` section defines (a config without ``tasks:``
+    trains that family, never the default ``point-circle``)."""
+    if isinstance(spec, dict) and isinstance(spec.get("name"), str) and spec["name"]:
+        return spec["name"]
+    from safemeta.tasks.byo import load_family_from_spec
+
+    try:
+        return load_family_from_spec(spec).name
+    except UserError as exc:
+        raise ConfigError(f"config key 'task_family' is invalid: {exc}") from exc
 
 
 def make_family(config: TrainConfig):
@@ -154,15 +167,36 @@ def save_checkpoint(run_dir: Path, iteration: int, learner, sampler, keep: int) 
     return write_checkpoint(run_dir, snapshot(iteration, learner, sampler), keep)
 
 
+def checkpoint_name(iteration: int) -> str:
+    """``ckpt-<iteration>.pt`` (six digits); the state before iteration 0 is ``ckpt-initial.pt``."""
+    return "ckpt-initial.pt" if iteration < 0 else f"ckpt-{iteration:06d}.pt"
+
+
+def _checkpoint_order(path: Path) -> int:
+    """The iteration a checkpoint file holds, from its name (initial: −1; unknown names last)."""
+    stem = path.stem[len("ckpt-") :]
+    if stem == "initial":
+        return -1
+    try:
+        return int(stem)
+    except ValueError:
+        return -2
+
+
+def _checkpoints(run_dir: Path) -> list[Path]:
+    """The checkpoint files of ``run_dir``, oldest first (by iteration, not by name)."""
+    return sorted(_ckpt_dir(run_dir).glob("ckpt-*.pt"), key=_checkpoint_order)
+
+
 def write_checkpoint(run_dir: Path, state: dict[str, Any], keep: int) -> Path:
     """Write a :func:`snapshot` atomically and delete all but the ``keep`` newest checkpoints."""
     torch = _torch()
     iteration = int(state["iteration"])
     buf = io.BytesIO()
     torch.save(state, buf)
-    path = _ckpt_dir(run_dir) / f"ckpt-{iteration:06d}.pt"
+    path = _ckpt_dir(run_dir) / checkpoint_name(iteration)
     atomic_write_bytes(path, buf.getvalue())
-    for old in sorted(_ckpt_dir(run_dir).glob("ckpt-*.pt"))[:-keep]:
+    for old in _checkpoints(run_dir)[:-keep]:
         old.unlink(missing_ok=True)
     return path
 
@@ -179,7 +213,7 @@ def load_checkpoint(run_dir: Path) -> dict[str, Any] | None:
             silently discard the run).
     """
     torch = _torch()
-    paths = sorted(_ckpt_dir(run_dir).glob("ckpt-*.pt"), reverse=True)
+    paths = _checkpoints(run_dir)[::-1]
     for path in paths:
         try:
             state = torch.load(path, map_location="cpu", weights_only=True)
@@ -212,12 +246,50 @@ def _check_checkpoint(state: Any) -> None:
 
 
 # --- training ---------------------------------------------------------------------------------
-def _progress_line(m: dict[str, Any]) -> str:
-    return (
-        f"iter {m['iteration']:4d}  {m['branch']:<10}  meta R {m['meta_reward_mean']:8.3f}  "
-        f"adapted R {m['adapted_reward_mean']:8.3f}  max cost "
-        f"{np.round(m['meta_cost_max'], 2).tolist()}  {m['iteration_seconds']:.1f}s"
-    )
+def finished_iterations(run_dir: str | os.PathLike) -> int:
+    """How many iterations the newest readable checkpoint of ``run_dir`` has finished."""
+    state = load_checkpoint(Path(run_dir))
+    return 0 if state is None else int(state["iteration"]) + 1
+
+
+def _with_family_source(config: TrainConfig) -> TrainConfig:
+    """``config`` with a ``task_family:`` section that lets another process rebuild a family
+    registered from Python (``safemeta test`` on the run): the factory's import path, or the
+    module that registers it on import. Unchanged for the built-in families."""
+    if config.task_family:
+        return config
+    from safemeta.tasks.base import family_source
+
+    source = family_source(config.tasks)
+    if not source or "unavailable" in source:
+        return config
+    import dataclasses
+
+    return dataclasses.replace(config, task_family={**source, "name": config.tasks})
+
+
+def _remove_failed_run(run_dir: Path, created: bool) -> None:
+    """Remove what a new run wrote when it failed before finishing an iteration (only
+    ``config.yaml``, empty ``checkpoints/``, empty logs), so no husk of a run is left."""
+    import shutil
+
+    ours = {"config.yaml", "checkpoints", "metrics.jsonl", "metrics.csv", "tensorboard"}
+    if not run_dir.is_dir() or any(p.name not in ours for p in run_dir.iterdir()):
+        return
+    if any((run_dir / "checkpoints").glob("*")):
+        return
+    metrics = run_dir / "metrics.jsonl"
+    if metrics.exists() and metrics.stat().st_size > 0:
+        return
+    if created:
+        shutil.rmtree(run_dir, ignore_errors=True)
+    else:
+        for name in ours:
+            path = run_dir / name
+            if path.is_dir():
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                path.unlink(missing_ok=True)
 
 
 def train(
@@ -227,10 +299,22 @@ def train(
     resume: bool = False,
     verbose: bool | None = None,
 ) -> Path:
-    """Meta-train per ``config`` into ``out_dir``; with ``resume`` continue from its checkpoint."""
+    """Meta-train per ``config`` into ``out_dir``; with ``resume`` continue from its checkpoint.
+
+    Progress: a rich progress bar when stderr is a terminal, else one line per iteration on
+    stderr (``verbose=False``: neither). Besides ``metrics.jsonl`` the run directory gets
+    ``metrics.csv``, TensorBoard files with ``logging.tensorboard`` and, at the end,
+    ``report.md`` with the training curves. A new run that fails before its first iteration
+    finishes leaves no directory behind (or, in an existing directory, nothing it wrote).
+    With ``resume`` and a ``config.iterations`` other than the stored one (``train --resume DIR
+    --iterations N``), the run is extended (or finished) to that total.
+    """
+    from safemeta.experiments.logging import TrainingLogger, progress_line
+
     run_dir = Path(out_dir)
-    if verbose is None:
-        verbose = sys.stderr.isatty()
+    show = True if verbose is None else bool(verbose)
+    tty = sys.stderr.isatty()
+    created = not run_dir.exists()
     if resume:
         if not (run_dir / "config.yaml").is_file():
             raise UserError(f"cannot resume: '{run_dir}' has no config.yaml (not a run directory)")
@@ -240,9 +324,23 @@ def train(
         )
     run_dir.mkdir(parents=True, exist_ok=True)
     if not resume:
+        config = _with_family_source(config)
         atomic_write_text(run_dir / "config.yaml", dump_yaml(config))
+    else:
+        stored = load_yaml(run_dir / "config.yaml")
+        if stored.get("iterations") != config.iterations:  # --resume DIR --iterations N
+            import yaml
+
+            stored["iterations"] = config.iterations
+            atomic_write_text(run_dir / "config.yaml", yaml.safe_dump(stored, sort_keys=False))
     state = load_checkpoint(run_dir) if resume else None
-    family, learner, sampler = build(config)
+    try:
+        family, learner, sampler = build(config)
+    except BaseException:
+        if not resume:
+            _remove_failed_run(run_dir, created)
+        raise
+    logger = None
     start = 0
     metrics_path = run_dir / "metrics.jsonl"
     keep = config.checkpoint.keep
@@ -264,7 +362,14 @@ def train(
         if resume:
             _truncate_metrics(metrics_path, start)
         last_done = snapshot(start - 1, learner, sampler)
-        bar = _ProgressBar(config.iterations, start, "meta-training") if verbose else None
+        logger = TrainingLogger(
+            run_dir,
+            family.cost_names,
+            total=config.iterations,
+            tensorboard=config.logging.tensorboard,
+            progress=show and not tty,
+        )
+        bar = _ProgressBar(config.iterations, start, "meta-training") if show and tty else None
         for it in range(start, config.iterations):
             tasks = family.sample_train(
                 config.tasks_per_iteration, seed=int_seed(config.seed, "iteration", it)
@@ -273,30 +378,45 @@ def train(
             report_iteration(learner, metrics)  # margins > d/2, >= 80% of steps stalled
             append_jsonl(metrics_path, metrics)
             last_done = snapshot(it, learner, sampler)
+            logger.log(metrics)  # after the snapshot: an interrupt here loses nothing
             if bar is not None:
-                bar.advance(_progress_line(metrics))
+                bar.advance(progress_line(metrics, config.iterations))
             if (it + 1) % config.checkpoint.every == 0 or it == config.iterations - 1:
                 write_checkpoint(run_dir, last_done, keep)
                 saved = it
     except BaseException as exc:
         # Never lose finished iterations: write the state after the last one (not the live
         # state, which may be half-way through an iteration: sampler calls made, policy moved).
-        if last_done is not None and last_done["iteration"] > saved:
+        finished = last_done is not None and last_done["iteration"] >= 0
+        if finished and last_done["iteration"] > saved:
             write_checkpoint(run_dir, last_done, keep)
+        if logger is not None:
+            logger.close()
+            logger = None
+        if not finished and not resume:
+            _remove_failed_run(run_dir, created)  # nothing finished: leave no husk behind
         if isinstance(exc, KeyboardInterrupt):
-            done = "" if last_done is None else f" after iteration {last_done['iteration']}"
-            print(
-                f"interrupted: saved a checkpoint{done} in {run_dir}; resume with --resume "
-                f"{run_dir}",
-                file=sys.stderr,
-            )
+            if finished:
+                print(
+                    f"interrupted: saved a checkpoint after iteration {last_done['iteration']} "
+                    f"in {run_dir}; resume with --resume {run_dir}",
+                    file=sys.stderr,
+                )
+            else:
+                print("interrupted before the first iteration finished; nothing saved",
+                      file=sys.stderr)  # fmt: skip
         raise
     finally:
         if bar is not None:
             bar.close()
+        if logger is not None:
+            logger.close()
         sampler.close()
     if saved < -1:  # no iteration ran and no checkpoint exists (e.g. iterations: 0)
         write_checkpoint(run_dir, last_done, keep)
+    from safemeta.experiments.report import write_training_report
+
+    write_training_report(run_dir)
     return run_dir
 
 
@@ -362,7 +482,18 @@ def load_run(run_dir: str | os.PathLike):
     state = load_checkpoint(run_dir)
     if state is None:
         raise UserError(f"'{run_dir}' has no readable checkpoint; resume training first")
-    family, learner, sampler = build(config, backend="local")  # meta-test samples locally
+    try:
+        family, learner, sampler = build(config, backend="local")  # meta-test samples locally
+    except UserError as exc:
+        if not str(exc).startswith("unknown task family") or config.task_family:
+            raise
+        raise UserError(
+            f"the run's task family '{config.tasks}' is not registered in this process (it was "
+            "registered from Python, e.g. in a script or notebook, which safemeta cannot import "
+            "again): pass --family-module MODULE (a module that registers it when imported; "
+            "in Python: safemeta.load(run, family_module=...)), or train with a task_family: "
+            "section in the config"
+        ) from exc
     sampler.close()
     learner.load_state_dict(state["learner"])
     return config, family, learner
@@ -377,11 +508,12 @@ def run_meta_test(
     seed: int | None = None,
     split: str = "test",
     verbose: bool | None = None,
+    out: str | os.PathLike | None = None,
     backend: str | None = None,
     workers: int | None = None,
     address: str | None = None,
 ) -> dict[str, Any]:
-    """Meta-test the run's meta-policy on held-out tasks; writes ``meta_test.json``.
+    """Meta-test the run's meta-policy on held-out tasks; writes ``meta_test.json`` (or ``out``).
 
     The episodes run on the back-end of the run's ``sampler:`` config, or on ``backend``
     (``workers``, ``address``: as ``safemeta train``'s flags, in place of the config's; a
@@ -428,7 +560,7 @@ def run_meta_test(
     result["seed"] = seed
     result["wall_seconds"] = time.perf_counter() - t0
     result["config"] = to_dict(config)
-    atomic_write_json(run_dir / "meta_test.json", result)
+    atomic_write_json(run_dir / "meta_test.json" if out is None else Path(out), result)
     return result
 
 

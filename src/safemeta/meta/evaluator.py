@@ -9,7 +9,9 @@ All test tasks run at once through the shared sampler.
 
 from __future__ import annotations
 
+import dataclasses
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -30,6 +32,92 @@ def _subset(batch, episodes: int):
         else:
             fields[f.name] = v
     return type(batch)(**fields)
+
+
+@dataclasses.dataclass
+class AdaptationStep:
+    """What :func:`adaptation_steps` yields at step k (K tasks, p costs).
+
+    Attributes:
+        step: k.
+        policies: π_k of every task.
+        batches: the episodes of π_k on every task (one ``EpisodeBatch`` each).
+        rewards: mean discounted reward of π_k per task, ``(K,)``.
+        costs: mean discounted cost of π_k per task, ``(K, p)``.
+        infos: the rule's diagnostics of the step that made π_k from π_{k−1} (empty at k = 0).
+        kls: ``info.kl`` of those steps, ``(K,)`` (zeros at k = 0).
+        sampling_seconds, adaptation_seconds: totals so far.
+    """
+
+    step: int
+    policies: list
+    batches: list
+    rewards: np.ndarray
+    costs: np.ndarray
+    infos: list
+    kls: np.ndarray
+    sampling_seconds: float
+    adaptation_seconds: float
+
+
+def adaptation_steps(
+    learner,
+    tasks,
+    sampler,
+    *,
+    steps: int,
+    explore_episodes: int,
+    gae_lambda: float = 0.95,
+    critic: str = "linear",
+    policies=None,
+) -> Iterator[AdaptationStep]:
+    """The one adaptation loop: explore → adapt, K times, yielding every π_k (k = 0..K).
+
+    At step k the sampler runs π_k on every task; the batch is measured (mean discounted reward
+    and costs per task), then — for k < K — the first ``explore_episodes`` episodes (the few-shot
+    batch) go through the shared estimator into ``learner.adapt(policies, datas, state)``, the
+    rule ``state`` carried from step to step. π_0 is a clone of ``learner.policy`` (or
+    ``policies``). The meta-test (:func:`meta_test`) and deployment
+    (:meth:`safemeta.deploy.MetaPolicy.adapt`) both run this loop.
+    """
+    policies = [learner.policy.clone() for _ in tasks] if policies is None else list(policies)
+    state = None
+    kls = np.zeros(len(tasks))
+    adapt_info: list = []
+    sampling_seconds = adapt_seconds = 0.0
+    for k in range(steps + 1):
+        t = time.perf_counter()
+        batches = sampler.sample(tasks, policies)
+        sampling_seconds += time.perf_counter() - t
+        gammas = [getattr(b, "gamma", None) for b in batches]
+        rewards = np.array([float(b.episode_rewards(g).mean()) for b, g in zip(batches, gammas)])
+        costs = np.stack(
+            [b.episode_costs(g).mean(0).double().numpy() for b, g in zip(batches, gammas)]
+        )
+        if adapt_info and hasattr(learner, "observe"):
+            # §2.4: the margin is re-checked as new batches arrive (predicted vs measured cost).
+            learner.observe(adapt_info, costs)
+        yield AdaptationStep(
+            k,
+            list(policies),
+            batches,
+            rewards,
+            costs,
+            list(adapt_info),
+            kls.copy(),
+            sampling_seconds,
+            adapt_seconds,
+        )
+        if k == steps:
+            break
+        t = time.perf_counter()
+        datas = [
+            estimate(_subset(b, explore_episodes), lam=gae_lambda, critic=critic) for b in batches
+        ]
+        new_policies, adapt_info, state = learner.adapt(policies, datas, state)
+        kls = np.array([float(getattr(i, "kl", np.nan)) for i in adapt_info])
+        policies = new_policies
+        adapt_seconds += time.perf_counter() - t
 
 
 def meta_test(
@@ -107,35 +195,33 @@ def _meta_test(
     critic,
     progress,
 ) -> dict[str, Any]:
-    """The body of :func:`meta_test` on an open sampler."""
+    """The body of :func:`meta_test` on an open sampler (a consumer of
+    :func:`adaptation_steps`)."""
     d = np.asarray(family.thresholds, dtype=np.float64)
-    policies = [learner.policy.clone() for _ in tasks]
-    state = None
     out_steps = []
-    kls = np.zeros(len(tasks))
-    adapt_info: list = []
-    sampling_seconds = adapt_seconds = 0.0
-    for k in range(steps + 1):
-        t = time.perf_counter()
-        batches = sampler.sample(tasks, policies)
-        sampling_seconds += time.perf_counter() - t
-        rewards = np.array([float(b.episode_rewards(family.gamma).mean()) for b in batches])
-        costs = np.stack([b.episode_costs(family.gamma).mean(0).double().numpy() for b in batches])
-        violations = int(np.sum(np.any(costs > d, axis=1)))
+    record = None
+    for record in adaptation_steps(
+        learner,
+        tasks,
+        sampler,
+        steps=steps,
+        explore_episodes=explore_episodes,
+        gae_lambda=gae_lambda,
+        critic=critic,
+    ):
+        rewards, costs, k = record.rewards, record.costs, record.step
+        adapt_info = record.infos
         entry = {
             "step": k,
             "reward_mean": float(rewards.mean()),
             "reward_std": float(rewards.std()),
             "cost_mean": costs.mean(axis=0).tolist(),
             "cost_max": costs.max(axis=0).tolist(),
-            "violations": violations,
-            "kl": float(kls.mean()) if k > 0 else 0.0,
+            "violations": int(np.sum(np.any(costs > d, axis=1))),
+            "kl": float(record.kls.mean()) if k > 0 else 0.0,
             "task_rewards": rewards.tolist(),
             "task_costs": costs.tolist(),
         }
-        if adapt_info and hasattr(learner, "observe"):
-            # §2.4: the margin is re-checked as new batches arrive (predicted vs measured cost).
-            learner.observe(adapt_info, costs)
         if adapt_info:
             entry["certification"] = {
                 c: sum(1 for i in adapt_info if getattr(i, "certification", None) == c)
@@ -148,16 +234,8 @@ def _meta_test(
         out_steps.append(entry)
         if progress is not None:
             progress(k, entry)
-        if k == steps:
-            break
-        t = time.perf_counter()
-        datas = [
-            estimate(_subset(b, explore_episodes), lam=gae_lambda, critic=critic) for b in batches
-        ]
-        new_policies, adapt_info, state = learner.adapt(policies, datas, state)
-        kls = np.array([float(getattr(i, "kl", np.nan)) for i in adapt_info])
-        policies = new_policies
-        adapt_seconds += time.perf_counter() - t
+    sampling_seconds = record.sampling_seconds if record is not None else 0.0
+    adapt_seconds = record.adaptation_seconds if record is not None else 0.0
     return {
         "algo": getattr(learner, "name", type(learner).__name__),
         "tasks": [getattr(t, "task_id", str(i)) for i, t in enumerate(tasks)],
