@@ -3,6 +3,8 @@
 Needs the ``torch`` extra. Public API (kept stable):
 
 - :class:`GaussianMLPPolicy`, :func:`gaussian_kl`, :func:`gaussian_log_prob`;
+- :class:`TabularSoftmaxPolicy` (discrete actions), :func:`categorical_kl`,
+  :func:`categorical_log_prob`;
 - :func:`flat_params`, :func:`set_flat_params`, :func:`flat_grad`, :func:`num_params`;
 - :func:`conjugate_gradient`, :func:`fisher_vector_product`, :func:`backtracking_line_search`,
   :func:`trpo_step` (with :class:`LineSearchResult`, :class:`TRPOInfo`).
@@ -12,6 +14,11 @@ from safemeta.errors import require
 
 require("torch", "torch", "neural policies")
 
+from safemeta.policies.categorical import (  # noqa: E402
+    TabularSoftmaxPolicy,
+    categorical_kl,
+    categorical_log_prob,
+)
 from safemeta.policies.gaussian import (  # noqa: E402
     GaussianMLPPolicy,
     gaussian_kl,
@@ -31,7 +38,10 @@ __all__ = [
     "GaussianMLPPolicy",
     "LineSearchResult",
     "TRPOInfo",
+    "TabularSoftmaxPolicy",
     "backtracking_line_search",
+    "categorical_kl",
+    "categorical_log_prob",
     "conjugate_gradient",
     "fisher_vector_product",
     "flat_grad",

@@ -39,6 +39,8 @@ class AdaptationBatch:
         gamma: γ. lam: GAE λ. task_index, task_id: which task.
         diagnostics: ``explained_variance_reward`` and ``explained_variance_cost{i}`` of the
             critic fits (1 − Var[G − V] / Var[G] on alive steps).
+        episode_index: the episode e of each sample, ``(N,)`` int64 (None when built by hand:
+            rules that split by episode then assume full-length episodes).
     """
 
     obs: torch.Tensor
@@ -54,6 +56,7 @@ class AdaptationBatch:
     task_index: int
     task_id: str
     diagnostics: dict[str, float] = dataclasses.field(default_factory=dict)
+    episode_index: torch.Tensor | None = None
 
     @property
     def num_samples(self) -> int:
@@ -153,6 +156,9 @@ def estimate(
         task_index=batch.task_index,
         task_id=batch.task_id,
         diagnostics=diagnostics,
+        episode_index=batch.flat(
+            torch.arange(batch.num_episodes, dtype=torch.int64)[None].expand_as(batch.mask)
+        ),
     )
 
 
