@@ -37,6 +37,30 @@ def ucb_confidence_option():
     )
 
 
+def certification_option():
+    """Config field: how a candidate step is certified (see ``safemeta.adaptation.certificate``)."""
+    return option(
+        "high-confidence",
+        "How a step is certified: `high-confidence` (a held-out safety test: with probability ≥ "
+        "`confidence` every policy accepted over one adaptation keeps J_c ≤ d + δ, under the "
+        "assumptions in docs/concepts.md) or `plug-in` (the surrogate on the fitting batch, "
+        "no confidence statement; the pre-issue-10 check).",
+        choices=("high-confidence", "plug-in"),
+    )
+
+
+def confidence_option():
+    """Config field: the confidence 1 − α of the high-confidence certificate."""
+    return option(
+        0.95,
+        "1 − α of the high-confidence certificate, spent over the steps and constraints of "
+        "one adaptation.",
+        low=0.5,
+        high=1.0,
+        high_open=True,
+    )
+
+
 def visitation_option():
     """Config field: the base measure of the samples (see :func:`visitation_weights`)."""
     return option(

@@ -36,6 +36,8 @@ from scipy.optimize import brentq
 from safemeta.adaptation.base import (
     AdaptationData,
     ConstraintSpec,
+    certification_option,
+    confidence_option,
     cost_estimate,
     cost_estimate_option,
     horizon_factor,
@@ -43,6 +45,14 @@ from safemeta.adaptation.base import (
     ucb_confidence_option,
     visitation_option,
     visitation_weights,
+)
+from safemeta.adaptation.certificate import (
+    SPENDING,
+    allowed_change,
+    fixed_sequence,
+    safety_test,
+    spent_alpha,
+    student_t_upper,
 )
 from safemeta.adaptation.dual_math import DualProblem, DualSolution, solve_dual
 from safemeta.config import option
@@ -121,6 +131,75 @@ class DualConfig:
     cost_estimate: str = cost_estimate_option()
     ucb_confidence: float = ucb_confidence_option()
     visitation: str = visitation_option()
+    certification: str = certification_option()
+    confidence: float = confidence_option()
+    confidence_spending: str = option(
+        "basel",
+        "How 1 − confidence is spent over the steps k = 1, 2, ... of one adaptation: `basel` "
+        "(α_k = α·6/(π²k²), valid for any number of steps) or `uniform` (α/K for "
+        "`planned_steps` = K steps; later steps are not certified).",
+        choices=SPENDING,
+    )
+    planned_steps: int = option(
+        0, "K of the `uniform` spending (steps per adaptation); unused by `basel`.", low=0
+    )
+    certificate_split: float = option(
+        0.5,
+        "Fraction of the episodes that choose the candidate (critic-free dual and projection); "
+        "the rest are held out for the safety test (high-confidence only).",
+        low=0.0,
+        high=1.0,
+        low_open=True,
+        high_open=True,
+    )
+    cost_bound_share: float = option(
+        0.5,
+        "Share of each step's α spent on the upper bound of J_c(π_k); the rest bounds the "
+        "cost change of the candidate (high-confidence only).",
+        low=0.0,
+        high=1.0,
+        low_open=True,
+        high_open=True,
+    )
+    width_inflation: float = option(
+        2.0,
+        "Candidate selection aims below the limit by this many predicted confidence widths "
+        "(Thomas et al. 2019 use 2; high-confidence only).",
+        low=0.0,
+    )
+    margin_iterations: int = option(
+        2,
+        "Re-solves of the candidate with the limit lowered by its predicted width "
+        "(high-confidence only).",
+        low=0,
+    )
+    min_step_scale: float = option(
+        0.125,
+        "Smallest multiple β of the proposed step tested by the certificate (the sequence "
+        "β = min, 2·min, ... ≤ max is tested in increasing order, stopping at the first "
+        "failure; high-confidence only).",
+        low=0.0,
+        low_open=True,
+    )
+    max_step_scale: float = option(
+        4.0,
+        "Largest multiple β of the proposed step tested by the certificate (the step grows "
+        "beyond the proposal while the certificate passes).",
+        low=0.0,
+        low_open=True,
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class DualState:
+    """What rule ``dual`` carries between the steps of one adaptation on one task.
+
+    Attributes:
+        steps: the number of steps taken so far (the next one is k = steps + 1; the
+            high-confidence certificate spends α_k at step k).
+    """
+
+    steps: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,6 +219,12 @@ class DualStepInfo:
         predicted_objective: surrogate objective of π_{k+1}.
         cost_returns: Ĵ_c(π_k) used (p,) (mean or UCB); ``limits``: d + δ − m (p,).
         seconds: wall time of the dual, projection and certification parts.
+        state: the rule state after this step (:class:`DualState`).
+        certificate: the high-confidence test's numbers (empty for ``plug-in``): ``step`` k,
+            ``alpha`` α_k, ``cost_bound`` UCB(J_c(π_k)) (p,), ``allowed`` the allowed cost
+            change (p,), ``change_bound`` UCB of the accepted step's cost change (p,),
+            ``step_scale`` β of the accepted step (0 if rejected), ``tested_scales`` the β
+            that passed, ``fit_episodes`` and ``test_episodes``.
     """
 
     status: str
@@ -155,12 +240,17 @@ class DualStepInfo:
     cost_returns: np.ndarray
     limits: np.ndarray
     seconds: dict
+    state: DualState | None = None
+    certificate: dict = dataclasses.field(default_factory=dict)
 
     def as_dict(self) -> dict:
         out = dataclasses.asdict(self)
         for k, v in out.items():
             if isinstance(v, np.ndarray):
                 out[k] = v.tolist()
+        out["certificate"] = {
+            k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in self.certificate.items()
+        }
         return out
 
 
@@ -173,11 +263,18 @@ def _problem(data, cost_returns, limits, kl_coef, cost_kl_coef, nu, h) -> DualPr
 
 
 def tune_kl_coef(
-    data_problem, target_kl: float, ratio: float, lo: float = 1e-6, hi: float = 1e6
+    data_problem,
+    target_kl: float,
+    ratio: float,
+    lo: float = 1e-6,
+    hi: float = 1e6,
+    *,
+    allow_infeasible_start: bool = False,
 ) -> tuple[float, DualSolution]:
     """λ (with λ_c = ratio·λ) such that the solved tilt's KL equals ``target_kl``.
 
     The tilt's KL decreases as λ grows; Brent's method on log λ. Returns (λ, solution).
+    ``allow_infeasible_start`` is passed to :func:`solve_dual`.
     """
 
     def solve(log_lam: float) -> DualSolution:
@@ -187,7 +284,7 @@ def tune_kl_coef(
             kl_coef=lam,
             cost_kl_coef=np.full(data_problem.num_constraints, ratio * lam),
         )
-        return solve_dual(prob, tol=1e-8)
+        return solve_dual(prob, tol=1e-8, allow_infeasible_start=allow_infeasible_start)
 
     def f(log_lam: float) -> float:
         return np.log(max(solve(log_lam).kl, 1e-300)) - np.log(target_kl)
@@ -252,7 +349,9 @@ def certify(
 
     Û_i(θ) = Ĵ_{c_i} + h·E_ν[ρ_θ Â_{c_i}] + λ_{c_i} E_ν KL(π_θ‖π_k) must be ≤ ``limits`` and the
     objective E_ν[ρ_θ Â] − λ E_ν KL ≥ 0 (if ``require_improvement``); in recovery mode (the
-    indices of the violated constraints given) the violated surrogate costs must decrease. The
+    indices V of the violated constraints given) the violated surrogate costs must decrease in
+    sum and none of them may increase (Û_i ≤ Ĵ_{c_i}, i ∈ V), and every other constraint must
+    stay within its limit (Û_j ≤ ℓ_j, j ∉ V): recovery never trades one constraint for another. The
     step is shrunk θ ← φ + β^j (θ − φ), j = 0..max_backtracks; if none passes, π_k is kept
     (outcome ``rejected``). ``candidate`` is modified in place and returned in the result.
     Advantages default to the data's, centred under ν.
@@ -279,7 +378,13 @@ def certify(
         costs = jc + h * cost_lin + lam_c * kl
         objective = obj_lin - kl_coef * kl
         if recovery:
-            ok = bool(np.sum(costs[recovery]) < np.sum(jc[recovery]))
+            viol = np.zeros(len(jc), dtype=bool)
+            viol[list(recovery)] = True
+            ok = bool(
+                np.sum(costs[viol]) < np.sum(jc[viol])
+                and np.all(costs[viol] <= jc[viol])
+                and np.all(costs[~viol] <= np.asarray(limits)[~viol])
+            )
         else:
             ok = bool(np.all(costs <= limits)) and (objective >= 0.0 or not require_improvement)
         if ok:
@@ -295,6 +400,57 @@ def certify(
     return Certification(candidate, "rejected", max_backtracks + 1, jc.copy(), 0.0, 0.0)
 
 
+@dataclasses.dataclass
+class _Proposal:
+    """A candidate π_θ and what produced it (steps 2–3 of the module docstring)."""
+
+    policy: object
+    problem: DualProblem
+    solution: DualSolution
+    kl_coef: float
+    cost_kl_coef: np.ndarray
+
+
+def _propose(
+    policy, data, jc, limits, cfg: DualConfig, nu, h, *, allow_infeasible_start=False
+) -> _Proposal:
+    """Dual (with λ tuned in the tuned modes) and projection on ``data``: the candidate."""
+    p = data.num_costs
+    if cfg.coef_mode == "fixed":
+        prob = _problem(data, jc, limits, cfg.kl_coef, cfg.cost_kl_coef, nu, h)
+        sol = solve_dual(prob, allow_infeasible_start=allow_infeasible_start)
+        lam, lam_c = cfg.kl_coef, np.full(p, cfg.cost_kl_coef)
+    else:
+        prob = _problem(data, jc, limits, 1.0, cfg.cost_kl_ratio, nu, h)
+        lam, sol = tune_kl_coef(
+            prob, cfg.target_kl, cfg.cost_kl_ratio, allow_infeasible_start=allow_infeasible_start
+        )
+        lam_c = np.full(p, cfg.cost_kl_ratio * lam)
+        prob = dataclasses.replace(prob, kl_coef=lam, cost_kl_coef=lam_c)
+    dtype = data.obs.dtype
+    nu_t = torch.as_tensor(nu, dtype=dtype)
+    with torch.no_grad():
+        old_dist = policy(data.obs)
+    new = _project(policy, data, prob, sol, cfg, nu_t, old_dist)
+    if cfg.coef_mode != "fixed" and cfg.kl_rule == "policy":
+        # The KL rule on the step itself: the policy class captures only part of the tilt, so
+        # the tilt's target is raised by the measured ratio and λ re-tuned once (secant step in
+        # the tilt target), then projected again.
+        kl1 = _mean_kl(new, data.obs, nu_t, old_dist)
+        if kl1 > 0 and abs(kl1 / cfg.target_kl - 1.0) > 0.25:
+            tilt_target = float(np.clip(cfg.target_kl**2 / kl1, cfg.target_kl, cfg.max_tilt_kl))
+            base = dataclasses.replace(
+                prob, kl_coef=1.0, cost_kl_coef=np.full(p, cfg.cost_kl_ratio)
+            )
+            lam, sol = tune_kl_coef(
+                base, tilt_target, cfg.cost_kl_ratio, allow_infeasible_start=allow_infeasible_start
+            )
+            lam_c = np.full(p, cfg.cost_kl_ratio * lam)
+            prob = dataclasses.replace(prob, kl_coef=lam, cost_kl_coef=lam_c)
+            new = _project(policy, data, prob, sol, cfg, nu_t, old_dist)
+    return _Proposal(new, prob, sol, float(lam), np.asarray(lam_c, dtype=np.float64))
+
+
 def dual_step(
     policy,
     data: AdaptationData,
@@ -305,68 +461,46 @@ def dual_step(
     """One adaptation step of problem (1) (method.md §2.3). Returns ``(new_policy, info)``.
 
     ``policy`` is π_k (left unchanged); ``new_policy`` is a new object (π_k's clone when the
-    certification rejects every step). ``state`` is unused (the step is memoryless).
+    certification rejects every step). ``state`` is the :class:`DualState` of the previous
+    step on this task (None at the first step); the new one is ``info.state``. With
+    ``certification: high-confidence`` (the default) the step is chosen on part of the
+    episodes and certified on the rest (:func:`high_confidence_step`); ``plug-in`` certifies
+    on the fitting batch itself (:func:`certify`).
     """
-    del state
     cfg = config or DualConfig()
-    t0 = time.perf_counter()
     p = data.num_costs
     if constraints.thresholds.shape != (p,):
         raise UserError(
             f"the task has {p} cost signals but {constraints.thresholds.shape[0]} thresholds"
         )
+    steps = state.steps if isinstance(state, DualState) else 0
+    if cfg.certification == "high-confidence":
+        return high_confidence_step(policy, data, constraints, cfg, steps)
+    t0 = time.perf_counter()
     nu = visitation_weights(data, cfg.visitation)
     h = horizon_factor(data)
     jc = cost_estimate(data, cfg.cost_estimate, cfg.ucb_confidence)
     limits = constraints.limits
-
-    if cfg.coef_mode == "fixed":
-        prob = _problem(data, jc, limits, cfg.kl_coef, cfg.cost_kl_coef, nu, h)
-        sol = solve_dual(prob)
-        lam, lam_c = cfg.kl_coef, np.full(p, cfg.cost_kl_coef)
-    else:
-        prob = _problem(data, jc, limits, 1.0, cfg.cost_kl_ratio, nu, h)
-        lam, sol = tune_kl_coef(prob, cfg.target_kl, cfg.cost_kl_ratio)
-        lam_c = np.full(p, cfg.cost_kl_ratio * lam)
-        prob = dataclasses.replace(prob, kl_coef=lam, cost_kl_coef=lam_c)
+    prop = _propose(policy, data, jc, limits, cfg, nu, h)
     t1 = time.perf_counter()
 
-    # --- projection -------------------------------------------------------------------------
+    # --- certification ----------------------------------------------------------------------
     dtype = data.obs.dtype
     nu_t = torch.as_tensor(nu, dtype=dtype)
-    adv_t = torch.as_tensor(prob.advantages, dtype=dtype)
-    cadv_t = torch.as_tensor(prob.cost_advantages, dtype=dtype)
     with torch.no_grad():
         old_dist = policy(data.obs)
-    new = _project(policy, data, prob, sol, cfg, nu_t, old_dist)
-    if cfg.coef_mode != "fixed" and cfg.kl_rule == "policy":
-        # The KL rule on the step itself: the Gaussian class captures only part of the tilt, so
-        # the tilt's target is raised by the measured ratio and λ re-tuned once (secant step in
-        # the tilt target), then projected again.
-        kl1 = _mean_kl(new, data.obs, nu_t, old_dist)
-        if kl1 > 0 and abs(kl1 / cfg.target_kl - 1.0) > 0.25:
-            tilt_target = float(np.clip(cfg.target_kl**2 / kl1, cfg.target_kl, cfg.max_tilt_kl))
-            base = dataclasses.replace(
-                prob, kl_coef=1.0, cost_kl_coef=np.full(p, cfg.cost_kl_ratio)
-            )
-            lam, sol = tune_kl_coef(base, tilt_target, cfg.cost_kl_ratio)
-            lam_c = np.full(p, cfg.cost_kl_ratio * lam)
-            prob = dataclasses.replace(prob, kl_coef=lam, cost_kl_coef=lam_c)
-            new = _project(policy, data, prob, sol, cfg, nu_t, old_dist)
-    t2 = time.perf_counter()
-
-    # --- certification ----------------------------------------------------------------------
+    sol = prop.solution
     cert = certify(
         policy,
-        new,
+        prop.policy,
         data,
         nu_t=nu_t,
-        advantages=adv_t,
-        cost_advantages=cadv_t,
+        advantages=torch.as_tensor(prop.problem.advantages, dtype=dtype),
+        cost_advantages=torch.as_tensor(prop.problem.cost_advantages, dtype=dtype),
         cost_returns=jc,
         limits=limits,
-        kl_coef=lam,
-        cost_kl_coef=lam_c,
+        kl_coef=prop.kl_coef,
+        cost_kl_coef=prop.cost_kl_coef,
         h_factor=h,
         recovery=list(sol.violated) if sol.status == "recovery" else None,
         require_improvement=cfg.require_improvement,
@@ -374,15 +508,14 @@ def dual_step(
         backtrack_ratio=cfg.backtrack_ratio,
         old_dist=old_dist,
     )
-    new = cert.policy
-    t3 = time.perf_counter()
+    t2 = time.perf_counter()
     info = DualStepInfo(
         status=sol.status,
         certification=cert.outcome,
         backtracks=cert.backtracks,
         multipliers=np.where(np.isfinite(sol.multipliers), sol.multipliers, -1.0),
-        kl_coef=float(lam),
-        cost_kl_coef=np.asarray(lam_c, dtype=np.float64),
+        kl_coef=prop.kl_coef,
+        cost_kl_coef=prop.cost_kl_coef,
         kl=cert.kl,
         weight_kl=float(sol.kl),
         predicted_costs=cert.predicted_costs,
@@ -391,11 +524,283 @@ def dual_step(
         limits=limits,
         seconds={
             "dual_seconds": t1 - t0,
-            "projection_seconds": t2 - t1,
-            "certification_seconds": t3 - t2,
+            "projection_seconds": 0.0,
+            "certification_seconds": t2 - t1,
+        },
+        state=DualState(steps + 1),
+    )
+    return cert.policy, info
+
+
+# --- the high-confidence certificate ------------------------------------------------------------
+
+
+def episode_ids(data: AdaptationData) -> np.ndarray:
+    """The episode index of every sample, ``(N,)`` int64.
+
+    From ``data.episode_index`` (set by the shared estimator); for a hand-built batch without
+    it, the samples must be E full-length episodes ordered by (time, episode).
+    """
+    if data.episode_index is not None:
+        return data.episode_index.detach().cpu().numpy().astype(np.int64)
+    n, e = data.num_samples, data.num_episodes
+    t = data.time_steps.detach().cpu().numpy()
+    if e > 0 and n % e == 0 and np.array_equal(t, np.repeat(np.arange(n // e), e)):
+        return np.tile(np.arange(e), n // e)
+    raise UserError(
+        "the batch has no episode_index and its episodes are not all full length; build it "
+        "with safemeta.rollouts.estimate (or use adaptation.certification: plug-in)"
+    )
+
+
+def subset_episodes(data: AdaptationData, episodes: np.ndarray, ids: np.ndarray | None = None):
+    """The batch restricted to the given episodes (samples in their original order)."""
+    ids = episode_ids(data) if ids is None else ids
+    episodes = np.asarray(episodes, dtype=np.int64)
+    keep = np.isin(ids, episodes)
+    idx = torch.as_tensor(np.flatnonzero(keep), dtype=torch.int64)
+    remap = np.full(int(ids.max()) + 1 if ids.size else 1, -1, dtype=np.int64)
+    remap[episodes] = np.arange(episodes.size)
+    ep_t = torch.as_tensor(episodes, dtype=torch.int64)
+    return dataclasses.replace(
+        data,
+        obs=data.obs.index_select(0, idx),
+        actions=data.actions.index_select(0, idx),
+        log_probs=data.log_probs.index_select(0, idx),
+        advantages=data.advantages.index_select(0, idx),
+        cost_advantages=data.cost_advantages.index_select(0, idx),
+        time_steps=data.time_steps.index_select(0, idx),
+        episode_rewards=data.episode_rewards.index_select(0, ep_t),
+        episode_costs=data.episode_costs.index_select(0, ep_t),
+        episode_index=torch.as_tensor(remap[ids[keep]], dtype=torch.int64),
+    )
+
+
+def change_terms(candidate, data: AdaptationData, cost_kl_coef, h: float, old_dist) -> np.ndarray:
+    """Per-episode estimates of the candidate's surrogate cost change, ``(E, p)`` float64:
+
+        Δ̂_{e,i} = Σ_{t ∈ e} γ^t [ (ρ_θ,t − 1) Â_{c_i,t} + (λ_{c_i} / h) KL(π_θ ‖ π_k)(s_t) ],
+
+    whose mean over episodes is h·E_ν[(ρ_θ − 1) Â_{c_i}] + λ_{c_i} E_ν KL. The (ρ − 1) form
+    needs no centring: E_{a~π_k}[(ρ_θ − 1) f(s, a)] = E_{π_θ} f − E_{π_k} f for any f, so the
+    first term is unbiased for h·E_ν E_{π_θ}[A_{c_i}] given unbiased advantages.
+    """
+    with torch.no_grad():
+        params = candidate(data.obs)
+        logp = candidate.dist_log_prob(params, data.actions)
+        ratio = torch.exp(logp - data.log_probs).double().cpu().numpy()
+        kl = candidate.dist_kl(params, old_dist).double().cpu().numpy()
+    t = data.time_steps.detach().cpu().numpy().astype(np.float64)
+    disc = np.power(data.gamma, t)
+    cadv = data.cost_advantages.detach().double().cpu().numpy()
+    lam_c = np.asarray(cost_kl_coef, dtype=np.float64)
+    z = disc[:, None] * ((ratio - 1.0)[:, None] * cadv + (lam_c / h)[None, :] * kl[:, None])
+    out = np.zeros((data.num_episodes, cadv.shape[1]))
+    np.add.at(out, episode_ids(data), z)
+    return out
+
+
+def _objective(candidate, data: AdaptationData, kl_coef: float, nu: np.ndarray, old_dist):
+    """Plug-in surrogate objective E_ν[(ρ_θ − 1) Â] − λ E_ν KL on ``data`` (no confidence)."""
+    with torch.no_grad():
+        params = candidate(data.obs)
+        logp = candidate.dist_log_prob(params, data.actions)
+        ratio = torch.exp(logp - data.log_probs).double().cpu().numpy()
+        kl = candidate.dist_kl(params, old_dist).double().cpu().numpy()
+    adv = data.advantages.detach().double().cpu().numpy()
+    return float(nu @ ((ratio - 1.0) * adv) - kl_coef * (nu @ kl)), float(nu @ kl)
+
+
+def _t_quantile(alpha: float, df: int) -> float:
+    from scipy.stats import t as student_t
+
+    return float(student_t.ppf(1.0 - alpha, max(int(df), 1))) if alpha > 0 else np.inf
+
+
+def _episode_spread(terms: np.ndarray, per_sample_std: np.ndarray, samples: float) -> np.ndarray:
+    """A predicted per-episode standard deviation: the episodes' own (≥ 3 of them) or, with
+    fewer, √(samples per episode) × the per-sample standard deviation (independence)."""
+    if terms.shape[0] >= 3:
+        return terms.std(axis=0, ddof=1)
+    return np.sqrt(samples) * per_sample_std
+
+
+def step_scales(cfg: DualConfig) -> list[float]:
+    """β = min_step_scale · 2^j ≤ max_step_scale, increasing (the pre-registered order)."""
+    out, b = [], float(cfg.min_step_scale)
+    while b <= cfg.max_step_scale * (1 + 1e-12):
+        out.append(b)
+        b *= 2.0
+    return out or [float(cfg.max_step_scale)]
+
+
+def high_confidence_step(
+    policy, data: AdaptationData, constraints: ConstraintSpec, cfg: DualConfig, steps: int = 0
+):
+    """One ``dual`` step with the high-confidence certificate (``docs/concepts.md``).
+
+    1. Spend α_k = spent_alpha(1 − confidence, k) at step k = steps + 1; per constraint a_J =
+       α_k·share/p bounds J_{c_i}(π_k) and a_Δ = α_k(1 − share)/p the candidate's cost change.
+    2. Split the E episodes: the first ⌊split·E⌋ choose the candidate, the rest (≥ 2) test it.
+    3. UCB_J = student_t_upper(episode costs of all E episodes, a_J) and the allowed change
+       A_i = max(0, ℓ_i − UCB_J,i).
+    4. Candidate selection on the fitting episodes only: the dual and projection of problem
+       (1) with limits Ĵ_fit + Â − m, where Â predicts A from the fitting episodes and the
+       margin m (updated ``margin_iterations`` times) is the predicted shortfall of the
+       candidate's test bound: m += max(0, Δ̂_fit + inflation·t·ŝ/√n_test − Â).
+    5. Safety test on the held-out episodes, β = min_step_scale·2^j in increasing order up to
+       max_step_scale, stopping at the first failure (:func:`fixed_sequence`); each test is
+       :func:`safety_test` of φ + β(θ − φ).
+    6. Of the certified β, take the largest whose plug-in objective (all episodes) is ≥ 0
+       (``require_improvement``; in recovery, when some Ĵ_{c_i} > ℓ_i, the largest certified
+       β); none: π_{k+1} = π_k (``rejected``).
+    """
+    t0 = time.perf_counter()
+    p = data.num_costs
+    k = int(steps) + 1
+    alpha = spent_alpha(1.0 - cfg.confidence, k, cfg.confidence_spending, cfg.planned_steps)
+    a_cost = alpha * cfg.cost_bound_share / p
+    a_change = alpha * (1.0 - cfg.cost_bound_share) / p
+    E = data.num_episodes
+    n_fit = min(max(1, int(np.floor(cfg.certificate_split * E))), E - 2)
+    if E < 3 or n_fit < 1:
+        raise UserError(
+            f"the high-confidence certificate needs at least 3 episodes per task (1 to choose "
+            f"the step, 2 to test it), got {E}; raise the episodes per task or set "
+            "adaptation.certification: plug-in"
+        )
+    n_test = E - n_fit
+    ids = episode_ids(data)
+    fit = subset_episodes(data, np.arange(n_fit), ids)
+    test = subset_episodes(data, np.arange(n_fit, E), ids)
+    limits = constraints.limits
+    h = horizon_factor(data)
+
+    # --- the bound on J_c(π_k), all episodes (they are iid draws of π_k's cost) -----------
+    ep_costs = data.episode_costs.detach().double().cpu().numpy()
+    cost_bound = student_t_upper(ep_costs, a_cost) if a_cost > 0 else np.full(p, np.inf)
+    allowed = allowed_change(cost_bound, limits)
+    jc_all = ep_costs.mean(axis=0)
+    recovery = bool(np.any(jc_all > limits))
+
+    # --- candidate selection on the fitting episodes only -----------------------------------
+    fit_costs = fit.episode_costs.detach().double().cpu().numpy()
+    jc_fit = fit_costs.mean(axis=0)
+    disc_fit = np.power(fit.gamma, fit.time_steps.detach().cpu().numpy().astype(np.float64))
+    samples_per_ep = fit.num_samples / max(n_fit, 1)
+    cost_terms_std = (disc_fit[:, None] * fit.cost_advantages.detach().double().cpu().numpy()).std(
+        axis=0
+    ) + 0.0
+    spread_c = (
+        fit_costs.std(axis=0, ddof=1) if n_fit >= 2 else np.sqrt(samples_per_ep) * cost_terms_std
+    )
+    pred_cost_bound = jc_fit + cfg.width_inflation * _t_quantile(
+        a_cost, E - 1
+    ) * spread_c / np.sqrt(E)
+    pred_allowed = allowed_change(pred_cost_bound, limits)
+    viol_fit = jc_fit > limits
+    nu_fit = visitation_weights(fit, cfg.visitation)
+    with torch.no_grad():
+        old_fit = policy(fit.obs)
+        old_test = policy(test.obs)
+        old_all = policy(data.obs)
+    q_change = _t_quantile(a_change, n_test - 1)
+    margin = np.zeros(p)
+    prop = None
+    for it in range(cfg.margin_iterations + 1):
+        lim_fit = jc_fit + pred_allowed - margin
+        # a constraint the fitting episodes see violated: aim at the limit itself (the dual
+        # falls back to the recovery tilt when the step cannot reach it)
+        lim_fit = np.where(viol_fit, np.minimum(limits, jc_fit) - margin, lim_fit)
+        prop = _propose(policy, fit, jc_fit, lim_fit, cfg, nu_fit, h, allow_infeasible_start=True)
+        if it == cfg.margin_iterations:
+            break
+        terms = change_terms(prop.policy, fit, prop.cost_kl_coef, h, old_fit)
+        with torch.no_grad():
+            params = prop.policy(fit.obs)
+            ratio = torch.exp(prop.policy.dist_log_prob(params, fit.actions) - fit.log_probs)
+            kl_s = prop.policy.dist_kl(params, old_fit).double().numpy()
+        per_sample = disc_fit[:, None] * (
+            (ratio.double().numpy() - 1.0)[:, None] * fit.cost_advantages.double().numpy()
+            + (prop.cost_kl_coef / h)[None, :] * kl_s[:, None]
+        )
+        spread = _episode_spread(terms, per_sample.std(axis=0), samples_per_ep)
+        predicted = terms.mean(axis=0) + cfg.width_inflation * q_change * spread / np.sqrt(n_test)
+        shortfall = predicted - pred_allowed
+        if np.all(shortfall <= 0):
+            break
+        margin = margin + np.maximum(shortfall, 0.0)
+    t1 = time.perf_counter()
+
+    # --- the safety test on the held-out episodes, fixed sequence of step sizes -------------
+    cand = prop.policy
+    phi = flat_params(policy).detach()
+    theta = flat_params(cand).detach()
+    scales = step_scales(cfg)
+
+    def test_scale(beta: float):
+        set_flat_params(cand, phi + beta * (theta - phi))
+        terms = change_terms(cand, test, prop.cost_kl_coef, h, old_test)
+        return safety_test(terms, cost_bound, limits, a_change)
+
+    passed, _ = fixed_sequence(scales, test_scale)
+    nu_all = visitation_weights(data, cfg.visitation)
+    chosen = None
+    objective = kl = 0.0
+    for beta, result in reversed(passed):
+        set_flat_params(cand, phi + beta * (theta - phi))
+        objective, kl = _objective(cand, data, prop.kl_coef, nu_all, old_all)
+        if recovery or objective >= 0.0 or not cfg.require_improvement:
+            chosen = (beta, result)
+            break
+    t2 = time.perf_counter()
+
+    sol = prop.solution
+    if chosen is None:
+        set_flat_params(cand, phi)
+        outcome, beta, change_bound, objective, kl = "rejected", 0.0, np.zeros(p), 0.0, 0.0
+        predicted = jc_all.copy()
+        backtracks = len(scales)
+    else:
+        beta, result = chosen
+        set_flat_params(cand, phi + beta * (theta - phi))
+        outcome = "accepted" if beta >= 1.0 else "backtracked"
+        backtracks = sum(1 for b in scales if beta < b <= 1.0)
+        change_bound = result.change_bound
+        predicted = jc_all + change_terms(cand, data, prop.cost_kl_coef, h, old_all).mean(axis=0)
+    info = DualStepInfo(
+        status="recovery" if recovery else sol.status,
+        certification=outcome,
+        backtracks=backtracks,
+        multipliers=np.where(np.isfinite(sol.multipliers), sol.multipliers, -1.0),
+        kl_coef=prop.kl_coef,
+        cost_kl_coef=prop.cost_kl_coef,
+        kl=float(kl),
+        weight_kl=float(sol.kl),
+        predicted_costs=np.asarray(predicted, dtype=np.float64),
+        predicted_objective=float(objective),
+        cost_returns=jc_all,
+        limits=limits,
+        seconds={
+            "dual_seconds": t1 - t0,
+            "projection_seconds": 0.0,
+            "certification_seconds": t2 - t1,
+        },
+        state=DualState(k),
+        certificate={
+            "step": k,
+            "alpha": alpha,
+            "cost_bound": cost_bound,
+            "allowed": allowed,
+            "change_bound": change_bound,
+            "step_scale": float(beta),
+            "tested_scales": [float(b) for b, _ in passed],
+            "fit_episodes": n_fit,
+            "test_episodes": n_test,
+            "margin": margin,
         },
     )
-    return new, info
+    return cand, info
 
 
 def _natural_projection(new, data, nu_t, target, cfg: DualConfig) -> None:

@@ -287,7 +287,12 @@ def recovery_tilt(problem: DualProblem, violated) -> DualSolution:
 
 
 def solve_dual(
-    problem: DualProblem, *, tol: float = 1e-10, max_iter: int = 200, u_max: float = 1e8
+    problem: DualProblem,
+    *,
+    tol: float = 1e-10,
+    max_iter: int = 200,
+    u_max: float = 1e8,
+    allow_infeasible_start: bool = False,
 ) -> DualSolution:
     """u* = argmin_{u ≥ 0} ĝ(u), returning the tilt on the feasible side.
 
@@ -297,11 +302,15 @@ def solve_dual(
     p > 1: L-BFGS-B on the smooth convex ĝ with u ≥ 0, then a feasibility repair: if some
     U_i still exceeds its limit, the multipliers are scaled up along u* + t·e_viol by bisection.
     If π_k itself violates a constraint (Ĵ_c > d + δ) or no u ≥ 0 reaches feasibility, the
-    recovery tilt is returned (status ``"recovery"``).
+    recovery tilt is returned (status ``"recovery"``). With ``allow_infeasible_start`` a
+    violating π_k is not a reason for recovery by itself: the tilt that maximises the objective
+    subject to U(π_u) ≤ limits is sought as usual (the limits may lie below Ĵ_c, e.g. the
+    tightened limits of the high-confidence candidate selection), and recovery is returned
+    only if no u reaches them.
     """
     p = problem.num_constraints
     violated = np.flatnonzero(problem.cost_returns > problem.limits)
-    if violated.size:
+    if violated.size and not allow_infeasible_start:
         return recovery_tilt(problem, violated)
     zero = np.zeros(p)
     slack = problem.limits - problem.surrogate_costs(zero)
