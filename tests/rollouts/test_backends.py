@@ -1,8 +1,9 @@
 """Sampler back-ends: the same seed gives the same batches, bit for bit, on local, process and
 Ray; worker deaths are survived; errors from workers name the task, step and signal.
 
-The Ray tests share one local cluster per test session (the ``ray_cluster`` fixture) and skip,
-with the reason printed, when Ray is not installed.
+The Ray tests share one local cluster (the module-scoped ``ray_cluster`` fixture) and skip, with
+the reason printed, when Ray is not installed. The multi-node cluster tests are in
+``test_ray_cluster.py``.
 """
 
 from __future__ import annotations
@@ -290,15 +291,17 @@ def test_unpicklable_family_is_a_user_error():
 
 
 # --- the Ray back-end ----------------------------------------------------------------------------
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def ray_cluster():
-    """One private local Ray cluster (2 CPUs, loopback only) for the whole test session."""
+    """One private local Ray cluster (2 CPUs, loopback only) for this module's tests (module
+    scope: ``test_ray_cluster.py`` connects this process to a multi-node cluster of its own)."""
     if not HAS_RAY:
         pytest.skip("ray is not installed (pip install 'safemeta[ray]'): Ray tests skipped")
     from safemeta.rollouts.backends.ray_backend import init_ray
 
-    if not ray.is_initialized():
-        init_ray(None, 2)
+    if ray.is_initialized():
+        ray.shutdown()
+    init_ray(None, 2)
     # the fault-test families live in this test module, which Ray workers cannot import
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
     yield ray
@@ -383,12 +386,12 @@ def test_meta_test_on_ray_equals_local(ray_cluster):
         }
 
     tasks = family.sample_test(3, seed=1)
-    kw = dict(steps=2, explore_episodes=2, eval_episodes=3, seed=5)
+    kw = dict(steps=2, explore_episodes=4, eval_episodes=4, seed=5)
     local = meta_test(learner, family, tasks, **kw)
     on_ray = meta_test(learner, family, tasks, backend="ray", workers=2, **kw)
     assert on_ray["sampler_backend"] == "ray"
     assert strip_timings(on_ray) == strip_timings(local)
-    assert ray_cluster.is_initialized()  # the session's cluster is left running
+    assert ray_cluster.is_initialized()  # the module's cluster is left running
 
 
 def test_docs_ray_page_python_snippets_run(tmp_path, monkeypatch):

@@ -24,9 +24,9 @@ tasks: point-circle
 task_overrides: {horizon: 40}
 iterations: 1
 tasks_per_iteration: 3
-episodes_per_task: 3
+episodes_per_task: 4
 policy: {hidden_sizes: [16]}
-test: {num_tasks: 3, steps: 2, explore_episodes: 3, eval_episodes: 4}
+test: {num_tasks: 3, steps: 2, explore_episodes: 4, eval_episodes: 5}
 """
 
 
@@ -51,7 +51,7 @@ def _learner(algo="safe-meta-dual"):
             "tasks": "point-circle",
             "task_overrides": {"horizon": 30},
             "tasks_per_iteration": 2,
-            "episodes_per_task": 3,
+            "episodes_per_task": 4,
             "policy": {"hidden_sizes": [16]},
         },
     )
@@ -67,15 +67,15 @@ def _learner(algo="safe-meta-dual"):
 def test_meta_test_on_process_backend_equals_local(algo):
     family, learner = _learner(algo)
     tasks = family.sample_test(3, seed=1)
-    kw = dict(steps=2, explore_episodes=2, eval_episodes=3, seed=17)
+    kw = dict(steps=2, explore_episodes=4, eval_episodes=5, seed=17)
     local = meta_test(learner, family, tasks, **kw)
     proc = meta_test(learner, family, tasks, backend="process", workers=2, **kw)
     assert local["sampler_backend"] == "local" and proc["sampler_backend"] == "process"
     assert strip_timings(proc) == strip_timings(local)
-    if algo == "meta-cpo":  # (the dual certificate rejects steps from 2 episodes)
+    if algo == "meta-cpo":  # (the dual certificate may reject steps from 4 episodes)
         assert local["steps"][1]["kl"] > 0  # adapted policies, sampled on the workers
     # an open sampler may be passed in (and is left open); the same seed, the same result
-    with Sampler(family, 3, seed=17) as sampler:
+    with Sampler(family, 5, seed=17) as sampler:
         given = meta_test(learner, family, tasks, sampler=sampler, **kw)
         assert sampler.calls == 3  # one call per π_k, k = 0..2
     assert strip_timings(given) == strip_timings(local)
@@ -84,14 +84,14 @@ def test_meta_test_on_process_backend_equals_local(algo):
 def test_meta_test_rejects_a_sampler_with_other_episode_counts():
     family, learner = _learner()
     with Sampler(family, 2, seed=0) as sampler:
-        with pytest.raises(UserError, match=r"runs 2 episodes per task.*needs .* = 3"):
+        with pytest.raises(UserError, match=r"runs 2 episodes per task.*needs .* = 5"):
             meta_test(
                 learner,
                 family,
                 family.sample_test(2, seed=0),
                 steps=1,
-                explore_episodes=2,
-                eval_episodes=3,
+                explore_episodes=4,
+                eval_episodes=5,
                 seed=0,
                 sampler=sampler,
             )

@@ -33,7 +33,9 @@ arrays cut after its last live step.
 Errors: an exception in a worker is sent back and re-raised by the driver (the same type and
 attributes; for :class:`EnvironmentSignalError` the earliest one in the local sampler's order).
 A worker that dies is reported with a warning, replaced, and its part retried once; a second
-death raises :class:`WorkerError`.
+death raises :class:`WorkerError`. The batches do not depend on how the tasks are split, so a
+back-end may run a call on fewer workers than it was built with (the Ray back-end does after
+losing a node; :meth:`DistributedSampler._live_workers`) and still return the same batches.
 """
 
 from __future__ import annotations
@@ -344,6 +346,11 @@ class DistributedSampler(Sampler):
         self._closed = False
 
     # --- subclass hooks ---------------------------------------------------------------------
+    def _live_workers(self) -> int:
+        """How many workers the next call is split across (the Ray back-end runs with fewer
+        after losing a node, and more again once replacements start)."""
+        return self.workers
+
     def _run_parts(self, requests: list[dict[str, Any]], policies: bytes) -> list[Any]:
         """Run ``requests[w]`` on worker w; returns per part a result dict or a
         ``("error", exception, traceback_text)`` tuple. Handles worker deaths."""
@@ -417,7 +424,7 @@ class DistributedSampler(Sampler):
                 "deterministic": bool(deterministic),
                 "policy_index": index,
             }
-            for a, b in split_tasks(K, self.workers)
+            for a, b in split_tasks(K, self._live_workers())
         ]
         results = self._run_parts(requests, payload)
         _raise_first_error(results)

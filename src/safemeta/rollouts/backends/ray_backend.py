@@ -15,7 +15,12 @@ running cluster (``ray start --head``) and leaves it running. If Ray is already 
 this process the sampler uses that connection.
 
 Faults: an actor that dies is reported with a warning, replaced by a fresh actor, and its part
-retried once; the other actors' results of the call are kept.
+retried once; the other actors' results of the call are kept. When the cluster has no free CPU
+for the replacement (a node was removed, taking its actors with it), the part is retried on a
+surviving actor instead and the sampler goes on with fewer actors; the replacement stays
+requested (pending), and joins the next call that starts after Ray has placed it (e.g. when a
+node joins the cluster). The batches do not depend on the number of actors, so the results are
+those of an uninterrupted run.
 """
 
 from __future__ import annotations
@@ -35,6 +40,9 @@ from safemeta.rollouts.backends._core import (
 
 #: Seconds to wait for new actors to be scheduled and ready.
 START_TIMEOUT = 300.0
+#: While waiting for a replacement actor: seconds between checks that the cluster still has a
+#: free CPU for it (if not, the dead actor's part goes to a surviving actor).
+ROOM_CHECK_SECONDS = 0.5
 
 
 def _ray():
@@ -112,6 +120,8 @@ class RaySampler(DistributedSampler):
         startup_seconds: wall time of starting the cluster (if any) and the actors.
         cluster_seconds: the part of it spent starting or connecting to the cluster.
         restarts: actors replaced after dying.
+        lost_workers: actors that died without a replacement being placed (their parts ran on
+            surviving actors); :attr:`live_workers` is how many the next call uses.
     """
 
     backend = "ray"
@@ -126,7 +136,9 @@ class RaySampler(DistributedSampler):
         address: str | None = None,
     ):
         self._actors: list[Any] = []
+        self._pending: list[tuple[Any, Any]] = []  # (actor, its ready() reference)
         self._owns_cluster = False
+        self.lost_workers = 0
         super().__init__(family, episodes_per_task, seed, workers=workers)
         t0 = time.perf_counter()
         ray = _ray()
@@ -181,6 +193,45 @@ class RaySampler(DistributedSampler):
             if hasattr(exc, name)
         )
 
+    @property
+    def live_workers(self) -> int:
+        """The actors the next call is split across (fewer than ``workers`` after a loss)."""
+        return len(self._actors)
+
+    def _live_workers(self) -> int:
+        self._promote_pending()
+        return max(1, len(self._actors))
+
+    def _promote_pending(self) -> None:
+        """Actors requested after a loss that Ray has placed since join the pool."""
+        if not self._pending:
+            return
+        ray = _ray()
+        refs = [ref for _, ref in self._pending]
+        ready, _ = ray.wait(refs, num_returns=len(refs), timeout=0)
+        ready = set(ready)
+        still = []
+        for actor, ref in self._pending:
+            if ref not in ready:
+                still.append((actor, ref))
+                continue
+            try:
+                ray.get(ref)
+            except Exception:  # noqa: BLE001 - it died before it started: forget it
+                continue
+            if len(self._actors) < self.workers:
+                self._actors.append(actor)
+                self.restarts += 1
+            else:  # pragma: no cover - more pending than lost
+                ray.kill(actor, no_restart=True)
+        self._pending = still
+
+    def _cluster_cpus(self) -> float:
+        try:
+            return float(_ray().cluster_resources().get("CPU", 0.0))
+        except Exception:  # noqa: BLE001 - the GCS is busy: assume no room
+            return 0.0
+
     def _run_parts(self, requests: list[dict[str, Any]], policies: bytes) -> list[Any]:
         ray = _ray()
         ref = ray.put(policies)  # once per call, read by every actor
@@ -193,30 +244,91 @@ class RaySampler(DistributedSampler):
                 results[w] = _unpack(ray.get(fut))
             except dead as exc:
                 failed.append((w, exc))
-        for w, exc in failed:
+        if not failed:
+            return results
+        dead_slots = {w for w, _ in failed}
+        for w in dead_slots:
+            try:
+                ray.kill(self._actors[w], no_restart=True)
+            except Exception:  # noqa: BLE001 - already gone
+                pass
+        survivors = [a for i, a in enumerate(self._actors) if i not in dead_slots]
+        retries = []
+        lost = set()
+        for n, (w, exc) in enumerate(failed):
             req = requests[w]
             part = (req["a"], req["b"])
-            self._worker_died(w, f"(Ray actor) died ({type(exc).__name__})", part, req["tasks"])
-            self._replace(w)
-            try:
-                results[w] = _unpack(ray.get(self._actors[w].run.remote(req, ref)))
-            except dead as exc2:
+            actor = self._replacement(len(survivors) + len(retries) - len(lost))
+            if actor is not None:
+                self._worker_died(w, f"(Ray actor) died ({type(exc).__name__})", part, req["tasks"])
+                self._actors[w] = actor
+                self.restarts += 1
+            elif survivors:
+                actor = survivors[n % len(survivors)]
+                self._worker_lost(w, exc, part, req["tasks"], len(survivors))
+                lost.add(w)
+            else:
                 raise WorkerError(
-                    f"Ray sampling actor {w} died twice while running tasks {part[0]}.."
-                    f"{part[1] - 1} ({', '.join(req['task_ids'])}): {type(exc2).__name__}; "
+                    f"Ray sampling actor {w} died ({type(exc).__name__}) while running tasks "
+                    f"{part[0]}..{part[1] - 1} ({', '.join(req['task_ids'])}), no actor survives "
+                    "and the cluster has no free CPU for a new one; add nodes or CPUs, or run "
+                    "with --backend local"
+                ) from exc
+            retries.append((w, actor, actor.run.remote(req, ref)))
+        for w, _, fut in retries:
+            try:
+                results[w] = _unpack(ray.get(fut))
+            except dead as exc2:
+                req = requests[w]
+                raise WorkerError(
+                    f"Ray sampling actor {w} died twice while running tasks {req['a']}.."
+                    f"{req['b'] - 1} ({', '.join(req['task_ids'])}): {type(exc2).__name__}; "
                     "run with --backend local to see the error"
                 ) from exc2
+        if lost:
+            self._actors = [a for i, a in enumerate(self._actors) if i not in lost]
+            self.lost_workers += len(lost)
         return results
 
-    def _replace(self, w: int) -> None:
+    def _replacement(self, live: int):
+        """A new, ready actor if the cluster has a CPU for it besides ``live`` actors and the
+        pending ones; else ``None`` (the request stays pending: see the module docstring)."""
         ray = _ray()
-        try:
-            ray.kill(self._actors[w], no_restart=True)
-        except Exception:  # noqa: BLE001 - already gone
-            pass
-        self._actors[w] = self._new_actor()
-        self._await([self._actors[w]])
-        self.restarts += 1
+        if self._cluster_cpus() < live + len(self._pending) + 1:
+            self._pending.append(self._request_actor())
+            return None
+        actor, ready = self._request_actor()
+        deadline = time.monotonic() + START_TIMEOUT
+        while time.monotonic() < deadline:
+            done, _ = ray.wait([ready], timeout=ROOM_CHECK_SECONDS)
+            if done:
+                try:
+                    ray.get(ready)
+                except self._exc.RayActorError as exc:
+                    raise UserError(f"a Ray sampling actor could not start: {exc}") from exc
+                return actor
+            if self._cluster_cpus() < live + len(self._pending) + 1:
+                break  # the cluster shrank meanwhile (e.g. the dead actor's node is gone)
+        self._pending.append((actor, ready))
+        return None
+
+    def _request_actor(self) -> tuple[Any, Any]:
+        actor = self._new_actor()
+        return actor, actor.ready.remote()
+
+    def _worker_lost(self, w: int, exc, part: tuple[int, int], tasks, survivors: int) -> None:
+        import warnings
+
+        ids = [getattr(t, "task_id", "") or f"task{i}" for i, t in zip(range(*part), tasks)]
+        warnings.warn(
+            f"sampling worker {w} (Ray actor) died ({type(exc).__name__}) while running tasks "
+            f"{part[0]}..{part[1] - 1} ({', '.join(ids)}) and the cluster has no free CPU for "
+            f"a replacement (was a node removed?); retrying those tasks once on a surviving "
+            f"actor and going on with {survivors} of {self.workers} actors until a replacement "
+            "can be placed",
+            RuntimeWarning,
+            stacklevel=3,
+        )
 
     def worker_pids(self) -> list[int]:
         """The process ids of the actors (for monitoring and tests)."""
@@ -228,12 +340,13 @@ class RaySampler(DistributedSampler):
             import ray
         except ImportError:  # pragma: no cover
             return
-        for actor in self._actors:
+        for actor in self._actors + [a for a, _ in self._pending]:
             try:
                 ray.kill(actor, no_restart=True)
             except Exception:  # noqa: BLE001
                 pass
         self._actors = []
+        self._pending = []
         if self._owns_cluster and ray.is_initialized():
             ray.shutdown()
 
