@@ -7,7 +7,9 @@ Suites:
 - ``envs``: navigation env throughput with 1,024 copies (target ≥ 1 M agent-steps/s for
   ``point-circle``), and the MuJoCo wrapper overhead when the ``mujoco`` extra is installed;
 - ``adaptation``: one meta-test adaptation step on 10 tasks, split into sampling, estimation and
-  the ``dual`` rule (dual / projection / certification), with the share outside sampling;
+  the ``dual`` rule (dual / projection / certification), with the share outside sampling
+  (targets: ≤ 0.10, and issue 13's per family: ≤ 0.30 on point-circle, ≤ 0.10 on
+  half-cheetah-vel);
 - ``demo``: wall time of ``safemeta demo --quick`` (and of the full demo unless ``quick``);
 - ``core``: ``envs`` + ``adaptation``.
 """
@@ -62,6 +64,11 @@ def bench_envs(quick: bool = False) -> dict[str, Any]:
     return out
 
 
+#: Issue 13's targets for the share of an adaptation step outside sampling, per family (others:
+#: 0.10).
+OUTSIDE_SAMPLING_TARGETS = {"point-circle": 0.30, "half-cheetah-vel": 0.10}
+
+
 def bench_adaptation(tasks: str = "point-circle", quick: bool = False) -> dict[str, Any]:
     """Time one meta-test adaptation step (10 tasks, 10 episodes each) and split it."""
     import numpy as np
@@ -108,6 +115,7 @@ def bench_adaptation(tasks: str = "point-circle", quick: bool = False) -> dict[s
     outside = (med["estimation_seconds"] + med["rule_seconds"]) / med["total_seconds"]
     rule_only = med["rule_seconds"] / med["total_seconds"]
     sampler.close()
+    limit = OUTSIDE_SAMPLING_TARGETS.get(tasks, 0.10)
     return {
         "tasks": tasks,
         "num_tasks": 10,
@@ -116,7 +124,10 @@ def bench_adaptation(tasks: str = "point-circle", quick: bool = False) -> dict[s
         "median": med,
         "fraction_outside_sampling": outside,
         "fraction_in_adaptation_rule": rule_only,
-        "targets": {"fraction_outside_sampling<=0.10": bool(outside <= 0.10)},
+        "targets": {
+            "fraction_outside_sampling<=0.10": bool(outside <= 0.10),
+            f"fraction_outside_sampling<={limit:.2f} ({tasks})": bool(outside <= limit),
+        },
         "repeats": len(rows),
         "agent_steps": int(np.sum([b.num_steps for b in batches])),
     }

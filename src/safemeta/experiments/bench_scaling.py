@@ -16,6 +16,28 @@
 - ``startup_seconds``: starting the workers (per worker count), and for Ray the cluster start
   (``cluster_start_seconds``) separately; ``first_call_seconds``: the warm-up call.
 
+and, under ``meta_iteration`` (:func:`bench_meta_iterations`), whole meta-iterations of
+``safe-meta-dual`` on ``--tasks`` (point-circle by default, its own horizon) against the tasks
+per iteration K ∈ (10, 30, 100) and the episodes per task E ∈ (10, 40), on the ``local`` and the
+``process`` back-end (2 workers):
+
+- ``backends[b].points["K=..,E=.."]``: median ``iteration_seconds`` over the timed iterations
+  (after one untimed warm-up iteration) and the medians of the learner's parts
+  (``sampling_seconds``, ``estimation_seconds``, ``adaptation_seconds``, ``update_seconds``);
+  ``peak_rss_mb``, the largest resident memory of the training process during a timed
+  iteration (Linux ``VmHWM``, reset before every iteration), ``rss_before_mb`` and
+  ``peak_increase_mb`` (the peak over the resident memory just before the iteration), and for
+  ``process`` ``workers_peak_rss_mb`` (the sum of the workers' peaks: an upper bound of their
+  simultaneous use); every point runs in a fresh Python process, so that one point's memory
+  does not carry into the next;
+- ``backends[b].exponent_tasks[E]``: the least-squares slope b of log(seconds) against log(K)
+  over K = 10, 30, 100 (time ∝ K^b), and ``exponent_tasks_endpoints[E]`` = log(t₁₀₀/t₁₀)/log 10;
+  ``exponent_episodes[K]`` = log(t_{E=40}/t_{E=10})/log 4; ``exponent_tasks_x_episodes``: the
+  slope against log(K·E) over all six points; the same for the peak memory increase
+  (``memory_exponent_tasks``);
+- ``target``: the issue's "time per meta-iteration grows at most linearly: exponent ≤ 1.05 from
+  10 to 100 tasks", checked on every (back-end, E).
+
 The numbers depend on what else the machine runs: the report includes the load average.
 """
 
@@ -33,6 +55,14 @@ FAMILIES = ("humanoid-dir", "half-cheetah-vel")
 OVERRIDES = {"humanoid-dir": {"env_kwargs": {"terminate_when_unhealthy": False}}}
 TASK_COUNTS = (2, 4, 8)
 WORKER_COUNTS = (1, 2)
+#: The meta-iteration grid: tasks per iteration, episodes per task, back-ends (2 workers).
+META_TASK_COUNTS = (10, 30, 100)
+META_EPISODES = (10, 40)
+META_BACKENDS = ("local", "process")
+META_WORKERS = 2
+META_ALGO = "safe-meta-dual"
+#: The exponent target of the issue (time against tasks per iteration, 10 to 100).
+EXPONENT_TARGET = 1.05
 
 
 def _settings(quick: bool) -> dict[str, int]:
@@ -135,7 +165,206 @@ def _bench_backend(backend: str, s: dict[str, int]) -> dict[str, Any]:
     return out
 
 
-def bench_scaling(quick: bool = False) -> dict[str, Any]:
+# --- meta-iterations against tasks and episodes ------------------------------------------------
+def _meta_settings(quick: bool) -> dict[str, Any]:
+    if quick:
+        return {"horizon": 100, "repeats": 1}
+    return {"horizon": None, "repeats": 2}  # None: the family's own horizon
+
+
+def _rss_mb(pid: int | str = "self", field: str = "VmRSS") -> float:
+    """``field`` of ``/proc/<pid>/status`` in MiB (Linux; nan elsewhere)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith(field + ":"):
+                    return float(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
+def _reset_peak(pid: int | str = "self") -> bool:
+    """Reset the peak resident memory (``VmHWM``) of a process to its current value."""
+    try:
+        with open(f"/proc/{pid}/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def meta_iteration_point(spec: dict[str, Any]) -> dict[str, Any]:
+    """One grid point: build the learner for ``spec`` (``tasks``, ``horizon``, ``K``, ``E``,
+    ``backend``, ``repeats``), run a warm-up iteration and ``repeats`` timed ones; medians of
+    the ``*_seconds`` metrics and the peak memory. Run by :func:`bench_meta_iterations` in a
+    fresh process."""
+    import torch
+
+    from safemeta.experiments.run import build, resolve_config
+
+    torch.set_num_threads(1)
+    overrides: dict[str, Any] = {
+        "algo": spec.get("algo", META_ALGO),
+        "tasks": spec["tasks"],
+        "tasks_per_iteration": spec["K"],
+        "episodes_per_task": spec["E"],
+        "torch_threads": 1,
+        "seed": 0,
+        "sampler": {
+            "backend": spec["backend"],
+            "workers": None if spec["backend"] == "local" else spec.get("workers", META_WORKERS),
+        },
+    }
+    if spec.get("horizon"):
+        overrides["task_overrides"] = {"horizon": spec["horizon"]}
+    config = resolve_config(None, overrides)
+    rss_start = _rss_mb()
+    family, learner, sampler = build(config)
+    pids = [p for p in getattr(sampler, "worker_pids", list)() if p]
+    rows, peaks, worker_peaks, before, increases, branches = [], [], [], [], [], []
+    try:
+        for r in range(-1, int(spec["repeats"])):  # r = -1: the untimed warm-up iteration
+            tasks = family.sample_train(spec["K"], seed=10_000 + r)
+            rss0 = _rss_mb()
+            reset = _reset_peak() and all(_reset_peak(p) for p in pids)
+            m = learner.iteration(tasks, r + 1)
+            peak = _rss_mb(field="VmHWM") if reset else float("nan")
+            if r < 0:
+                continue
+            rows.append({k: float(v) for k, v in m.items() if k.endswith("_seconds")})
+            branches.append(m.get("branch"))
+            peaks.append(peak)
+            before.append(rss0)
+            increases.append(peak - rss0)
+            worker_peaks.append(sum(_rss_mb(p, "VmHWM") for p in pids) if pids else 0.0)
+    finally:
+        sampler.close()
+    keys = sorted({k for row in rows for k in row})
+    med = {k: statistics.median(row.get(k, 0.0) for row in rows) for k in keys}
+    out = {
+        "K": spec["K"],
+        "E": spec["E"],
+        "backend": spec["backend"],
+        "horizon": int(family.horizon),
+        "agent_steps_per_batch": int(spec["K"] * spec["E"] * family.horizon),
+        "iteration_seconds": med.get("iteration_seconds", float("nan")),
+        "parts": med,
+        "iteration_seconds_all": [row.get("iteration_seconds") for row in rows],
+        "branches": branches,
+        "rss_start_mb": rss_start,
+        "rss_before_mb": max(before),
+        "peak_rss_mb": max(peaks),
+        "peak_increase_mb": max(increases),
+    }
+    if pids:
+        out["workers_peak_rss_mb"] = max(worker_peaks)
+    return out
+
+
+def _run_point(spec: dict[str, Any]) -> dict[str, Any]:
+    """:func:`meta_iteration_point` in a fresh Python process (stderr passes through)."""
+    import json
+    import subprocess
+    import sys
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "safemeta.experiments.bench_scaling", json.dumps(spec)],
+        stdout=subprocess.PIPE,
+        text=True,
+        check=False,
+    )
+    lines = [x for x in proc.stdout.splitlines() if x.startswith("{")]
+    if proc.returncode != 0 or not lines:
+        return {**spec, "error": f"exit code {proc.returncode}", "iteration_seconds": None}
+    return json.loads(lines[-1])
+
+
+def _slope(x, y) -> float:
+    """Least-squares slope of log(y) against log(x) (nan with fewer than 2 usable points)."""
+    import numpy as np
+
+    pts = [(a, b) for a, b in zip(x, y) if a and b and a > 0 and b > 0]
+    if len(pts) < 2:
+        return float("nan")
+    lx, ly = np.log([a for a, _ in pts]), np.log([b for _, b in pts])
+    return float(np.polyfit(lx, ly, 1)[0])
+
+
+def _exponents(points: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """The growth exponents of one back-end's grid (see the module docstring)."""
+    import math
+
+    def get(K, E, key="iteration_seconds"):
+        v = points.get(f"K={K},E={E}", {}).get(key)
+        return v if isinstance(v, (int, float)) and math.isfinite(v) else None
+
+    ks, es = META_TASK_COUNTS, META_EPISODES
+    out: dict[str, Any] = {
+        "seconds": {str(E): {str(K): get(K, E) for K in ks} for E in es},
+        "peak_rss_mb": {str(E): {str(K): get(K, E, "peak_rss_mb") for K in ks} for E in es},
+        "exponent_tasks": {str(E): _slope(ks, [get(K, E) for K in ks]) for E in es},
+        "exponent_tasks_endpoints": {
+            str(E): _slope((ks[0], ks[-1]), (get(ks[0], E), get(ks[-1], E))) for E in es
+        },
+        "exponent_episodes": {
+            str(K): _slope((es[0], es[-1]), (get(K, es[0]), get(K, es[-1]))) for K in ks
+        },
+        "exponent_tasks_x_episodes": _slope(
+            [K * E for E in es for K in ks], [get(K, E) for E in es for K in ks]
+        ),
+        "memory_exponent_tasks": {
+            str(E): _slope(ks, [get(K, E, "peak_increase_mb") for K in ks]) for E in es
+        },
+    }
+    return out
+
+
+def bench_meta_iterations(
+    tasks: str = "point-circle", quick: bool = False, backends=META_BACKENDS
+) -> dict[str, Any]:
+    """Time and peak memory per meta-iteration against K and E (see the module docstring)."""
+    s = _meta_settings(quick)
+    out: dict[str, Any] = {
+        "settings": {
+            "tasks": tasks,
+            "algo": META_ALGO,
+            "horizon": s["horizon"] or "the family's",
+            "repeats": s["repeats"],
+            "warmup_iterations": 1,
+            "task_counts": list(META_TASK_COUNTS),
+            "episodes": list(META_EPISODES),
+            "process_workers": META_WORKERS,
+            "torch_threads": 1,
+        },
+        "backends": {},
+    }
+    for backend in backends:
+        points = {}
+        for E in META_EPISODES:
+            for K in META_TASK_COUNTS:
+                spec = {"tasks": tasks, "K": K, "E": E, "backend": backend, **s}
+                points[f"K={K},E={E}"] = _run_point(spec)
+        out["backends"][backend] = {"points": points, **_exponents(points)}
+    worst = [
+        (b, E, v)
+        for b, entry in out["backends"].items()
+        for E, v in entry["exponent_tasks"].items()
+    ]
+    finite = [v for _, _, v in worst if v == v]
+    out["target"] = {
+        "what": f"time per meta-iteration ∝ K^b with b <= {EXPONENT_TARGET} from K = 10 to 100 "
+        "(least-squares over K = 10, 30, 100), every back-end and E",
+        "exponents": {f"{b},E={E}": v for b, E, v in worst},
+        "max_exponent": max(finite) if finite else float("nan"),
+        "met": bool(finite) and len(finite) == len(worst) and max(finite) <= EXPONENT_TARGET,
+    }
+    return out
+
+
+def bench_scaling(
+    quick: bool = False, tasks: str = "point-circle", meta_iterations: bool = True
+) -> dict[str, Any]:
     """Run the scaling benchmark (see the module docstring); a JSON-ready dict."""
     from safemeta.errors import UserError
     from safemeta.experiments.bench import _machine
@@ -185,6 +414,9 @@ def bench_scaling(quick: bool = False) -> dict[str, Any]:
         "speedup": hum,
         "met": bool(hum >= 1.6),
     }
+    if meta_iterations:
+        result["meta_iteration"] = bench_meta_iterations(tasks, quick)
+        result["machine"]["load_average_after_meta_iteration"] = list(os.getloadavg())
     return result
 
 
@@ -214,4 +446,42 @@ def format_scaling_table(result: dict[str, Any]) -> str:
                 f"  {ks:<22} {start:>9}"
             )
     lines.append("(env-steps/s; startup: per worker count, + the Ray cluster start)")
+    if "meta_iteration" in result:
+        lines.append("")
+        lines.append(format_meta_iteration_table(result["meta_iteration"]))
     return "\n".join(lines)
+
+
+def format_meta_iteration_table(meta: dict[str, Any]) -> str:
+    """Seconds and peak memory per meta-iteration against K and E, with the exponents."""
+    st = meta["settings"]
+    lines = [
+        f"{st['algo']} on {st['tasks']} (horizon: {st['horizon']}), seconds per meta-iteration "
+        f"(median of {st['repeats']}) / peak resident MiB",
+        f"{'backend':<8} {'E':>3} "
+        + " ".join(f"{'K=' + str(k):>16}" for k in st["task_counts"])
+        + f" {'exponent K':>10} {'endpoints':>9}",
+    ]
+    for backend, entry in meta["backends"].items():
+        for E in st["episodes"]:
+            cells = []
+            for K in st["task_counts"]:
+                pt = entry["points"].get(f"K={K},E={E}", {})
+                sec, mem = pt.get("iteration_seconds"), pt.get("peak_rss_mb")
+                cells.append(f"{'error':>16}" if sec is None else f"{sec:>8.2f} / {mem:>5.0f}")
+            b = entry["exponent_tasks"][str(E)]
+            b2 = entry["exponent_tasks_endpoints"][str(E)]
+            lines.append(f"{backend:<8} {E:>3} " + " ".join(cells) + f" {b:>10.3f} {b2:>9.3f}")
+    t = meta["target"]
+    lines.append(
+        f"target exponent <= {EXPONENT_TARGET}: {'met' if t['met'] else 'NOT met'} "
+        f"(max {t['max_exponent']:.3f})"
+    )
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":  # one grid point of bench_meta_iterations, in its own process
+    import json
+    import sys
+
+    print(json.dumps(meta_iteration_point(json.loads(sys.argv[1]))), flush=True)

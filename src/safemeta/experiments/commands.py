@@ -248,7 +248,8 @@ def add_commands(sub, *, positive_int, nonneg_int) -> None:
         default="core",
         choices=["core", "envs", "adaptation", "demo", "scaling", "algorithms"],
         help="which benchmarks (core: envs + adaptation; demo: wall time of `safemeta demo`; "
-        "scaling: sampler back-ends against workers and tasks; "
+        "scaling: sampler back-ends against workers and tasks, and meta-iteration time and "
+        "peak memory against tasks and episodes (--tasks FAMILY); "
         "algorithms: meta-iteration and adaptation-step times of every algorithm and rule)",
     )
     p.add_argument("--tasks", default="point-circle", metavar="FAMILY", help="task family")
@@ -471,7 +472,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def _bench_scaling(args: argparse.Namespace) -> dict:
     from safemeta.experiments.bench_scaling import bench_scaling, format_scaling_table
 
-    result = bench_scaling(args.quick)
+    result = bench_scaling(args.quick, tasks=args.tasks)
     print(format_scaling_table(result), file=sys.stderr)
     return result
 
