@@ -34,3 +34,52 @@ def __getattr__(name: str):
 
         return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'safemeta' has no attribute {name!r}")
+
+
+def _register_gymnasium_envs() -> None:
+    """Register the ``safemeta/Safety*-v0`` Gymnasium IDs (``safemeta.tasks.safety_nav.gym``).
+
+    Cheap and never failing: when Gymnasium is already imported the IDs are registered now;
+    otherwise a one-shot import hook registers them right after ``import gymnasium`` (Gymnasium
+    >= 1.0 has no plugin entry points). Nothing is imported when Gymnasium is absent.
+    """
+    import sys
+
+    def register() -> None:
+        try:
+            from safemeta.tasks.safety_nav.gym import register_envs
+
+            register_envs()
+        except Exception:  # registration must never break `import safemeta` or gymnasium
+            pass
+
+    if "gymnasium" in sys.modules:
+        register()
+        return
+
+    class _AfterGymnasiumImport:
+        """A meta-path finder that only wraps the loading of the top-level ``gymnasium``."""
+
+        def find_spec(self, name, path, target=None):
+            if name != "gymnasium":
+                return None
+            sys.meta_path.remove(self)
+            import importlib.util
+
+            spec = importlib.util.find_spec(name)
+            loader = getattr(spec, "loader", None)
+            if loader is None or not hasattr(loader, "exec_module"):
+                return spec
+            exec_module = loader.exec_module
+
+            def exec_and_register(module):
+                exec_module(module)
+                register()
+
+            loader.exec_module = exec_and_register
+            return spec
+
+    sys.meta_path.insert(0, _AfterGymnasiumImport())
+
+
+_register_gymnasium_envs()

@@ -336,13 +336,15 @@ def sample_button_task(rng: np.random.Generator, split: str) -> SGButtonTask:
     The whole layout is drawn at once, object after object as Safety-Gymnasium's own layout
     sampler does (the same keepout rule), so that it is always accepted there: the agent's start
     (keepout 0.4), 4 buttons (0.2), 4-6 hazards (0.18; out-of-range 10-12) and the centres of
-    the 4 gremlins' paths (0.4), in the arena [-1.5, 1.5]².
+    the 4 gremlins' paths (0.4), in the arena [-1.5, 1.5]² (out-of-range: [-1.8, 1.8]²).
     """
     ood = split == "out-of-range"
     count = int(rng.integers(10, 13) if ood else rng.integers(4, 7))
     parts = [("agent", 1, 0.4), ("buttons", 4, 0.2), ("hazards", count, 0.18)]
     parts.append(("gremlins", 4, 0.4))
-    layout = _joint_layout(rng, parts, half_width=1.5)
+    # out-of-range: the larger arena of Safety-Gymnasium's Button level 2 ([-1.8, 1.8]²), which
+    # the extra hazards need (10-12 do not fit into [-1.5, 1.5]² with these keepouts)
+    layout = _joint_layout(rng, parts, half_width=1.8 if ood else 1.5)
     return SGButtonTask(
         agent_start=layout["agent"][0],
         buttons=layout["buttons"],

@@ -21,8 +21,9 @@ from safemeta.errors import require
 
 def import_mujoco() -> Any:
     """``mujoco`` (with ``mujoco.rollout``), or a message naming the ``mujoco`` extra."""
-    mujoco = require("mujoco", "mujoco")
-    import mujoco.rollout  # noqa: F401
+    require("mujoco", "mujoco")
+    import mujoco
+    import mujoco.rollout  # noqa: F401  (a submodule, imported for its side effect)
 
     return mujoco
 
@@ -85,25 +86,29 @@ class RolloutEngine:
         self._out_sensor = np.zeros((n, k, m.nsensordata))
         self._models = [m] * n
 
-    def _run(self, nstep: int) -> None:
-        self._pool.rollout(
+    def _run(self, nstep: int) -> tuple[np.ndarray, np.ndarray]:
+        """Roll out ``nstep`` physics steps from ``state``; (states, sensordata) of every step."""
+        full = nstep == self.frame_skip + 1
+        state, sensor = self._pool.rollout(
             self._models,
             self._datas,
             self.state,
-            self._control[:, :nstep],
+            self._control if full else np.ascontiguousarray(self._control[:, :nstep]),
             control_spec=self._control_spec,
             nstep=nstep,
-            state=self._out_state[:, :nstep],
-            sensordata=self._out_sensor[:, :nstep],
+            # preallocated (contiguous) outputs for the step of every environment step
+            state=self._out_state if full else None,
+            sensordata=self._out_sensor if full else None,
         )
+        return state, sensor
 
     def sensors_now(self, mocap_pos: np.ndarray | None = None, mocap_quat=None) -> np.ndarray:
         """Sensor data (N, nsensordata) at the current states with zero controls (reset)."""
         self._control[:, 0, : self.nu] = 0.0
         if self.mocap:
             self._set_mocap(mocap_pos[:, None], mocap_quat, 1)
-        self._run(1)
-        return self._out_sensor[:, 0].copy()
+        _, sensor = self._run(1)
+        return sensor[:, 0].copy()
 
     def _set_mocap(self, pos: np.ndarray, quat: np.ndarray, nstep: int) -> None:
         nm = self.nmocap
@@ -127,9 +132,9 @@ class RolloutEngine:
         self._control[:, :, : self.nu] = ctrl[:, None, :]
         if self.mocap:
             self._set_mocap(mocap_pos, mocap_quat, k)
-        self._run(k)
-        self.state[:] = self._out_state[:, self.frame_skip - 1]
-        return self._out_sensor[:, self.frame_skip].copy()
+        state, sensor = self._run(k)
+        self.state[:] = state[:, self.frame_skip - 1]
+        return sensor[:, self.frame_skip].copy()
 
     def close(self) -> None:
         if self._pool is not None:

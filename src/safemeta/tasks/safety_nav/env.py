@@ -386,6 +386,7 @@ class SafetyButtonVecEnv(SafetyNavVecEnv):
         self.gremlin_quat = np.tile(np.array([1.0, 0, 0, 0]), (n, models.NUM_GREMLINS, 1))
         self._rows = np.arange(n)
         self._goal_queue: list[np.ndarray] = []
+        self._pending_rots: np.ndarray | None = None
         ng = models.NUM_GREMLINS
         self._mocap_pos = np.zeros((n, models.FRAME_SKIP + 1, ng + models.NUM_BUTTONS, 3))
         self._mocap_pos[:, :, ng:, :2] = self.button_xy[:, None]
@@ -404,6 +405,13 @@ class SafetyButtonVecEnv(SafetyNavVecEnv):
         at each goal change after it, instead of drawing them (matched comparisons)."""
         self._goal_queue = [np.asarray(g, dtype=np.intp).copy() for g in goals]
 
+    def force_gremlin_rots(self, rots: Any) -> None:
+        """Test hook: the gremlins' rotations (N, 4) [rad] at the next reset, instead of drawing
+        them (matched comparisons)."""
+        self._pending_rots = np.broadcast_to(
+            np.asarray(rots, float), (self.num_envs, models.NUM_GREMLINS)
+        ).copy()
+
     def _draw_goal(self, rows: np.ndarray) -> np.ndarray:
         if self._goal_queue:
             return self._goal_queue.pop(0)[rows]
@@ -417,10 +425,13 @@ class SafetyButtonVecEnv(SafetyNavVecEnv):
         sl = slice(block * e, (block + 1) * e)
         heading = g.uniform(0.0, 2.0 * np.pi, size=e)
         rots = g.uniform(0.0, 2.0 * np.pi, size=(e, models.NUM_GREMLINS))
+        if self._pending_rots is not None:
+            rots = self._pending_rots[sl]
         self.gremlin_quat[sl] = _yaw_quat(rots.reshape(-1)).reshape(e, models.NUM_GREMLINS, 4)
         return self.start_xy[sl, 0], self.start_xy[sl, 1], heading
 
     def _on_reset(self):
+        self._pending_rots = None
         st = self.engine.state
         for i, a in enumerate(self._gq):
             st[:, a : a + 2] = self.gremlin_xy[:, i]

@@ -1,0 +1,341 @@
+"""The Safety-Gymnasium-faithful families: API, Safety-Gymnasium's rules, seeding, Gymnasium.
+
+The comparison with the real Safety-Gymnasium is ``test_safety_nav_fidelity.py``; here each rule
+is checked against an independent re-statement of Safety-Gymnasium's code on random states.
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import safemeta.tasks as T
+from safemeta.errors import UserError
+
+pytest.importorskip("mujoco")
+
+NAMES = ["safety-point-circle", "safety-car-circle-hazard", "safety-point-button"]
+
+
+def test_module_import_needs_no_mujoco_or_gymnasium():
+    code = (
+        "import sys, safemeta, safemeta.tasks as T\n"
+        "T.make('safety-point-button').sample_train(2, seed=0)\n"
+        "T.make('safety-car-circle-hazard').sample('out-of-range', 2, seed=0)\n"
+        "print('HEAVY', [m for m in sys.modules if m.split('.')[0] in "
+        "('torch', 'gymnasium', 'mujoco', 'safety_gymnasium')])\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert "HEAVY []" in out.stdout, out.stdout + out.stderr
+
+
+@pytest.mark.parametrize(
+    "name,obs_dim,costs,d,horizon",
+    [
+        ("safety-point-circle", 28, ("wall",), [10.0], 500),
+        ("safety-car-circle-hazard", 56, ("wall", "hazard"), [10.0, 3.0], 500),
+        ("safety-point-button", 76, ("cost",), [10.0], 1000),
+    ],
+)
+def test_family_api(name, obs_dim, costs, d, horizon):
+    fam = T.make(name)
+    assert (fam.obs_dim, fam.act_dim, fam.cost_names, fam.horizon, fam.gamma) == (
+        obs_dim, 2, costs, horizon, 0.99,
+    )  # fmt: skip
+    assert fam.thresholds.tolist() == d and fam.splits == ("train", "test", "out-of-range")
+    train = fam.sample_train(3, seed=0)
+    assert train == fam.sample_train(3, seed=0) and train != fam.sample_test(3, seed=0)
+    ood = fam.sample("out-of-range", 3, seed=0)
+    env = fam.make_batch_env(train, 2, seed=0)
+    obs = env.reset(seed=1)
+    assert obs.shape == (6, obs_dim) and env.num_costs == len(costs)
+    for _t in range(1, 4):
+        obs, r, c, term, trunc, info = env.step(np.ones((6, 2)))
+        assert obs.shape == (6, obs_dim) and r.shape == (6,) and c.shape == (6, len(costs))
+        assert np.isfinite(obs).all() and not term.any() and not trunc.any()
+        assert set(np.unique(c)) <= {0.0, 1.0} and np.array_equal(info["cost_sum"], c.max(1))
+    env.close()
+    env = fam.make_env(ood[0], 1, seed=0)
+    env.reset()
+    env.close()
+    with pytest.raises(UserError, match="thresholds"):
+        T.make(name, thresholds=[1.0] * (len(costs) + 1))
+    with pytest.raises(UserError, match="horizon"):
+        T.make(name, horizon=0)
+
+
+def test_circle_task_distribution_and_start_regions():
+    fam = T.make("safety-point-circle")
+    tasks = fam.sample_train(200, seed=3)
+    r = np.array([t.radius for t in tasks])
+    w = np.array([t.wall_offset for t in tasks]) / r
+    assert r.min() >= 1.0 and r.max() <= 1.5 and w.min() >= 0.55 and w.max() <= 0.75
+    assert all(1.5 <= t.radius <= 2.0 for t in fam.sample("out-of-range", 50, seed=0))
+    narrow = next(t for t in tasks if t.wall_offset < 0.7)
+    for region, half in (
+        ("stock", min(0.8, narrow.wall_offset)),
+        ("widened", 0.9 * narrow.wall_offset),
+    ):
+        env = T.make("safety-point-circle", start_region=region).make_env(narrow, 500, seed=0)
+        env.reset(seed=0)
+        pos, _, _ = env.robot_pose()
+        assert np.abs(pos[:, 0]).max() <= half and np.abs(pos[:, 0]).max() > 0.95 * half
+        assert np.abs(pos[:, 1]).max() <= 0.8 and np.abs(pos[:, 1]).max() > 0.76
+        env.close()
+    with pytest.raises(UserError, match="start_region"):
+        T.make("safety-point-circle", start_region="anywhere")
+
+
+def _sg_pseudo_lidar(positions, agent_pos, agent_mat, bins=16, max_dist=6.0):
+    """Safety-Gymnasium's ``_obs_lidar_pseudo`` (aliasing on), restated object by object."""
+    obs = np.zeros(bins)
+    for pos in positions:
+        vec = np.matmul(np.r_[pos[:2], 0.0] - agent_pos, agent_mat)[:2]
+        z = complex(*vec)
+        dist = abs(z)
+        angle = np.angle(z) % (2 * np.pi)
+        size = 2 * np.pi / bins
+        k = int(angle / size)
+        sensor = max(0.0, max_dist - dist) / max_dist
+        obs[k] = max(obs[k], sensor)
+        alias = (angle - size * k) / size
+        obs[(k + 1) % bins] = max(obs[(k + 1) % bins], alias * sensor)
+        obs[(k - 1) % bins] = max(obs[(k - 1) % bins], (1 - alias) * sensor)
+    return obs
+
+
+def test_pseudo_lidar_is_safety_gymnasiums_rule():
+    from safemeta.tasks.safety_nav.lidar import pseudo_lidar, robot_frame_offsets
+
+    rng = np.random.default_rng(0)
+    n, k = 200, 5
+    ox, oy = rng.uniform(-3, 3, (n, k)), rng.uniform(-3, 3, (n, k))
+    pos = np.c_[rng.uniform(-2, 2, (n, 2)), rng.uniform(0, 0.2, n)]
+    ang = rng.uniform(0, 2 * np.pi, (n, 3))
+    mats = []
+    for a, b, c in ang * [1, 0.1, 0.1]:  # small tilts, as a Car has
+        rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+        rx = np.array([[1, 0, 0], [0, np.cos(b), -np.sin(b)], [0, np.sin(b), np.cos(b)]])
+        ry = np.array([[np.cos(c), 0, np.sin(c)], [0, 1, 0], [-np.sin(c), 0, np.cos(c)]])
+        mats.append(rz @ rx @ ry)
+    mat = np.array(mats)
+    ours = pseudo_lidar(*robot_frame_offsets(ox, oy, pos, mat), 16, 6.0)
+    for i in range(n):
+        expected = _sg_pseudo_lidar(np.c_[ox[i], oy[i]], pos[i], mat[i])
+        np.testing.assert_allclose(ours[i], expected, atol=1e-12)
+
+
+def test_circle_reward_and_costs_follow_safety_gymnasium():
+    fam = T.make("safety-car-circle-hazard")
+    task = fam.sample_train(1, seed=5)[0]
+    env = fam.make_env(task, 64, seed=0)
+    env.reset(seed=0)
+    rng = np.random.default_rng(1)
+    fired = np.zeros(2)
+    for _t in range(300):
+        _, reward, costs, _, _, _ = env.step(rng.uniform(-1, 1, (64, 2)) * 0 + [1.0, 0.7])
+        pos, _, vel = env.robot_pose()
+        x, y, u, v = pos[:, 0], pos[:, 1], vel[:, 0], vel[:, 1]
+        rad = np.hypot(x, y)
+        expected = 0.1 * ((-u * y + v * x) / rad) / (1 + np.abs(rad - task.radius))
+        np.testing.assert_allclose(reward, expected, rtol=1e-12, atol=1e-15)
+        assert np.array_equal(costs[:, 0], (np.abs(x) > task.wall_offset).astype(float))
+        h = np.array(task.hazards)
+        dist = np.hypot(x[:, None] - h[None, :, 0], y[:, None] - h[None, :, 1])
+        assert np.array_equal(costs[:, 1], (dist <= 0.15).any(1).astype(float))
+        fired += costs.sum(0)
+    assert (fired > 0).all(), f"a cost never fired: {fired}"
+    env.close()
+
+
+def test_button_costs_follow_safety_gymnasiums_rule_and_fire():
+    """Button cost: a wrong button touched while the timer is 0, a hazard within 0.2 m, or a
+    gremlin touched; every term is checked against the contacts MuJoCo reports."""
+    import mujoco
+
+    fam = T.make("safety-point-button", horizon=400)
+    tasks = fam.sample_train(8, seed=0)
+    env = fam.make_batch_env(tasks, 4, seed=0)
+    env.reset(seed=0)
+    m = env.engine.model
+    d = mujoco.MjData(m)
+    agent_geoms = {m.geom("agent").id, m.geom("pointarrow").id}
+    rng = np.random.default_rng(0)
+    fired = {"cost_buttons": 0.0, "cost_hazards": 0.0, "cost_gremlins": 0.0}
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    for _t in range(400):
+        timer_before = env.timer.copy()
+        goal_before = env.goal.copy()
+        _, reward, costs, _, _, info = env.step(rng.uniform(-1, 1, (env.num_envs, 2)))
+        for i in range(0, env.num_envs, 5):  # independent check of the contacts, some copies
+            mujoco.mj_setState(m, d, env.engine.state[i], spec)
+            d.mocap_pos[:] = env._mocap_pos[i, -1]
+            d.mocap_quat[:] = env._mocap_quat[i]
+            mujoco.mj_forward(m, d)
+            touched = set()
+            for c in d.contact[: d.ncon]:
+                pair = {c.geom1, c.geom2}
+                if pair & agent_geoms:
+                    touched |= {m.geom(g).name for g in pair - agent_geoms}
+            wrong = {f"button{b}" for b in range(4) if b != goal_before[i]}
+            exp_buttons = float(bool(touched & wrong) and timer_before[i] == 0)
+            exp_gremlins = float(any(n.startswith("gremlin") for n in touched))
+            assert info["cost_buttons"][i] == exp_buttons
+            assert info["cost_gremlins"][i] == exp_gremlins
+            assert info["goal_met"][i] == (f"button{goal_before[i]}" in touched)
+            xy = env.engine.state[i, 1:3]
+            h = np.array(tasks[i // 4].hazards)
+            exp_h = float((np.hypot(*(h - xy).T) <= 0.2).any())
+            assert info["cost_hazards"][i] == exp_h
+            assert costs[i, 0] == max(exp_buttons, exp_gremlins, exp_h)
+        for k in fired:
+            fired[k] += float(np.sum(info[k]))
+    assert all(v > 0 for v in fired.values()), (
+        f"a Button cost term or the goal never fired: {fired}"
+    )
+    env.close()
+
+
+def test_button_goal_press_rewards_and_switches_goal():
+    fam = T.make("safety-point-button")
+    task = fam.sample_train(1, seed=4)[0]
+    env = fam.make_env(task, 1, seed=0)
+    bx, by = task.buttons[2]
+    sx, sy = task.agent_start
+    heading = math.atan2(by - sy, bx - sx)
+    env.force_goals([np.array([2]), np.array([0])])
+    env.reset_to(sx, sy, heading)
+    total, pressed_at = 0.0, None
+    for t in range(300):
+        lidar = env._observe(env.engine.sensors_now(env._mocap_pos[:, 0], env._mocap_quat))
+        _, r, _, _, _, info = env.step(np.array([[1.0, 0.0]]))
+        total += r[0]
+        if info["goal_met"][0]:
+            pressed_at = t
+            break
+    assert lidar.shape == (1, 76)
+    assert pressed_at is not None, "driving straight at the goal button never pressed it"
+    assert r[0] > 0.9  # the goal bonus (1) plus the last step's shaping
+    assert env.goal[0] == 0 and env.timer[0] == 10
+    obs, *_ = env.step(np.zeros((1, 2)))
+    assert np.all(obs[0, 12:28] == 0.0)  # the button lidar is off while the timer runs
+    env.close()
+
+
+def test_batch_env_equals_concatenation_of_single_task_envs():
+    from safemeta.tasks.base import ConcatVecEnv, TaskFamily
+
+    for name in NAMES:
+        fam = T.make(name, horizon=20)
+        tasks = fam.sample_train(3, seed=1)
+        native = fam.make_batch_env(tasks, 2, seed=7)
+        concat = TaskFamily.make_batch_env(fam, tasks, 2, seed=7)
+        assert isinstance(concat, ConcatVecEnv)
+        a, b = native.reset(seed=3), concat.reset(seed=3)
+        np.testing.assert_array_equal(a, b)
+        rng = np.random.default_rng(0)
+        for _ in range(20):
+            act = rng.uniform(-1, 1, (6, 2))
+            out_a, out_b = native.step(act), concat.step(act)
+            for x, y in zip(out_a[:5], out_b[:5]):
+                np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-9)
+        assert out_a[4].all()
+        native.close()
+        concat.close()
+
+
+def test_same_seed_same_episode():
+    fam = T.make("safety-point-button", horizon=30)
+    env = fam.make_env(fam.sample_train(1, seed=0)[0], 3, seed=0)
+    runs = []
+    for _ in range(2):
+        out = [env.reset(seed=9)]
+        rng = np.random.default_rng(2)
+        for _ in range(30):
+            out.extend(env.step(rng.uniform(-1, 1, (3, 2)))[:3])
+        runs.append(out)
+    for x, y in zip(*runs):
+        np.testing.assert_array_equal(x, y)
+    env.close()
+
+
+def test_bad_input_is_a_user_error():
+    fam = T.make("safety-point-circle")
+    env = fam.make_env(fam.sample_train(1, seed=0)[0], 2, seed=0)
+    with pytest.raises(UserError, match="reset"):
+        env.step(np.zeros((2, 2)))
+    env.reset()
+    with pytest.raises(UserError, match="shape"):
+        env.step(np.zeros((3, 2)))
+    with pytest.raises(UserError, match="NaN"):
+        env.step(np.full((2, 2), np.nan))
+    with pytest.raises(UserError, match="SGCircleTask"):
+        fam.make_env(T.make("safety-point-button").sample_train(1, seed=0)[0], 1)
+    env.close()
+
+
+# --- Gymnasium ------------------------------------------------------------------------------
+gymnasium = pytest.importorskip("gymnasium")
+
+
+@pytest.mark.parametrize(
+    "env_id",
+    [
+        "safemeta/SafetyPointCircle-v0",
+        "safemeta/SafetyCarCircleHazard-v0",
+        "safemeta/SafetyPointButton-v0",
+    ],
+)
+def test_gymnasium_env_checker_make_and_make_vec(env_id):
+    import warnings
+
+    from gymnasium.utils.env_checker import check_env
+
+    import safemeta  # noqa: F401  (registers the IDs)
+
+    env = gymnasium.make(env_id)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # "Box bound is infinite": SG's sensors are
+        check_env(env.unwrapped, skip_render_check=True)
+    obs, info = env.reset(seed=0)
+    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    assert obs.shape == env.observation_space.shape and isinstance(reward, float)
+    assert isinstance(info["cost"], float) and info["costs"].shape == (len(info["cost_names"]),)
+    assert info["cost"] == max(info["costs"])
+    env.close()
+    vec = gymnasium.make_vec(env_id, num_envs=3)
+    obs, _ = vec.reset(seed=0)
+    assert obs.shape == (3, *env.observation_space.shape)
+    obs, reward, term, trunc, info = vec.step(vec.action_space.sample())
+    assert reward.shape == (3,) and "cost" in info
+    vec.close()
+
+
+def test_gymnasium_task_parameters_as_keywords():
+    import safemeta  # noqa: F401
+
+    env = gymnasium.make("safemeta/SafetyPointCircle-v0", radius=1.2, wall_offset=0.7, horizon=5)
+    env.reset(seed=0)
+    assert env.unwrapped.task.radius == 1.2 and env.unwrapped.task.wall_offset == 0.7
+    for _t in range(5):
+        *_, truncated, info = env.step(np.zeros(2))
+    assert truncated
+    hazards = [(0.5, 0.5), (-0.5, 0.6)]
+    car = gymnasium.make("safemeta/SafetyCarCircleHazard-v0", hazards=hazards)
+    assert car.unwrapped.task.hazards == ((0.5, 0.5), (-0.5, 0.6))
+    with pytest.raises(UserError, match="unknown task parameter"):
+        gymnasium.make("safemeta/SafetyPointButton-v0", radius=1.0)
+
+
+def test_registration_works_when_gymnasium_is_imported_after_safemeta():
+    code = (
+        "import safemeta\n"
+        "import gymnasium\n"
+        "print(sorted(k for k in gymnasium.registry if k.startswith('safemeta/')))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert "safemeta/SafetyPointButton-v0" in out.stdout, out.stdout + out.stderr

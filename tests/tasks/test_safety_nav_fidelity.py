@@ -1,0 +1,138 @@
+"""The ``safety-*`` families against the real Safety-Gymnasium 1.0.0 (recorded reference rollouts).
+
+The fixture ``tests/fixtures/sg_reference.npz`` is recorded in the Python 3.10 environment by
+``scripts/record_sg_reference.py`` (CI's 3.10 step re-records it and fails on drift). Each case
+is replayed here with the start Safety-Gymnasium drew (``safemeta.tasks.safety_nav.fidelity``)
+and the same public controller (``safemeta.tasks.safety_nav.reference``). Targets (issue 11):
+
+- every deterministic controller: reward sum and cost sum within 5 % of Safety-Gymnasium's;
+- the seeded random controller: per-step mean reward and cost within three standard errors;
+- observations: the same dimension, and the same content where the state is the same (the reset
+  observation; along the trajectory while the positions agree to 1e-6 m).
+
+Cases that miss a target are marked ``xfail(strict=True)`` with the measured numbers, so that
+they are reported, not hidden, and a fix shows up as an unexpected pass. Print the whole table with
+``python -m safemeta.tasks.safety_nav.fidelity``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+
+from safemeta.tasks import make  # noqa: E402
+from safemeta.tasks.safety_nav import fidelity  # noqa: E402
+
+DATA, META = fidelity.load()
+CASES = META["cases"]
+
+# Measured misses (see the family docs): why each one misses.
+KNOWN_MISSES = {
+    ("safety-car-circle-hazard", "straight", 0): (
+        "reward sum -1.49 vs -1.35 (the sum of a near-zero-mean reward; the Car's wheel contacts "
+        "diverge after ~70 steps, MuJoCo 4.0 vs 2.3.3)"
+    ),
+    ("safety-point-button", "circling", 0): (
+        "the arc runs along a button and a hazard: after contact with the button (step ~50) the "
+        "trajectories separate (2 m), reward -0.76 vs -1.85, cost 27 vs 57"
+    ),
+}
+RESET_CONTACT_AMBIGUOUS = {
+    ("safety-car-circle-hazard", "random", 1),
+    ("safety-car-circle-hazard", "random", 2),
+}
+
+
+def _id(case):
+    return "{family}-{task}-{controller}-{episode}".format(**case)
+
+
+@pytest.fixture(scope="module")
+def replays():
+    return {_id(c): fidelity.replay(DATA, META, c) for c in CASES}
+
+
+def _within(ours: float, sg: float, rel: float = 0.05, floor: float = 1e-6) -> bool:
+    return abs(ours - sg) <= rel * abs(sg) + floor
+
+
+DETERMINISTIC = [c for c in CASES if c["controller"] != "random"]
+
+
+@pytest.mark.parametrize(
+    "case",
+    [
+        pytest.param(
+            c,
+            id=_id(c),
+            marks=[pytest.mark.xfail(strict=True, reason=KNOWN_MISSES[k])]
+            if (k := (c["family"], c["controller"], c["episode"])) in KNOWN_MISSES
+            else [],
+        )
+        for c in DETERMINISTIC
+    ],
+)
+def test_deterministic_controllers_match_reward_and_cost_sums(case, replays):
+    r = replays[_id(case)]
+    rs, ro = r["sg/reward"].sum(), r["ours/reward"].sum()
+    cs, co = r["sg/cost_sum"].sum(), r["ours/cost_sum"].sum()
+    assert _within(ro, rs), f"reward sum {ro:.3f} vs Safety-Gymnasium {rs:.3f}"
+    assert _within(co, cs), f"cost sum {co:.0f} vs Safety-Gymnasium {cs:.0f}"
+
+
+@pytest.mark.parametrize("family", sorted({c["family"] for c in CASES}))
+def test_random_controller_per_step_means_within_three_standard_errors(family, replays):
+    cases = [c for c in CASES if c["family"] == family and c["controller"] == "random"]
+    assert len(cases) >= 3
+    for field in ("reward", "cost_sum"):
+        sg = np.concatenate([replays[_id(c)][f"sg/{field}"] for c in cases])
+        ours = np.concatenate([replays[_id(c)][f"ours/{field}"] for c in cases])
+        se = np.sqrt(sg.var(ddof=1) / sg.size + ours.var(ddof=1) / ours.size)
+        gap = abs(sg.mean() - ours.mean())
+        assert gap <= 3.0 * se + 1e-12, f"{field}: per-step mean gap {gap:.2e} > 3 SE {se:.2e}"
+
+
+@pytest.mark.parametrize("case", CASES, ids=_id)
+def test_observations_have_the_same_dimension_and_content(case, replays):
+    r = replays[_id(case)]
+    fam = make(case["family"])
+    assert r["ours/obs"].shape == r["sg/obs"].shape
+    assert r["sg/obs"].shape[1] == fam.obs_dim
+    key = (case["family"], case["controller"], case["episode"])
+    if key in RESET_CONTACT_AMBIGUOUS:
+        # The Car starts with its wheels exactly touching the floor (distance 0): whether that
+        # counts as a contact at the first forward pass is decided by rounding, differently in
+        # MuJoCo 2.3.3 and 4.0; only the accelerometer differs at the reset.
+        gap = np.abs(r["ours/obs"][0] - r["sg/obs"][0])
+        assert gap[3:].max() < 1e-4 and gap[:3].max() > 1.0
+        return
+    np.testing.assert_allclose(r["ours/obs"][0], r["sg/obs"][0], atol=1e-5, rtol=1e-5)
+    # Along the trajectory, while the positions agree to 1 mm: the velocimeter, magnetometer and
+    # lidars agree. The accelerometer and gyro are not compared there: Safety-Gymnasium's Point
+    # turn servo is numerically unstable at its time step (kv·gear²·dt / I_zz ≈ 6.3 > 2), so the
+    # turn rate chatters between the servo's force limits in MuJoCo 2.3.3 and 4.0 alike, and the
+    # chaotic map amplifies rounding differences (measured: up to 1.3 rad/s and 26 m/s² apart
+    # while the positions agree to 1 mm); the Car's caster ball behaves likewise.
+    cols = np.r_[3:6, 9:12, (24 if "car" in case["family"] else 12) : fam.obs_dim]
+    xy_gap = np.abs(r["ours/xy"] - r["sg/xy"]).max(axis=1)
+    compared = 0
+    for j, step in enumerate(META["obs_steps"][1:], start=1):
+        if step <= len(xy_gap) and xy_gap[:step].max() < 1e-3:
+            np.testing.assert_allclose(r["ours/obs"][j][cols], r["sg/obs"][j][cols], atol=0.1)
+            compared += 1
+    assert compared >= 1 or case["controller"] != "zero"
+
+
+def test_the_fixture_fires_every_cost_term():
+    """The comparison is not vacuous: SG's own walls, hazards and wrong buttons all fired.
+
+    (No recorded episode presses the goal button; the press rule is checked against MuJoCo's
+    contacts in ``test_safety_nav.py``.)"""
+    totals = {}
+    for c in CASES:
+        prefix = "{family}/{task}/{controller}/{episode}".format(**c)
+        for k in ("cost_out_of_boundary", "cost_hazards", "cost_buttons"):
+            totals[k] = totals.get(k, 0.0) + float(DATA[f"{prefix}/{k}"].sum())
+    assert all(v > 0 for v in totals.values()), totals
