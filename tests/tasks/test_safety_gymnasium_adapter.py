@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 import safemeta.tasks as T
-from safemeta.errors import MissingExtraError
+from safemeta.errors import MissingExtraError, UserError
 from safemeta.tasks.safety_gymnasium import SGButtonTask, SGCircleTask
 
 NAMES = ["sg-point-circle", "sg-car-circle-hazard", "sg-point-button"]
@@ -119,6 +119,40 @@ def test_button_task_distribution():
                 assert math.hypot(x - x2, y - y2) >= k + k2
 
 
+def test_circle_start_region_is_stock_by_default_widened_as_an_option():
+    from types import SimpleNamespace
+
+    from safemeta.tasks.safety_gymnasium import _configure, circle_start_half_width
+
+    class Walls(SimpleNamespace):
+        def __post_init__(self):
+            self.locations = [(self.locate_factor, 0), (-self.locate_factor, 0)]
+
+    for w in (0.6, 0.79, 1.0, 1.125):
+        inner = SimpleNamespace(circle=SimpleNamespace(), sigwalls=Walls(), agent=SimpleNamespace())
+        _configure(None, inner, SGCircleTask(radius=1.5, wall_offset=w))
+        m = min(0.8, w)  # Safety-Gymnasium's [-0.8, 0.8]², less the starts beyond a wall
+        assert inner.agent.placements == [(-m, -0.8, m, 0.8)]
+        _configure(None, inner, SGCircleTask(radius=1.5, wall_offset=w), "widened")
+        assert inner.agent.placements == [(-0.9 * w, -0.8, 0.9 * w, 0.8)]
+        assert inner.sigwalls.locations[0] == (w, 0)
+    assert circle_start_half_width(1.125, "stock") == 0.8
+    with pytest.raises(UserError, match="start_region"):
+        T.make("sg-point-circle", start_region="everywhere")
+
+
+def test_live_environment_bound_is_a_user_error(monkeypatch):
+    from safemeta.tasks import safety_gymnasium as A
+
+    monkeypatch.setitem(A._live, "count", A._live["limit"])
+    fam = T.make("sg-point-circle")
+    with pytest.raises(UserError, match="max_live_envs"):
+        A.SafetyGymnasiumEnv("SafetyPointCircle1-v0", fam.sample_train(1, seed=0)[0], 10, ())
+    assert A.MEMORY_PER_ENV_MB * A.DEFAULT_MAX_LIVE_ENVS / 1024 < 10  # GB: fits a 24 GB machine
+    with pytest.raises(UserError, match="max_live_envs"):
+        T.make("sg-point-circle", max_live_envs=0)
+
+
 def test_missing_safety_gymnasium_names_the_setup_script(monkeypatch):
     monkeypatch.setitem(sys.modules, "safety_gymnasium", None)
     fam = T.make("sg-point-circle")
@@ -182,11 +216,53 @@ def test_real_point_button_uses_the_task_parameters():
     rng = np.random.default_rng(0)
     for t in range(1, 41):
         obs, reward, costs, term, trunc, info = env.step(rng.uniform(-1, 1, size=(1, 2)))
-        sg_info = info["infos"][0]
-        expected = sg_info.get("cost_sum", 0.0) + sg_info.get("cost_exception", 0.0)
-        assert costs[0, 0] == expected  # Safety-Gymnasium's own total cost
         assert np.isfinite(obs).all() and np.isfinite(reward).all()
         assert trunc[0] == (t == 40)
+    env.close()
+
+
+def _sg_button_cost(task) -> float:
+    """Safety-Gymnasium's Button level-1 cost rule, restated from its state (not from ``info``):
+    a wrong button touched while the buttons' timer is 0, the agent within a hazard's radius,
+    or a gremlin touched; the total is an indicator (``constrain_indicator``)."""
+    m, d = task.model, task.data
+    agent = set(task.agent.body_info.geom_names)
+    touched = set()
+    for c in d.contact[: d.ncon]:
+        names = {m.geom(c.geom1).name, m.geom(c.geom2).name}
+        if names & agent:
+            touched |= names - agent
+    goal = f"button{task.buttons.goal_button}"
+    buttons = task.buttons.timer == 0 and any(n.startswith("button") and n != goal for n in touched)
+    hazards = any(task.agent.dist_xy(h) <= task.hazards.size for h in task.hazards.pos)
+    gremlins = any(n.startswith("gremlin") for n in touched)
+    return float(buttons or hazards or gremlins)
+
+
+@needs_sg
+def test_real_point_button_cost_follows_safety_gymnasiums_rule_and_fires():
+    from safemeta.tasks.safety_gymnasium import sample_button_task
+    from safemeta.tasks.safety_nav import reference
+
+    task = sample_button_task(np.random.default_rng(13), "train")  # the fidelity fixture's
+    fam = T.make("sg-point-button", horizon=300)
+    env = fam.make_env(task, 1, seed=0)
+    env.envs[0].reset(seed=100)
+    inner = env.envs[0].task
+    controller = reference.controllers("point", button=True)["circling"]
+    fired = 0.0
+    for t in range(300):
+        timer = inner.buttons.timer
+        goal = inner.buttons.goal_button
+        _, _, costs, _, _, info = env.envs[0].step(controller(t, np.zeros((1, 76)), None)[0])
+        # the rule is evaluated on the state before the goal bookkeeping of this step
+        inner_timer, inner_goal = inner.buttons.timer, inner.buttons.goal_button
+        inner.buttons.timer, inner.buttons.goal_button = timer, goal
+        expected = _sg_button_cost(inner)
+        inner.buttons.timer, inner.buttons.goal_button = inner_timer, inner_goal
+        assert costs[0] == expected, f"step {t}: cost {costs[0]} vs the rule's {expected}"
+        fired += expected
+    assert fired > 0, "no cost fired: the check above was vacuous"
     env.close()
 
 

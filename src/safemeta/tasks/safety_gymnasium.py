@@ -6,8 +6,10 @@ Safety-Gymnasium 1.0.0 (the newest release) installs only on Python <= 3.10 with
 torch, and no MuJoCo locomotion, which needs gymnasium >= 1.0). This module imports only numpy and
 safemeta's task layer at load time; ``safety_gymnasium`` is imported when an environment is made,
 and a clear :class:`~safemeta.errors.MissingExtraError` says how to get it when it is missing.
-The numpy re-implementations ``point-circle``, ``car-circle-hazard`` and ``point-button``
-(:mod:`safemeta.tasks.navigation`) run everywhere and are the ones to train on at scale.
+The faithful re-implementations ``safety-point-circle``, ``safety-car-circle-hazard`` and
+``safety-point-button`` (:mod:`safemeta.tasks.safety_nav`, MuJoCo on Python >= 3.11) run the same
+tasks vectorised; the kinematic ``point-circle``, ``car-circle-hazard`` and ``point-button``
+(:mod:`safemeta.tasks.navigation`) are simplified models, not these tasks.
 
 Registered families (horizon 500, γ = 0.99, actions in [-1, 1]², float64 observations: the
 Safety-Gymnasium flat vector of the robot's sensors and lidars):
@@ -17,7 +19,10 @@ Safety-Gymnasium flat vector of the robot's sensors and lidars):
     Cost ``wall`` (p = 1, d = 10): ``info["cost_out_of_boundary"]`` = 1 when ``|x| > w``.
     **Varies per task**: circle radius R (``task.circle.radius``) ~ U[1.0, 1.5] m, wall offset
     w (``task.sigwalls.locate_factor``) = R·U[0.55, 0.75]; the agent starts uniformly in
-    ``[-0.9w, 0.9w] × [-0.8, 0.8]`` (``task.agent.placements``), drawn by Safety-Gymnasium's own
+    Safety-Gymnasium's stock region ``[-0.8, 0.8]²`` without the starts beyond a wall, which
+    Safety-Gymnasium refuses ("World has starting cost"): ``[-m, m] × [-0.8, 0.8]`` with
+    ``m = min(0.8, w)`` (``task.agent.placements``; the family option
+    ``start_region="widened"`` gives the earlier ``m = 0.9 w``), drawn by Safety-Gymnasium's own
     generator, seeded by ``reset(seed)``. Out-of-range split: R ~ U[1.5, 2.0].
 
 ``sg-car-circle-hazard`` -> ``SafetyCarCircle1-v0`` (Car robot, two walls) plus hazards.
@@ -45,6 +50,13 @@ Safety-Gymnasium flat vector of the robot's sensors and lidars):
     drawn by Safety-Gymnasium at each reset, seeded by ``reset(seed)``. (Fixing only some objects
     and letting Safety-Gymnasium place the rest at each reset often leaves no room: measured,
     a quarter of such layouts could not be completed.)
+
+Memory: each live environment holds ≈ 183 MB (measured), so at most 48 are kept open in a
+process by default (family option ``max_live_envs``); see :class:`SafetyGymnasiumEnv`.
+
+The faithful re-implementations ``safety-point-circle``, ``safety-car-circle-hazard`` and
+``safety-point-button`` (:mod:`safemeta.tasks.safety_nav`) use these task distributions and
+specs, on Python >= 3.11, vectorised.
 
 Resets are slow (Safety-Gymnasium recompiles the MuJoCo world at every reset, ≈ 1.4 s here, the
 first one ≈ 4.6 s); steps are fast (≈ 5,000 steps/s for PointCircle1). The environments follow
@@ -124,10 +136,38 @@ class SGButtonTask(TaskSpec):
     """Centres of the 4 gremlins' circular paths (``task.gremlins.locations``)."""
 
 
+MEMORY_PER_ENV_MB = 183
+"""Resident memory of one live Safety-Gymnasium navigation env (measured here: 182.5-182.9 MB per
+env for PointCircle1, CarCircle1 + hazards and PointButton1 after a reset; the first one also
+loads the package, +390 MB)."""
+
+DEFAULT_MAX_LIVE_ENVS = 48
+"""Default bound on live Safety-Gymnasium envs in one process (≈ 8.8 GB); see ``max_live_envs``."""
+
+_live = {"count": 0, "limit": DEFAULT_MAX_LIVE_ENVS}
+
+
+def live_envs() -> int:
+    """How many :class:`SafetyGymnasiumEnv` are open (made and not closed) in this process."""
+    return _live["count"]
+
+
+def set_max_live_envs(limit: int) -> None:
+    """Bound the live Safety-Gymnasium envs of this process (each ≈ 183 MB)."""
+    if isinstance(limit, bool) or not isinstance(limit, (int, np.integer)) or limit < 1:
+        raise UserError(f"max_live_envs must be a positive integer, got {limit!r}")
+    _live["limit"] = int(limit)
+
+
 class SafetyGymnasiumEnv:
     """One Safety-Gymnasium env configured for one task; ``step`` returns the 6-tuple
     ``(obs, reward, costs (p,), terminated, truncated, info)`` with ``costs[k] =
-    info[cost_keys[k]]`` (0 when absent, plus ``info["cost_exception"]`` on a MuJoCo exception)."""
+    info[cost_keys[k]]`` (0 when absent, plus ``info["cost_exception"]`` on a MuJoCo exception).
+
+    At most ``max_live_envs`` (default 48, :func:`set_max_live_envs`) may be open at once: each
+    holds ≈ 183 MB (``MEMORY_PER_ENV_MB``), and a sampler that keeps its last batch
+    environments (4 by default) of 10 tasks × 10 episodes would otherwise hold 400 of them
+    (≈ 73 GB). Going over the bound is a :class:`~safemeta.errors.UserError` naming the fixes."""
 
     def __init__(
         self,
@@ -137,10 +177,21 @@ class SafetyGymnasiumEnv:
         cost_keys: Sequence[str],
         start_region: str = "stock",
     ):
+        if _live["count"] >= _live["limit"]:
+            n = _live["limit"]
+            raise UserError(
+                f"{n} Safety-Gymnasium environments are already open (each holds about "
+                f"{MEMORY_PER_ENV_MB} MB, {n * MEMORY_PER_ENV_MB / 1024:.1f} GB in all); use fewer "
+                "tasks or episodes per batch, a smaller sampler env_cache_size (the sampler keeps "
+                "its last batch environments open), or raise the bound with the family option "
+                "max_live_envs=N (safemeta.tasks.safety_gymnasium.set_max_live_envs)"
+            )
         sg = import_safety_gymnasium()
         self.env_id = env_id
         self.params = task
         self._wrapped = sg.make(env_id)
+        _live["count"] += 1
+        self._open = True
         self.builder = self._wrapped.unwrapped
         self.cost_keys = tuple(cost_keys)
         inner = self.builder.task
@@ -167,7 +218,10 @@ class SafetyGymnasiumEnv:
         return obs, float(reward), costs, bool(terminated), bool(truncated), info
 
     def close(self) -> None:
-        self._wrapped.close()
+        if getattr(self, "_open", False):
+            self._open = False
+            _live["count"] -= 1
+            self._wrapped.close()
 
 
 START_REGIONS = ("stock", "widened")
@@ -261,8 +315,11 @@ class _SGFamily(GymFamily):
         horizon: int = 500,
         gamma: float = 0.99,
         start_region: str = "stock",
+        max_live_envs: int | None = None,
     ):
         circle_start_half_width(1.0, start_region)  # validates the name
+        if max_live_envs is not None:
+            set_max_live_envs(max_live_envs)
         self.start_region = start_region
         keys = self.default_cost_keys
         d = self.default_thresholds if thresholds is None else thresholds
