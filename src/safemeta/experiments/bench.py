@@ -61,6 +61,10 @@ def bench_envs(quick: bool = False) -> dict[str, Any]:
     pc = out["point-circle"]
     rate = pc.get("agent_steps_per_s")
     out["targets"] = {"point-circle_agent_steps_per_second>=1e6": bool(rate and rate >= 1e6)}
+    from safemeta.experiments.bench_envs import bench_faithful  # issue 11: the MuJoCo families
+
+    out["faithful"] = bench_faithful(quick)
+    out["targets"].update(out["faithful"].get("targets", {}))
     return out
 
 

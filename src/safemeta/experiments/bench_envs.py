@@ -1,7 +1,11 @@
 """Environment throughput: agent-steps per second of a registered task family's vectorised env.
 
 ``safemeta bench`` reports these numbers (issue 3's target: ≥ 1 M agent-steps/s with 1,024
-copies for ``point-circle``; Safety-Gymnasium's PointCircle1 runs ≈ 300 steps/s).
+copies for ``point-circle``; issue 11's: ≥ 100k for ``safety-point-circle``; Safety-Gymnasium's
+PointCircle1 runs ≈ 300 steps/s). :func:`measure_sg_throughput` measures the real
+Safety-Gymnasium (``sg-*`` families, Python 3.10 environment) the same way, one env at a time::
+
+    .venv310/bin/python -m safemeta.experiments.bench_envs --sg
 """
 
 from __future__ import annotations
@@ -94,8 +98,66 @@ def measure_env_throughput(
     }
 
 
+FAITHFUL_FAMILIES = ("safety-point-circle", "safety-car-circle-hazard", "safety-point-button")
+"""The MuJoCo families of issue 11 (``safemeta.tasks.safety_nav``), benchmarked next to the
+kinematic ones."""
+
+
+def bench_faithful(quick: bool = False) -> dict[str, Any]:
+    """Throughput of the ``safety-*`` families with 1,024 copies (8 tasks), or the reason they
+    were skipped (no ``mujoco``); the target key is issue 11's (≥ 100k for safety-point-circle)."""
+    out: dict[str, Any] = {}
+    try:
+        import mujoco  # noqa: F401
+    except ImportError as exc:
+        return {"skipped": f"the mujoco extra is not installed ({exc})"}
+    for name in FAITHFUL_FAMILIES:
+        out[name] = measure_env_throughput(
+            name, num_envs=1024, steps=50 if quick else 200, repeats=2 if quick else 3
+        )
+    rate = out["safety-point-circle"]["agent_steps_per_s"]
+    out["targets"] = {"safety-point-circle_agent_steps_per_second>=1e5": bool(rate >= 1e5)}
+    return out
+
+
+def measure_sg_throughput(
+    family_name: str = "sg-point-circle", steps: int = 2000, seed: int = 0, resets: bool = True
+) -> dict[str, Any]:
+    """Steps per second of one real Safety-Gymnasium env (``sg-*`` family) under uniform random
+    actions, resets (≈ 1.4 s each) counted as a sampler pays them (every ``horizon`` steps)."""
+    from safemeta.tasks import make
+
+    family = make(family_name)
+    task = family.sample_train(1, seed)[0]
+    env = family._new_env(task)
+    rng = np.random.default_rng(seed)
+    t0 = time.perf_counter()
+    env.reset(seed=seed)
+    reset_s = time.perf_counter() - t0
+    start = time.perf_counter()
+    for i in range(steps):
+        env.step(rng.uniform(-1.0, 1.0, 2))
+        if resets and (i + 1) % family.horizon == 0:
+            env.reset(seed=seed + i)
+    elapsed = time.perf_counter() - start
+    env.close()
+    return {
+        "family": family_name,
+        "steps": steps,
+        "agent_steps_per_s": steps / elapsed,
+        "reset_seconds": reset_s,
+        "resets_counted": bool(resets),
+    }
+
+
 if __name__ == "__main__":
     import json
+    import sys
 
-    for fam in ("point-circle", "car-circle-hazard", "point-button"):
-        print(json.dumps(measure_env_throughput(fam)))
+    if "--sg" in sys.argv:
+        for fam in ("sg-point-circle", "sg-car-circle-hazard", "sg-point-button"):
+            print(json.dumps(measure_sg_throughput(fam)))
+    else:
+        for fam in ("point-circle", "car-circle-hazard", "point-button"):
+            print(json.dumps(measure_env_throughput(fam)))
+        print(json.dumps(bench_faithful()))
