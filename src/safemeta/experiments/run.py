@@ -263,6 +263,11 @@ def _with_family_source(config: TrainConfig) -> TrainConfig:
     source = family_source(config.tasks)
     if not source or "unavailable" in source:
         return config
+    if "factory" in source:  # the spec's factory must build a family of this very name
+        from safemeta.tasks import make
+
+        if make(config.tasks, **config.task_overrides).name != config.tasks:
+            return config
     import dataclasses
 
     return dataclasses.replace(config, task_family={**source, "name": config.tasks})

@@ -243,23 +243,22 @@ def _caller_module() -> str | None:
 def family_source(name: str) -> dict[str, Any]:
     """How another process can rebuild the registered family ``name`` (a ``task_family:`` spec).
 
-    ``{}`` for the built-in families (and unknown names); ``{"factory": "mod:function"}`` when
-    the registered factory is a module-level function or class of an importable module;
-    ``{"module": "mod"}`` when it is not but the module that called :func:`register` is
-    importable (importing it registers the family again); ``{"unavailable": why}`` for a family
-    registered from ``__main__`` (a script or notebook), which no other process can import.
+    ``{}`` for the built-in families (and unknown names); ``{"module": "mod"}`` when the module
+    that called :func:`register` is importable (importing it registers the family again);
+    else ``{"factory": "mod:function"}`` when the registered factory is a module-level function
+    or class of an importable module (registered from a script); else ``{"unavailable": why}``
+    (registered from ``__main__`` with a local factory: no other process can import it).
     """
     factory = _REGISTRY.get(name)
     caller = _SOURCES.get(name)
     if factory is None or (caller or "").startswith("safemeta."):
         return {}
-    mod = getattr(factory, "__module__", None) or ""
-    qual = getattr(factory, "__qualname__", "") or ""
-    importable = mod and not mod.startswith(("safemeta.", "__")) and "<" not in qual
-    if importable:
-        return {"factory": f"{mod}:{qual}"}
     if caller and not caller.startswith("__"):
         return {"module": caller}
+    mod = getattr(factory, "__module__", None) or ""
+    qual = getattr(factory, "__qualname__", "") or ""
+    if mod and not mod.startswith(("safemeta.", "__")) and "<" not in qual:
+        return {"factory": f"{mod}:{qual}"}
     return {
         "unavailable": f"task family '{name}' was registered from {caller or 'unknown code'}, "
         "which another process cannot import"
