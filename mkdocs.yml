@@ -75,6 +75,7 @@ nav:
       - Running on a Ray cluster: tutorials/ray-cluster.md
       - Reproducing the paper's figures: tutorials/reproduce-figures.md
       - Comparing against baselines: tutorials/baselines.md
+      - Deploying a meta-policy on your task: tutorials/deploy.md
   - Reference:
       - Command line: reference/cli.md
       - Configuration: reference/config.md
@@ -87,7 +88,9 @@ nav:
           - safemeta.adaptation: reference/api/adaptation.md
           - safemeta.meta: reference/api/meta.md
           - safemeta.experiments: reference/api/experiments.md
+          - safemeta.deploy: reference/api/deploy.md
           - Utilities: reference/api/utilities.md
+  - Navigation families: navigation.md
   - Limits and caveats: limits.md
   - Running on a Ray cluster (guide): ray.md
   - Design: design.md

@@ -1,7 +1,27 @@
-"""Navigation task families with collision avoidance (the paper's Safety-Gymnasium scenarios).
+"""Fast kinematic navigation families: **simplified models** of the paper's Safety-Gymnasium tasks.
 
-Three registered families, re-implemented in numpy with Safety-Gymnasium's semantics (see
-``shared/spec/benchmarks.md``), vectorised over copies *and* tasks:
+These three families are *not* Safety-Gymnasium's tasks and no number measured on them is a
+number of the paper's scenarios; they are fast (≈ 1 M agent-steps/s) for demos and tests. The
+faithful MuJoCo re-implementations are ``safety-point-circle``, ``safety-car-circle-hazard`` and
+``safety-point-button`` (:mod:`safemeta.tasks.safety_nav`). Differences from Safety-Gymnasium
+1.0.0 (measured on SafetyPointCircle1 with the same controllers, R = 1.5, w = 1.125, 500 steps:
+circling a = (1, 0.33) gives reward sum 170 here and 17.6 there):
+
+- reward: the Circle reward here is not multiplied by Safety-Gymnasium's factor 0.1;
+- time: one step is 0.05 s here, 0.02 s (Point: 0.002 s × 10 frames) or 0.04 s (Car) there;
+- dynamics: first-order linear kinematics without slip here; there MuJoCo bodies whose actuators
+  saturate (the Point's push at |a₀| ≥ 0.05, forward speed ≈ 1.49 m/s; its turn rate is
+  non-linear in a₁ and couples with the push; the Car's wheels saturate at a command of 0.02);
+- observations: a speed/heading header and a 16-bin wall lidar here (36 values for
+  ``point-circle``); there the accelerometer, velocimeter, gyro and magnetometer and a circle
+  lidar of range 6 (28 values), and the walls are not observed;
+- lidar: linear interpolation between bins here; Safety-Gymnasium's pseudo-lidar aliasing there;
+- start: near the origin with a small heading here; uniform in [−0.8, 0.8]², any heading there;
+- Button: here three buttons visited in a cycle, hazard cost only, 500 steps; there 4 buttons,
+  a random goal button, costs for wrong buttons and gremlins as well as hazards, 1,000 steps;
+- Car-Circle-Hazard has no stock Safety-Gymnasium counterpart (hazards added to CarCircle1).
+
+Three registered families, in numpy, vectorised over copies *and* tasks:
 
 - ``point-circle`` (:class:`PointCircle`): Point robot, circle reward, wall cost (p = 1);
 - ``car-circle-hazard`` (:class:`CarCircleHazard`): Car robot, circle reward, wall and hazard

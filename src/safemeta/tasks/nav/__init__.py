@@ -1,4 +1,7 @@
-"""Building blocks of the navigation task families (``safemeta.tasks.navigation``).
+"""Building blocks of the kinematic navigation families (``safemeta.tasks.navigation``).
+
+These are simplified models, not Safety-Gymnasium's robots (see ``safemeta.tasks.navigation`` for
+the list of differences; the faithful MuJoCo families are in ``safemeta.tasks.safety_nav``).
 
 - :mod:`~safemeta.tasks.nav.robots`: Point and Car kinematics with damping;
 - :mod:`~safemeta.tasks.nav.lidar`: lidar-like observations in the robot frame;

@@ -1,5 +1,8 @@
 """Planar robot kinematics for the navigation tasks: Point (push + turn) and Car (two wheels).
 
+Simplified models: not Safety-Gymnasium's MuJoCo Point and Car (those are in
+``safemeta.tasks.safety_nav.models``); see ``safemeta.tasks.navigation`` for the differences.
+
 Both robots are non-holonomic bodies with pose ``(x, y, θ)`` (metres, radians) and a
 two-dimensional internal velocity state ``q`` of shape (N, 2) that follows the command with
 first-order damping (a velocity lag with time constant ``time_constant`` seconds)::
