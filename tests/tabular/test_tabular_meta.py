@@ -66,13 +66,59 @@ def test_meta_gradient_bias_against_recomputed_finite_differences():
     assert by_coef[1.0] > 1e-4  # ... but it is a real bias, not zero
 
 
-def test_meta_gradient_uses_the_adapted_policy():
-    inst = RandomCMDPFamily(n_states=3, n_actions=2).sample_instances(1, seed=4)[0]
-    rule = StepRule(coefs="fixed", kl_coef=0.5)
-    mg = hessian_free_meta_gradient(inst.cmdp, inst.start_logits, rule)
-    assert np.allclose(mg.gradient, policy_gradient(mg.adapted, inst.cmdp.gamma))
-    start = policy_gradient(evaluate_logits(inst.cmdp, inst.start_logits), inst.cmdp.gamma)
-    assert not np.allclose(mg.gradient, start)
+def _reward_return(cmdp, logits):
+    """J(softmax(logits)) by hand: V = (I − γ P_π)⁻¹ r_π, J = ρ·V (independent of the library)."""
+    z = logits - logits.max(axis=1, keepdims=True)
+    pi = np.exp(z) / np.exp(z).sum(axis=1, keepdims=True)
+    p_pi = np.einsum("sa,sat->st", pi, cmdp.transitions)
+    r_pi = np.sum(pi * cmdp.reward, axis=1)
+    v = np.linalg.solve(np.eye(cmdp.n_states) - cmdp.gamma * p_pi, r_pi)
+    return float(cmdp.initial @ v)
+
+
+def _policy_gradient_by_hand(cmdp, logits):
+    """ν^π(s) π(a|s) A^π(s,a)/(1−γ), every piece solved here from P, r, ρ, γ."""
+    gamma = cmdp.gamma
+    z = logits - logits.max(axis=1, keepdims=True)
+    pi = np.exp(z) / np.exp(z).sum(axis=1, keepdims=True)
+    p_pi = np.einsum("sa,sat->st", pi, cmdp.transitions)
+    system = np.eye(cmdp.n_states) - gamma * p_pi
+    v = np.linalg.solve(system, np.sum(pi * cmdp.reward, axis=1))
+    q = cmdp.reward + gamma * cmdp.transitions @ v
+    nu = (1 - gamma) * np.linalg.solve(system.T, cmdp.initial)
+    return nu[:, None] * pi * (q - v[:, None]) / (1 - gamma)
+
+
+@pytest.mark.parametrize("coefs", ["fixed", "tuned"])
+def test_hessian_free_meta_gradient_against_independent_references(coefs):
+    """Eq. (6) against (a) central finite differences of φ ↦ J_τ(softmax(φ + B_{u*}/η_{u*}))
+    with the tilt B, u*, η frozen at φ, evaluated by a hand-written linear solve, and (b) the
+    hand-written formula ν^{π_τ} π_τ A^{π_τ}/(1−γ). Neither uses the library's gradient code."""
+    family = RandomCMDPFamily(n_states=(2, 4), n_actions=(2, 3))
+    rule = StepRule(coefs="fixed", kl_coef=0.5) if coefs == "fixed" else StepRule(coefs="tuned")
+    active = 0
+    for inst in family.sample_instances(6, seed=4):
+        cmdp, phi = inst.cmdp, inst.start_logits
+        mg = hessian_free_meta_gradient(cmdp, phi, rule)
+        tilt = mg.adapted_logits - phi  # B_{u*}/η_{u*}, frozen
+        assert np.abs(tilt).max() > 1e-4  # a real adaptation step, not the identity
+        h = 1e-6
+        fd = np.zeros_like(phi)
+        for idx in np.ndindex(*phi.shape):
+            e = np.zeros_like(phi)
+            e[idx] = h
+            fd[idx] = (
+                _reward_return(cmdp, phi + e + tilt) - _reward_return(cmdp, phi - e + tilt)
+            ) / (2 * h)
+        assert np.allclose(mg.gradient, fd, atol=1e-7), np.abs(mg.gradient - fd).max()
+        assert np.allclose(
+            mg.gradient, _policy_gradient_by_hand(cmdp, mg.adapted_logits), atol=1e-12
+        )
+        # the gradient is the adapted policy's, not the start policy's
+        assert not np.allclose(mg.gradient, _policy_gradient_by_hand(cmdp, phi), atol=1e-6)
+        active += bool(np.any(np.asarray(mg.info.multipliers) > 0))
+    if coefs == "fixed":
+        assert active >= 1  # the comparison covered steps with an active constraint
 
 
 def test_step_rule_validation():
