@@ -70,7 +70,7 @@ def add_commands(sub, *, positive_int, nonneg_int) -> None:
         type=_csv,
         default=list(DEFAULT_RULES),
         metavar="LIST",
-        help="comma-separated rule labels rule[/setting][@tag] (default: "
+        help="comma-separated rule labels RULE, RULE/SETTING or RULE/SETTING@TAG (default: "
         + ",".join(DEFAULT_RULES)
         + ")",
     )
