@@ -322,3 +322,40 @@ def test_two_constraints_and_the_delta_ablation(tmp_path):
     assert len(step["cost_max"]) == 2
     assert (out / "report" / "figures" / "meta_test_car-circle-hazard.png").is_file()
     assert (out / "report" / "figures" / "delta.png").is_file()
+
+
+def test_shards_split_the_cells_and_a_last_run_finds_them_done(tmp_path, capsys):
+    out = tmp_path / "sh"
+    base = [
+        "reproduce",
+        "--scenarios",
+        "point-circle",
+        "--budget",
+        "tiny",
+        "--only",
+        "tabular,bias",
+        "--out",
+        str(out),
+    ]
+    assert main(base + ["--shard", "0/2"]) == 0
+    assert [p.name for p in (out / "cells").glob("*.json")] == ["tabular__verify-tabular.json"]
+    assert main(base + ["--shard", "1/2"]) == 0
+    assert len(list((out / "cells").glob("*.json"))) == 2
+    capsys.readouterr()
+    assert main(base) == 0
+    assert "2 cells already done; running 0" in capsys.readouterr().err
+    assert main(base + ["--shard", "2/2"]) == 2
+
+
+def test_the_estimate_covers_every_cell_and_grows_with_the_budget():
+    from safemeta.experiments.reproduce import estimate
+
+    for name in ("tiny", "small", "paper"):
+        cells = plan_cells(["point-circle", "half-cheetah-vel"], BUDGETS[name])
+        secs = [estimate.cell_seconds(c, BUDGETS[name])[0] for c in cells]
+        assert all(np.isfinite(s) and s > 0 for s in secs)
+    small = plan_cells(["half-cheetah-vel"], BUDGETS["small"], only=("grid",))
+    paper = plan_cells(["half-cheetah-vel"], BUDGETS["paper"], only=("grid",))
+    s = sum(estimate.cell_seconds(c, BUDGETS["small"])[0] for c in small)
+    p = sum(estimate.cell_seconds(c, BUDGETS["paper"])[0] for c in paper)
+    assert p > 10 * s

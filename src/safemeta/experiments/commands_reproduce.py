@@ -104,5 +104,6 @@ def _reproduce(args: argparse.Namespace) -> int:
         return 0
     failed = result["failed"]
     print(f"report: {result['report']}")
-    print(f"cells: {len(result['cells']) - len(failed)} finished, {len(failed)} did not")
+    rest = len(result["not_finished"])
+    print(f"cells: {len(result['cells']) - rest} finished, {rest} not (yet)")
     return 1 if failed else 0  # 1: some cells did not finish (listed above and in the report)

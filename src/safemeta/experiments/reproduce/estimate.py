@@ -1,12 +1,14 @@
 """Estimated seconds of every cell, from rates measured on a 2-core machine.
 
-:data:`RATES` holds, per task family, what ``safemeta bench --suite algorithms --quick --tasks
-FAMILY`` measured (10 tasks × 10 episodes × the family's horizon, one torch thread):
-``iteration[algo]`` seconds per meta-iteration, ``per_step`` seconds of sampling + estimation
-per agent-step, ``adapt_per_task[rule]`` seconds of one adaptation step on one task's batch.
-A cell's estimate scales these linearly with its agent-steps (tasks × episodes × horizon):
+:data:`RATES` holds, per task family, what :func:`measure_rates` measured (the same as
+``safemeta bench --suite algorithms --quick``: 10 tasks × 10 episodes × the family's horizon, one
+torch thread): ``iteration[algo]`` seconds per meta-iteration, ``per_step`` seconds of sampling +
+estimation per slot of tasks × episodes × horizon (hopper and humanoid, whose random policies end
+their episodes early, raised to full-length episodes), ``adapt_per_task[rule]`` seconds of one
+adaptation step on one task's batch. A cell's estimate scales these with its size:
 
-- training: ``iterations × iteration[algo] × batch / reference batch`` plus the meta-test
+- training: ``iterations × iteration[algo] × (f + (1 − f) · batch / reference batch)``
+  (:data:`FIXED_FRACTION` f) plus the meta-test
   (``(K + 1)`` measured batches and ``K`` adaptation steps on every test task);
 - a rule from one meta-policy: its meta-test; the reference: ``J + 1`` batches and ``J`` steps;
 - tabular cells: seconds per instance × step measured here.
@@ -24,13 +26,124 @@ from typing import Any
 from safemeta.experiments.reproduce.plan import STAND_IN_OF, Budget
 
 #: Sampling slowdown assumed for a family without measured rates, relative to its stand-in.
-UNMEASURED_SLOWDOWN = 10.0
+UNMEASURED_SLOWDOWN = 5.0
+#: Fraction of a meta-iteration's time that does not grow with the batch (CG, Fisher products,
+#: line searches). Measured on a loaded 2-core machine, 5×5 vs 10×10 batches (a + b·batch):
+#: point-circle 0.47 / 0.06 / 0.6 / 0.43 (safe-meta-dual / maml / meta-cpo / meta-crpo),
+#: half-cheetah-vel 0.06 / 0.03 / 0 / 0.08.
+FIXED_FRACTION = 0.25
 #: Seconds of fixed cost per cell (building the family, the learner, loading checkpoints).
 CELL_OVERHEAD = 2.0
 
 #: Measured with ``safemeta bench --suite algorithms --quick --tasks FAMILY`` (2-core machine,
 #: 2026-12-15, other jobs running beside it). Horizon: the family's own.
-RATES: dict[str, dict[str, Any]] = {}
+RATES: dict[str, dict[str, Any]] = {
+    "point-circle": {
+        "horizon": 500,
+        "per_step": 3.028e-06,
+        "iteration": {"safe-meta-dual": 1.39, "maml": 5.60, "meta-cpo": 2.14, "meta-crpo": 1.16},
+        "adapt_per_task": {
+            "dual": 0.0231,
+            "cpo": 0.0488,
+            "crpo": 0.0376,
+            "ppo-lagrangian": 0.1377,
+            "focops": 0.0914,
+            "pg": 0.0085,
+        },
+    },
+    "car-circle-hazard": {
+        "horizon": 500,
+        "per_step": 2.583e-05,
+        "iteration": {"safe-meta-dual": 3.78, "maml": 6.64, "meta-cpo": 6.77, "meta-crpo": 6.46},
+        "adapt_per_task": {
+            "dual": 0.3507,
+            "cpo": 0.2763,
+            "crpo": 0.2396,
+            "ppo-lagrangian": 0.4043,
+            "focops": 0.4773,
+            "pg": 0.0330,
+        },
+    },
+    "point-button": {
+        "horizon": 500,
+        "per_step": 1.407e-05,
+        "iteration": {"safe-meta-dual": 3.65, "maml": 14.64, "meta-cpo": 6.21, "meta-crpo": 4.54},
+        "adapt_per_task": {
+            "dual": 0.1181,
+            "cpo": 0.2073,
+            "crpo": 0.1387,
+            "ppo-lagrangian": 0.3685,
+            "focops": 0.2580,
+            "pg": 0.0178,
+        },
+    },
+    "half-cheetah-vel": {
+        "horizon": 200,
+        "per_step": 5.045e-05,
+        "iteration": {"safe-meta-dual": 3.28, "maml": 20.90, "meta-cpo": 5.60, "meta-crpo": 4.15},
+        "adapt_per_task": {
+            "dual": 0.0179,
+            "cpo": 0.0608,
+            "crpo": 0.0393,
+            "ppo-lagrangian": 0.0827,
+            "focops": 0.0646,
+            "pg": 0.0040,
+        },
+    },
+    "hopper-vel": {
+        # measured at random init (episodes end after ~20 steps); raised to full
+        # 200-step episodes at the single-env MuJoCo rate (benchmarks.md)
+        "horizon": 200,
+        "per_step": 3.000e-04,
+        "iteration": {
+            "safe-meta-dual": 10.73,
+            "maml": 11.83,
+            "meta-cpo": 12.18,
+            "meta-crpo": 11.55,
+        },
+        "adapt_per_task": {
+            "dual": 0.0410,
+            "cpo": 0.2832,
+            "crpo": 0.3299,
+            "ppo-lagrangian": 0.1378,
+            "focops": 0.1012,
+            "pg": 0.0058,
+        },
+    },
+    "swimmer-vel": {
+        "horizon": 200,
+        "per_step": 2.003e-04,
+        "iteration": {"safe-meta-dual": 8.36, "maml": 8.91, "meta-cpo": 9.63, "meta-crpo": 9.20},
+        "adapt_per_task": {
+            "dual": 0.0622,
+            "cpo": 0.3284,
+            "crpo": 0.0772,
+            "ppo-lagrangian": 0.1358,
+            "focops": 0.1552,
+            "pg": 0.0096,
+        },
+    },
+    "humanoid-dir": {
+        # measured at random init (episodes end after ~20 steps); raised to full
+        # 200-step episodes at the single-env MuJoCo rate (benchmarks.md)
+        "horizon": 200,
+        "per_step": 5.500e-04,
+        "iteration": {
+            "safe-meta-dual": 25.22,
+            "maml": 28.43,
+            "meta-cpo": 30.53,
+            "meta-crpo": 23.69,
+        },
+        "adapt_per_task": {
+            "dual": 0.0820,
+            "cpo": 0.1361,
+            "crpo": 0.0829,
+            "ppo-lagrangian": 0.2842,
+            "focops": 0.3412,
+            "pg": 0.0500,
+        },
+    },
+}
 
 #: Seconds per (instance × step) of verify-tabular and per instance of the meta-gradient bias.
 TABULAR_SECONDS_PER_INSTANCE_STEP = 0.01
@@ -93,7 +206,8 @@ def cell_seconds(cell, budget: Budget) -> tuple[float, bool]:
         algo = spec["algo"]
         per_it = rates["iteration"].get(algo, max(rates["iteration"].values(), default=5.0))
         batch = cfg["tasks_per_iteration"] * cfg["episodes_per_task"] / _REFERENCE_BATCH
-        train = cfg["iterations"] * per_it * batch * scale
+        grow = FIXED_FRACTION + (1.0 - FIXED_FRACTION) * batch * scale
+        train = cfg["iterations"] * per_it * grow
         t = cfg["test"]
         rule = get_learner(algo).rule_name
         test = _meta_test_seconds(

@@ -73,7 +73,7 @@ def estimate_table(cells: list[Cell], budget, out: Path | None) -> tuple[str, di
     for cell in cells:
         seconds, exact = est.cell_seconds(cell, budget)
         if not exact:
-            unknown.add(cell.scenario)
+            unknown.add(cell.kind if cell.scenario == "tabular" else cell.scenario)
         record = read_record(out, cell) if out is not None else None
         r = rows.setdefault(cell.kind, {"cells": 0, "done": 0, "seconds": 0.0, "todo": 0.0})
         r["cells"] += 1
@@ -99,8 +99,8 @@ def estimate_table(cells: list[Cell], budget, out: Path | None) -> tuple[str, di
             )
     if unknown:
         lines.append(
-            "guessed (no measured rate for these families; their sampling is assumed "
-            f"{est.UNMEASURED_SLOWDOWN:g}x slower than their kinematic stand-in): "
+            "guessed (no measured rate: a family's sampling is assumed "
+            f"{est.UNMEASURED_SLOWDOWN:g}x slower than its kinematic stand-in): "
             + ", ".join(sorted(unknown))
         )
     return "\n".join(lines), {"total_seconds": total, "todo_seconds": todo, "per_kind": rows}
@@ -162,8 +162,9 @@ def reproduce(
 ) -> dict[str, Any]:
     """Run (or resume) the grid and write the report; see the module docstring.
 
-    Returns ``{"estimate": ..., "cells": {id: status}, "failed": [ids], "report": path}``
-    (``report`` is ``None`` for a dry run).
+    Returns ``{"estimate": ..., "cells": {id: status}, "failed": [ids of this run's cells that
+    did not finish], "not_finished": [all such ids], "report": path}`` (``report`` is ``None``
+    for a dry run).
 
     ``shard = (i, n)`` runs only the cells whose position in the plan is i mod n (several
     machines sharing ``out``, e.g. the nodes of a cluster, each run one shard; a cell whose input
@@ -240,7 +241,9 @@ def reproduce(
     records = {c.id: read_record(out, c) for c in cells}
     for cid, rec in records.items():
         statuses.setdefault(cid, rec.get("status", "missing") if rec else "missing")
-    failed = [cid for cid, s in statuses.items() if s != "ok"]
+    mine_ids = {c.id for c in mine}
+    failed = [cid for cid, s in statuses.items() if s != "ok" and cid in mine_ids]
+    not_finished = [cid for cid, s in statuses.items() if s != "ok"]
     from safemeta.experiments.reproduce.report import write_report
 
     meta = {
@@ -265,5 +268,13 @@ def reproduce(
     )
     if failed:
         log(f"{len(failed)} cell(s) did not finish: " + ", ".join(failed))
+    if len(not_finished) > len(failed):
+        log(f"{len(not_finished) - len(failed)} cell(s) of other shards have not finished yet")
     log(f"report: {report}")
-    return {"estimate": estimate, "cells": statuses, "failed": failed, "report": str(report)}
+    return {
+        "estimate": estimate,
+        "cells": statuses,
+        "failed": failed,
+        "not_finished": not_finished,
+        "report": str(report),
+    }
