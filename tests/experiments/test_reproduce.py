@@ -359,3 +359,68 @@ def test_the_estimate_covers_every_cell_and_grows_with_the_budget():
     s = sum(estimate.cell_seconds(c, BUDGETS["small"])[0] for c in small)
     p = sum(estimate.cell_seconds(c, BUDGETS["paper"])[0] for c in paper)
     assert p > 10 * s
+
+
+def test_measured_rates_replace_the_built_in_ones(tmp_path, monkeypatch, capsys):
+    from safemeta.experiments.reproduce import estimate
+
+    def fake(fams, log=print):
+        return {
+            f: {
+                "horizon": 500,
+                "per_step": 1e-3,
+                "adapt_per_task": {},
+                "iteration": dict.fromkeys(KNOBS, 100.0),
+                "errors": {},
+            }
+            for f in fams
+        }
+
+    monkeypatch.setattr(estimate, "measure_rates", fake)
+    out = tmp_path / "m"
+    dry = [
+        "reproduce",
+        "--scenarios",
+        "point-circle",
+        "--budget",
+        "small",
+        "--only",
+        "grid",
+        "--out",
+        str(out),
+        "--dry-run",
+    ]
+    assert main(dry) == 0
+    before = capsys.readouterr().err
+    assert (
+        main(
+            [
+                "reproduce",
+                "--scenarios",
+                "safety-point-circle",
+                "--out",
+                str(out),
+                "--measure-rates",
+            ]
+        )
+        == 0
+    )
+    rates = json.loads((out / "rates.json").read_text())
+    from safemeta import tasks
+
+    # the faithful family when registered, else its kinematic stand-in
+    faithful = "safety-point-circle" in tasks.registered()
+    assert list(rates) == ["safety-point-circle" if faithful else "point-circle"]
+    assert main(dry) == 0
+    after = capsys.readouterr().err
+    assert "rates: OUT/rates.json" in after and "rates: OUT/rates.json" not in before
+    estimate.MEASURED.clear()
+
+
+@pytest.mark.slow
+def test_measure_rates_times_a_real_iteration():
+    from safemeta.experiments.reproduce.estimate import measure_rates
+
+    r = measure_rates(["point-circle"], algorithms=["meta-crpo"], log=lambda m: None)
+    e = r["point-circle"]
+    assert e["iteration"]["meta-crpo"] > 0 and e["per_step"] > 0 and "dual" in e["adapt_per_task"]

@@ -61,6 +61,12 @@ def add_commands(sub, *, positive_int, nonneg_int) -> None:
     p.add_argument(
         "--dry-run", action="store_true", help="print the plan and its estimated time only"
     )
+    p.add_argument(
+        "--measure-rates",
+        action="store_true",
+        help="measure the estimate's rates on this machine (one meta-iteration per algorithm "
+        "and scenario, minutes) into DIR/rates.json, used by later estimates in DIR; then stop",
+    )
     p.epilog = (
         "Exit codes: 0 every cell finished, 1 some cells failed or are unavailable (listed on "
         "stderr and in the report; the next run retries them), 2 user error, 130 interrupted "
@@ -88,6 +94,11 @@ def _reproduce(args: argparse.Namespace) -> int:
         except ValueError:
             raise UserError(f"--shard must be I/N (e.g. 0/4), got {args.shard!r}") from None
         shard = (i, n)
+    if args.measure_rates:
+        from safemeta.experiments.reproduce.runner import measure_rates_into
+
+        measure_rates_into(scenarios, args.out)
+        return 0
     command = "safemeta " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv else None
     result = reproduce(
         scenarios,

@@ -153,7 +153,26 @@ VERIFY_SAMPLED_SECONDS_PER_INSTANCE_STEP_EPISODE = 0.002
 _REFERENCE_BATCH = 10 * 10  # tasks × episodes of the bench
 
 
+#: Rates measured on this machine by ``safemeta reproduce --measure-rates`` (``OUT/rates.json``),
+#: used before :data:`RATES` once loaded by :func:`load_measured`.
+MEASURED: dict[str, dict[str, Any]] = {}
+
+
+def load_measured(path) -> None:
+    """Use the rates of ``path`` (``OUT/rates.json``) before the built-in :data:`RATES`."""
+    import json
+    from pathlib import Path
+
+    MEASURED.clear()
+    path = Path(path)
+    if path.is_file():
+        data = json.loads(path.read_text(encoding="utf-8"))
+        MEASURED.update({k: v for k, v in data.items() if v.get("iteration")})
+
+
 def _rates(family: str) -> tuple[dict[str, Any], bool]:
+    if family in MEASURED:
+        return MEASURED[family], True
     if family in RATES:
         return RATES[family], True
     stand_in = {v: k for k, v in STAND_IN_OF.items()}.get(family)

@@ -86,8 +86,8 @@ def estimate_table(cells: list[Cell], budget, out: Path | None) -> tuple[str, di
     todo = sum(r["todo"] for r in rows.values())
     lines = [
         f"safemeta reproduce: budget '{budget.name}', {len(cells)} cells; estimated compute "
-        f"{format_seconds(total)} in all, {format_seconds(todo)} still to run (2-core machine "
-        "rates measured by `safemeta bench --suite algorithms`)",
+        f"{format_seconds(total)} in all, {format_seconds(todo)} still to run ("
+        "rates: " + ("OUT/rates.json" if est.MEASURED else "built in, measured on 2 cores") + ")",
         f"{'kind':<15} {'cells':>6} {'done':>6} {'estimate':>10} {'to run':>10}",
     ]
     for kind in KINDS:
@@ -182,6 +182,7 @@ def reproduce(
             raise UserError(f"--shard must be I/N with 0 <= I < N, got {i}/{n}")
         mine = [c for k, c in enumerate(cells) if k % n == i]
     out = Path(out)
+    est.load_measured(out / "rates.json")
     text, estimate = estimate_table(cells, b, out)
     log(text)
     if dry_run:
@@ -278,3 +279,27 @@ def reproduce(
         "not_finished": not_finished,
         "report": str(report),
     }
+
+
+def measure_rates_into(scenarios: list[str], out: str | Path, log=_stderr) -> Path:
+    """``--measure-rates``: measure the estimate's rates here for the registered scenarios (and
+    the stand-ins of the faithful ones when those are not registered) into ``OUT/rates.json``."""
+    from safemeta import tasks
+    from safemeta.experiments.reproduce.plan import STAND_IN_OF
+
+    known = set(tasks.registered())
+    stand_in = {v: k for k, v in STAND_IN_OF.items()}
+    fams = []
+    for s in scenarios:
+        fam = s if s in known else stand_in.get(s)
+        if fam and fam not in fams:
+            fams.append(fam)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "rates.json"
+    previous = json.loads(path.read_text(encoding="utf-8")) if path.is_file() else {}
+    for fam in fams:
+        previous.update(est.measure_rates([fam], log=log))
+        atomic_write_json(path, previous)
+    log(f"wrote {path} ({', '.join(fams)}); later estimates in this --out use it")
+    return path
