@@ -264,8 +264,12 @@ def run_trajectories(cell, out: Path, log) -> dict[str, Any]:
             }
         )
     summary = summarise_meta_test(result, [float(x) for x in family.thresholds])
+    geometry = task_geometry(task)
+    for key in ("hazard_radius", "goal_radius"):  # the family's disc sizes, for the picture
+        if isinstance(getattr(family, key, None), (int, float)):
+            geometry[key] = float(getattr(family, key))
     return {
-        "geometry": task_geometry(task),
+        "geometry": geometry,
         "trajectories": trajectories,
         "thresholds": [float(x) for x in family.thresholds],
         "cost_names": list(family.cost_names),

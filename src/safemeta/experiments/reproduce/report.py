@@ -389,9 +389,9 @@ def fig_topdown(scenario: str, result: dict, fig_dir: Path) -> Path:
         for sgn in (-1, 1):
             ax.axvline(sgn * g["wall_offset"], color="k", linewidth=2)
     for hx, hy in g.get("hazards", []):
-        ax.add_patch(Circle((hx, hy), 0.2, color="tab:purple", alpha=0.35))
+        ax.add_patch(Circle((hx, hy), g.get("hazard_radius", 0.2), color="tab:purple", alpha=0.35))
     for j, (bx, by) in enumerate(g.get("goals", []) or g.get("buttons", [])):
-        ax.add_patch(Circle((bx, by), 0.1, color="tab:orange", alpha=0.8))
+        ax.add_patch(Circle((bx, by), g.get("goal_radius", 0.1), color="tab:orange", alpha=0.8))
         ax.annotate(str(j), (bx, by), fontsize=6, ha="center", va="center")
     cmap = plt.get_cmap("viridis")
     n = len(result["trajectories"])
@@ -849,7 +849,9 @@ def write_report(cells, records: dict[str, dict | None], meta: dict, out_dir: Pa
                     "topdown",
                     f"One stochastic episode of each π_k ({shows}; d = {res['thresholds']}). "
                     "Drawn by the report's own top-down plot (walls black, hazards purple, "
-                    "buttons orange, the circle dotted).",
+                    "buttons orange, the circle dotted), which labels each π_k; "
+                    "`safemeta.deploy.render.draw_navigation` draws the same task but labels "
+                    "all lines as one set of episodes.",
                 )
 
     page.h(2, "Safety–reward frontier")
