@@ -632,9 +632,9 @@ def _fairness_items(meta) -> list[str]:
         f"seed 1000), {b['steps']} adaptation steps from the same number of episodes as a "
         f"training batch, each π_k measured on {b['eval_episodes']} episodes of the stochastic "
         "policy, the same test sampler seed.",
-        "The evaluation episodes are the shared evaluator's (`safemeta.meta.evaluator.meta_test`, "
-        "not forked); whether they ever feed adaptation is decided there (issue 10 separates "
-        "them); this report uses it as installed.",
+        "Every π_k is measured by the shared evaluator (`safemeta.meta.evaluator.meta_test`, not "
+        "forked), which samples the few-shot batch that adapts π_k apart from the evaluation "
+        "episodes that measure it; the evaluation never reaches any algorithm's adaptation.",
         "Safety–reward frontier: each algorithm at several settings of its own safety knob "
         "(table below); the main grid uses the default setting with every seed, the other "
         f"settings {b['frontier_seeds']} seed(s).",
