@@ -5,7 +5,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.safemeta-installed
 
-.PHONY: demo demo-quick test test-slow lint format bench docs clean
+.PHONY: demo demo-quick test test-slow lint format bench docs clean mutation
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -38,6 +38,11 @@ test-slow: $(STAMP)
 docs: $(STAMP)
 	$(BIN)/python scripts/gen_docs.py --check
 	$(BIN)/mkdocs build --strict
+
+# Mutation testing of adaptation/, meta/ and rollouts/estimate.py (mutmut), file by file:
+# `make mutation FILES="src/safemeta/meta/calibration.py ..."` (default: every file; slow).
+mutation: $(STAMP)
+	$(BIN)/python scripts/mutation.py $(FILES)
 
 bench: $(STAMP)
 	$(BIN)/safemeta bench --json benchmarks/results/bench.json
