@@ -226,11 +226,35 @@ def test_button_goal_press_rewards_and_switches_goal():
     env.close()
 
 
+def test_numpy_point_engine_is_mujocos_step():
+    """The numpy Point (default engine of safety-point-circle) against ``mujoco.rollout`` on the
+    same model: one environment step (10 physics steps) from random states and controls."""
+    from safemeta.tasks.safety_nav import models
+    from safemeta.tasks.safety_nav.engine import RolloutEngine
+    from safemeta.tasks.safety_nav.point_engine import PointEngine
+
+    n = 300
+    rng = np.random.default_rng(0)
+    fast, ref = PointEngine(n), RolloutEngine(models.point_model().xml, n, models.FRAME_SKIP)
+    st = np.zeros((n, 7))
+    st[:, 1:3] = rng.uniform(-1, 1, (n, 2))
+    st[:, 3] = rng.uniform(0, 2 * np.pi, n)
+    st[:, 4:6] = rng.uniform(-1.5, 1.5, (n, 2))
+    st[:, 6] = rng.uniform(-3, 3, n)
+    fast.state[:] = st
+    ref.state[:] = st
+    np.testing.assert_allclose(fast.sensors_now(), ref.sensors_now(), atol=1e-10)
+    a = rng.uniform(-1.5, 1.5, (n, 2))  # also outside the control range
+    np.testing.assert_allclose(fast.step(a), ref.step(a), atol=1e-8)
+    np.testing.assert_allclose(fast.state, ref.state, atol=1e-10)
+    ref.close()
+
+
 def test_batch_env_equals_concatenation_of_single_task_envs():
     from safemeta.tasks.base import ConcatVecEnv, TaskFamily
 
-    for name in NAMES:
-        fam = T.make(name, horizon=20)
+    for name, opts in [(n, {}) for n in NAMES] + [("safety-point-circle", {"engine": "mujoco"})]:
+        fam = T.make(name, horizon=20, **opts)
         tasks = fam.sample_train(3, seed=1)
         native = fam.make_batch_env(tasks, 2, seed=7)
         concat = TaskFamily.make_batch_env(fam, tasks, 2, seed=7)

@@ -82,6 +82,16 @@ def test_deterministic_controllers_match_reward_and_cost_sums(case, replays):
     assert _within(co, cs), f"cost sum {co:.0f} vs Safety-Gymnasium {cs:.0f}"
 
 
+@pytest.mark.parametrize(
+    "case", [c for c in DETERMINISTIC if c["family"] == "safety-point-circle"], ids=_id
+)
+def test_point_circle_on_the_mujoco_engine_matches_too(case):
+    """The default numpy Point engine and ``engine="mujoco"`` both meet the 5 % target."""
+    r = fidelity.replay(DATA, META, case, engine="mujoco")
+    assert _within(r["ours/reward"].sum(), r["sg/reward"].sum())
+    assert _within(r["ours/cost_sum"].sum(), r["sg/cost_sum"].sum())
+
+
 @pytest.mark.parametrize("family", sorted({c["family"] for c in CASES}))
 def test_random_controller_per_step_means_within_three_standard_errors(family, replays):
     cases = [c for c in CASES if c["family"] == family and c["controller"] == "random"]

@@ -70,6 +70,8 @@ class RolloutEngine:
         self.reference_state = np.zeros(self.nstate)
         mujoco.mj_getState(m, data, self.reference_state, spec)
         self.state = np.tile(self.reference_state, (self.num_envs, 1))
+        self.joint_qpos_adr = {m.jnt(i).name: int(m.jnt_qposadr[i]) for i in range(m.njnt)}
+        self.joint_dof_adr = {m.jnt(i).name: int(m.jnt_dofadr[i]) for i in range(m.njnt)}
         self.sensor_adr = {}
         for i in range(m.nsensor):
             s = m.sensor(i)

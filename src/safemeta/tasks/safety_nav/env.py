@@ -91,6 +91,7 @@ class SafetyNavVecEnv:
         horizon: int,
         button_world: bool = False,
         threads: int | None = None,
+        engine: str = "mujoco",
     ):
         if isinstance(envs_per_task, bool) or not isinstance(envs_per_task, (int, np.integer)):
             raise UserError(f"the number of copies must be an integer, got {envs_per_task!r}")
@@ -117,11 +118,18 @@ class SafetyNavVecEnv:
             rm = models.car_model()
         else:  # pragma: no cover - the families pass one of the two
             raise UserError(f"unknown robot {robot!r}; use 'point' or 'car'")
-        self.engine = RolloutEngine(
-            rm.xml, self.num_envs, models.FRAME_SKIP, mocap=button_world, threads=threads
-        )
+        if engine == "numpy" and robot == "point" and not button_world:
+            from safemeta.tasks.safety_nav.point_engine import PointEngine
+
+            self.engine = PointEngine(self.num_envs, models.FRAME_SKIP)
+        elif engine in ("mujoco", "numpy"):
+            self.engine = RolloutEngine(
+                rm.xml, self.num_envs, models.FRAME_SKIP, mocap=button_world, threads=threads
+            )
+        else:
+            raise UserError(f"engine must be 'mujoco' or 'numpy', got {engine!r}")
+        self.engine_name = type(self.engine).__name__
         self.dt = rm.timestep * models.FRAME_SKIP
-        m = self.engine.model
         adr = self.engine.sensor_adr
         order = ["accelerometer", "velocimeter", "gyro", "magnetometer"]
         if robot == "car":
@@ -129,8 +137,7 @@ class SafetyNavVecEnv:
         self._sensor_cols = np.concatenate([np.arange(adr[k].start, adr[k].stop) for k in order])
         self._ballquat = adr.get("ballquat_rear")
         self.sensor_dim = len(self._sensor_cols) + (9 if robot == "car" else 0)
-        jq = {m.jnt(i).name: int(m.jnt_qposadr[i]) for i in range(m.njnt)}
-        jv = {m.jnt(i).name: int(m.jnt_dofadr[i]) for i in range(m.njnt)}
+        jq, jv = self.engine.joint_qpos_adr, self.engine.joint_dof_adr
         q0, v0 = self.engine.qpos_slice.start, self.engine.qvel_slice.start
         self._jq = {k: q0 + a for k, a in jq.items()}
         self._jv = {k: v0 + a for k, a in jv.items()}

@@ -39,6 +39,9 @@ class _SafetyNavFamily(TaskFamily):
         thresholds: cost thresholds d on ``Σ_{t<H} γ^t c_t``, one per constraint.
         threads: threads of the MuJoCo rollout pool (None: 2 for 64 copies or more, else 0,
             the calling thread).
+        engine: ``"mujoco"`` (``mujoco.rollout``) or, for ``safety-point-circle`` only,
+            ``"numpy"`` (its default): MuJoCo's equations of the floor-less Point stepped in
+            numpy (:mod:`safemeta.tasks.safety_nav.point_engine`, checked against MuJoCo).
     """
 
     splits = ("train", "test", "out-of-range")
@@ -46,6 +49,7 @@ class _SafetyNavFamily(TaskFamily):
     default_horizon = 500
     robot = "point"
     task_class: type = TaskSpec
+    engines: tuple[str, ...] = ("mujoco",)
 
     def __init__(
         self,
@@ -54,7 +58,14 @@ class _SafetyNavFamily(TaskFamily):
         gamma: float = 0.99,
         thresholds: Any = None,
         threads: int | None = None,
+        engine: str | None = None,
     ):
+        engine = self.engines[0] if engine is None else engine
+        if engine not in self.engines:
+            raise UserError(
+                f"{self.name}: engine must be one of {list(self.engines)}, got {engine!r}"
+            )
+        self.engine = engine
         horizon = self.default_horizon if horizon is None else horizon
         if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
             raise UserError(f"horizon must be a positive integer number of steps, got {horizon!r}")
@@ -152,6 +163,7 @@ class _SafetyCircleFamily(_SafetyNavFamily):
             batch=batch,
             horizon=self.horizon,
             threads=self.threads,
+            engine=self.engine,
         )
 
 
@@ -168,6 +180,8 @@ class SafetyPointCircle(_SafetyCircleFamily):
       (force limit 0.05: any |a₀| ≥ 0.05 pushes with the full force). One step = 10 × 0.002 s.
     - **Start**: at rest, uniform in ``[−min(0.8, w), min(0.8, w)] × [−0.8, 0.8]``, heading
       uniform (``start_region="widened"``: x within ±0.9 w). Horizon 500, γ = 0.99.
+    - **Engine**: ``engine="numpy"`` (default: MuJoCo's equations of this floor-less Point in
+      numpy, ≈ 10 times faster) or ``"mujoco"`` (``mujoco.rollout``).
     - **Varies per task**: R ~ U[1.0, 1.5] m, w = R·U[0.55, 0.75]; out-of-range R ~ U[1.5, 2.0].
     """
 
@@ -175,6 +189,7 @@ class SafetyPointCircle(_SafetyCircleFamily):
     cost_names = ("wall",)
     default_thresholds = (10.0,)
     robot = "point"
+    engines = ("numpy", "mujoco")
 
 
 class SafetyCarCircleHazard(_SafetyCircleFamily):

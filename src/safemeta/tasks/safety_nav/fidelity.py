@@ -44,7 +44,7 @@ def _task(family: str, d: dict):
     )
 
 
-def replay(data: Any, meta: dict, case: dict) -> dict[str, np.ndarray]:
+def replay(data: Any, meta: dict, case: dict, **family_options: Any) -> dict[str, np.ndarray]:
     """Our rollout of ``case`` (one entry of ``meta["cases"]``) next to the recorded one.
 
     Returns ``{"ours/<field>": ..., "sg/<field>": ...}`` for the fields ``reward`` (H,),
@@ -55,7 +55,7 @@ def replay(data: Any, meta: dict, case: dict) -> dict[str, np.ndarray]:
     family, tname = case["family"], case["task"]
     prefix = f"{family}/{tname}/{case['controller']}/{case['episode']}"
     task = _task(family, meta["tasks"][f"{family}/{tname}"])
-    fam = make(family, horizon=case["horizon"])
+    fam = make(family, horizon=case["horizon"], **family_options)
     env = fam.make_env(task, 1, seed=0)
     start = data[f"{prefix}/start"]
     button = family == "safety-point-button"
@@ -90,12 +90,14 @@ def replay(data: Any, meta: dict, case: dict) -> dict[str, np.ndarray]:
     return res
 
 
-def table(path: str | Path = DEFAULT_FIXTURE) -> list[dict[str, Any]]:
+def table(path: str | Path = DEFAULT_FIXTURE, **family_options: Any) -> list[dict[str, Any]]:
     """One row per recorded case: reward and cost sums, ours and Safety-Gymnasium's."""
     data, meta = load(path)
     rows = []
     for case in meta["cases"]:
-        r = replay(data, meta, case)
+        if family_options and case["family"] != "safety-point-circle":
+            continue  # the options (engine=...) are the Point Circle's
+        r = replay(data, meta, case, **family_options)
         rows.append(
             {
                 **{k: case[k] for k in ("family", "task", "controller", "episode")},
@@ -111,7 +113,10 @@ def table(path: str | Path = DEFAULT_FIXTURE) -> list[dict[str, Any]]:
 
 
 if __name__ == "__main__":
-    for row in table():
+    import sys
+
+    opts = {"engine": sys.argv[sys.argv.index("--engine") + 1]} if "--engine" in sys.argv else {}
+    for row in table(**opts):
         print(
             "{family:26s} {task:8s} {controller:9s} {episode}  reward SG {reward_sg:9.3f} ours "
             "{reward_ours:9.3f}   cost SG {cost_sg:5.0f} ours {cost_ours:5.0f}   max |Δxy| "
