@@ -329,3 +329,53 @@ def test_checkpoint_round_trip_keeps_the_calibration_and_the_patience(bandit):
     assert np.array_equal(fresh.calibrator.gaps, learner.calibrator.gaps)
     assert np.array_equal(fresh.margin(), learner.margin())
     assert fresh._violation_streak == learner._violation_streak
+
+
+# --- the conformal switch ----------------------------------------------------------------------
+def test_conformal_switch_bounds_a_new_task_by_the_mean_plus_the_residual_quantile(bandit):
+    """Leave-one-out residuals r_k = c_k − mean_{k'≠k} c_k' are recorded every iteration; once
+    19 are known (α = 0.05), the switch compares mean_k c_k + q(r) with the limit."""
+    sampler = bandit.Sampler(200, _reward(), _cost())
+    learner = _learner(bandit, sampler, violation_rule="conformal", max_kl=1e-4)
+    b0 = _bias(learner.policy)
+    tasks = bandit.tasks(*[0.3 - b0 + 0.04 * i for i in range(10)])  # costs ≈ 0.3 .. 0.66
+    residuals = []
+    for it in range(3):
+        m = learner.iteration(tasks, it)
+        c = np.array(m["meta_cost_per_task"])[:, 0]
+        residuals.extend((c - (c.sum() - c) / (len(c) - 1)).tolist())
+        assert np.allclose(learner.meta_calibrator.gaps[:, 0], residuals)
+        if it == 0:  # 10 residuals < 19: the "any" rule, no margin
+            assert m["meta_rule"] == "any" and m["meta_margin"] == [0.0]
+            assert m["meta_cost_bound"] == [pytest.approx(c.max())]
+        else:
+            q = _conformal(residuals, 0.05)
+            assert m["meta_rule"] == "conformal"
+            assert m["meta_margin"] == [pytest.approx(q)]
+            assert m["meta_cost_bound"] == [pytest.approx(c.mean() + q)]
+            assert m["branch"] == ("constraint" if c.mean() + q > 1.0 else "objective")
+    assert m["branch"] == "objective"
+    # the same tasks against d = 0.65: the max (≈ 0.66) is above it, the bound too
+    sampler = bandit.Sampler(200, _reward(), _cost())
+    learner = _learner(bandit, sampler, thresholds=(0.62,), violation_rule="conformal")
+    ms = [learner.iteration(tasks, it) for it in range(3)]
+    assert ms[-1]["meta_rule"] == "conformal" and ms[-1]["branch"] == "constraint"
+
+
+def test_conformal_bound_is_between_the_mean_and_a_wide_max(bandit):
+    """With many residuals the 95% quantile sits below the largest residual: the conformal
+    switch lets the mean rise above what the `any` rule allows, yet a new task stays below d
+    with probability ≥ 95% (measured: 200 fresh tasks of the same spread)."""
+    rng = np.random.default_rng(0)
+    learner = _learner(bandit, bandit.Sampler(10, _reward(), _cost()), violation_rule="conformal")
+    costs_seen = []
+    for _ in range(30):
+        c = 0.5 + 0.1 * rng.normal(size=(10, 1))
+        costs_seen.append(c)
+        rule, q = learner._meta_rule(c)
+    assert rule == "conformal"
+    last = costs_seen[-1][:, 0]
+    fresh = 0.5 + 0.1 * rng.normal(size=2000)
+    # a new task exceeds the bound computed on the last batch about ≤ 5% of the time
+    assert np.mean(fresh > last.mean() + q[0]) <= 0.05 + 0.02
+    assert q[0] < np.max(np.concatenate(costs_seen)[:, 0]) - 0.5

@@ -74,3 +74,11 @@ def test_report_prints_each_cause_once_and_keeps_every_message():
     assert all(line.startswith("safemeta: warning: ") for line in lines)
     quiet = {"iteration": 2, "stalled_steps": 0, "adaptation_steps": 10, "margin": [0.1]}
     assert report_iteration(learner, quiet, stream=out) == [] and "warnings" not in quiet
+
+
+def test_a_conformal_meta_margin_above_half_the_threshold_is_named():
+    m = {"iteration": 1, "stalled_steps": 0, "adaptation_steps": 10, "meta_margin": [0.6, 0.1]}
+    (msg,) = iteration_warnings(m, [1.0, 1.0])
+    assert "conformal margin of cost 0 is 0.6 > d/2 = 0.5" in msg
+    assert "meta.meta_cost_miss_rate" in msg
+    assert iteration_warnings({**m, "meta_margin": [0.5, 0.5]}, [1.0, 1.0]) == []

@@ -8,9 +8,11 @@ Each iteration, on K training tasks:
 2. π_{τ_k} = A^s(π_φ, Λ, Δ, τ_k): the ``dual`` step of problem (1) (method.md §2.3);
 3. D'_k: episodes of π_{τ_k} on τ_k → Â^{π_{τ_k}} (and the realised cost of π_{τ_k}, which
    calibrates the safety margin of the ``calibrated`` mode);
-4. constraint first (CRPO-style switch): if the meta-policy violates (any task, or the mean, above
-   (1 − meta_cost_margin)·d), a TRPO step that lowers the violated surrogate costs; otherwise a
-   TRPO step along the **Hessian-free meta-gradient** (the paper's eq. 6)
+4. constraint first (CRPO-style switch): if the meta-policy violates (``violation_rule``: the
+   split-conformal bound of a new task's cost, the mean over tasks plus a conformal quantile of
+   leave-one-out task residuals, or any task, or the mean, above (1 − meta_cost_margin)·d), a TRPO
+   step that lowers the violated surrogate costs; otherwise a TRPO step along the
+   **Hessian-free meta-gradient** (the paper's eq. 6)
 
        ĝ = mean_k mean_{n ∈ D'_k} ∇_φ log π_φ(a_n|s_n) · Â^{π_{τ_k}}_n ,
 
@@ -100,6 +102,10 @@ class SafeMetaDual(LearnerBase):
         self.calibrator = MarginCalibrator(
             family.num_costs, self.meta.calibration_miss_rate, self.meta.calibration_window
         )
+        # residuals of the meta-policy's cost per task (the `conformal` switch)
+        self.meta_calibrator = MarginCalibrator(
+            family.num_costs, self.meta.meta_cost_miss_rate, self.meta.calibration_window
+        )
         self._violation_streak = 0
         self._best_violation = np.inf
         self._training = False
@@ -165,14 +171,16 @@ class SafeMetaDual(LearnerBase):
 
         t = time.perf_counter()
         limit = (1.0 - self.meta.meta_cost_margin) * self.thresholds
+        rule, meta_margin = self._meta_rule(meta_costs)
         excess = meta_costs - limit  # (K, p)
-        if self.meta.violation_rule == "mean":
-            violating = bool(np.any(excess.mean(axis=0) > 0))
-        else:
-            violating = bool(np.any(excess > 0))
+        if rule == "conformal":
+            excess = (meta_costs.mean(axis=0) + meta_margin - limit)[None, :]
+        elif rule == "mean":
+            excess = excess.mean(axis=0, keepdims=True)
+        violating = bool(np.any(excess > 0))
         if violating:
             branch = "constraint"
-            step = self._constraint_step(datas, meta_costs, limit)
+            step = self._constraint_step(datas, meta_costs, limit, rule, meta_margin)
             worst = float(np.max(excess))
             if worst < self._best_violation - 1e-9:
                 self._best_violation = worst
@@ -185,13 +193,14 @@ class SafeMetaDual(LearnerBase):
                     f"{self._violation_streak} constraint-branch iterations without progress "
                     f"(worst excess {worst:.4g}): no common safe policy was found, so the "
                     "paper's Assumption 1 appears to fail for this task family and thresholds; "
-                    "raise the thresholds or lower meta.meta_cost_margin"
+                    "raise the thresholds, lower meta.meta_cost_margin or raise "
+                    "meta.meta_cost_miss_rate"
                 )
         else:
             branch = "objective"
             self._violation_streak = 0
             self._best_violation = np.inf
-            step = self._objective_step(datas, datas2, meta_costs, limit)
+            step = self._objective_step(datas, datas2, meta_costs, limit, rule, meta_margin)
         timings["update_seconds"] += time.perf_counter() - t
 
         statuses = [i.status for i in infos]
@@ -208,7 +217,36 @@ class SafeMetaDual(LearnerBase):
             dual_status={k: statuses.count(k) for k in ("ok", "unconstrained", "recovery")},
             margin=[float(x) if np.isfinite(x) else None for x in self.margin()],
             calibrating=bool(calibrating),
+            meta_rule=rule,
+            meta_margin=[float(x) for x in meta_margin],
+            meta_cost_bound=(meta_costs.mean(axis=0) + meta_margin).tolist()
+            if rule == "conformal"
+            else meta_costs.max(axis=0).tolist(),
         )
+
+    def _meta_rule(self, meta_costs):
+        """(rule, m_meta (p,)) of Algorithm 2's switch for this iteration.
+
+        ``conformal``: the leave-one-out residuals r_k = Ĵ_c(π_φ; τ_k) − mean_{k'≠k} Ĵ_c(π_φ; τ_k')
+        of this iteration are added to the window of earlier ones, and m_meta is their
+        split-conformal quantile at α/p; a new task's cost then exceeds mean_k Ĵ_c + m_meta with
+        probability ≈ ≤ α when the residuals are exchangeable (its deviation from the mean of K
+        tasks is slightly narrower than a residual from the mean of K − 1). While m_meta is
+        still +∞ (fewer residuals than α needs) the switch is ``any`` (the max of K
+        exchangeable costs bounds a new one with probability K/(K+1)).
+        """
+        p = meta_costs.shape[1]
+        rule = self.meta.violation_rule
+        if rule != "conformal":
+            return rule, np.zeros(p)
+        K = meta_costs.shape[0]
+        if K >= 2:
+            loo = (meta_costs.sum(axis=0, keepdims=True) - meta_costs) / (K - 1)
+            self.meta_calibrator.update(loo, meta_costs)
+        m = self.meta_calibrator.margin()
+        if not np.all(np.isfinite(m)):
+            return "any", np.zeros(p)
+        return "conformal", m
 
     # --- the two branches ------------------------------------------------------------------
     def _meta_cost_surrogate(self, policy, datas, meta_costs):
@@ -242,16 +280,19 @@ class SafeMetaDual(LearnerBase):
             for k, v in dataclasses.asdict(info).items()
         }
 
-    def _constraint_step(self, datas, meta_costs, limit):
-        """Lower the violated surrogate costs (normalised by d) of the meta-policy."""
+    def _constraint_step(self, datas, meta_costs, limit, rule="any", meta_margin=None):
+        """Lower the violated surrogate costs (normalised by d) of the meta-policy: every
+        violating (task, constraint) pair (``any``), or the mean over tasks of every violated
+        constraint (``mean``, ``conformal``)."""
         pairs = [
             (k, i)
             for k in range(len(datas))
             for i in range(len(limit))
             if meta_costs[k, i] > limit[i]
         ]
-        if self.meta.violation_rule == "mean":
-            viol = np.flatnonzero(meta_costs.mean(axis=0) > limit)
+        if rule in ("mean", "conformal"):
+            m = np.zeros(len(limit)) if meta_margin is None else meta_margin
+            viol = np.flatnonzero(meta_costs.mean(axis=0) + m > limit)
             pairs = [(k, i) for k in range(len(datas)) for i in viol]
         prepared = []
         for k, i in pairs:
@@ -269,8 +310,9 @@ class SafeMetaDual(LearnerBase):
 
         return self._trpo(datas, loss_fn)
 
-    def _objective_step(self, datas, datas2, meta_costs, limit):
-        """TRPO along the Hessian-free meta-gradient, keeping predicted meta costs ≤ limit."""
+    def _objective_step(self, datas, datas2, meta_costs, limit, rule="any", meta_margin=None):
+        """TRPO along the Hessian-free meta-gradient, keeping predicted meta costs ≤ limit
+        (every task's; for ``conformal`` the predicted mean over tasks plus m_meta)."""
         params = list(self.policy.parameters())
         loss = 0.0
         for data2 in datas2:
@@ -290,6 +332,9 @@ class SafeMetaDual(LearnerBase):
 
         def accept_fn(policy):
             pred = self._meta_cost_surrogate(policy, datas, meta_costs)
+            if rule == "conformal":
+                cap = np.maximum(limit - meta_margin, meta_costs.mean(axis=0))
+                return bool(np.all(pred.mean(axis=0) <= cap))
             return bool(np.all(pred <= np.maximum(limit, meta_costs)))
 
         return self._trpo(datas, loss_fn, gradient=grad, accept_fn=accept_fn)
@@ -299,6 +344,7 @@ class SafeMetaDual(LearnerBase):
         return {
             "policy": self.policy.state_dict(),
             "calibrator": self.calibrator.state_dict(),
+            "meta_calibrator": self.meta_calibrator.state_dict(),
             "violation_streak": self._violation_streak,
             "best_violation": float(self._best_violation),
             "adaptation": to_dict(self.adaptation),
@@ -307,6 +353,8 @@ class SafeMetaDual(LearnerBase):
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.policy.load_state_dict(state["policy"])
         self.calibrator.load_state_dict(state["calibrator"])
+        if "meta_calibrator" in state:  # checkpoints before issue 10 have none
+            self.meta_calibrator.load_state_dict(state["meta_calibrator"])
         self._violation_streak = int(state["violation_streak"])
         self._best_violation = float(state["best_violation"])
 

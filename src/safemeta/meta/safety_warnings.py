@@ -78,6 +78,15 @@ def iteration_warnings(
     """The messages for one meta-iteration's metrics (``stalled_steps``, ``adaptation_steps``,
     ``margin`` as written by the learners)."""
     out = margin_warnings(thresholds, metrics.get("margin"), meta_cost_margin, miss_rate=miss_rate)
+    d = np.abs(np.asarray(thresholds, dtype=np.float64).reshape(-1))
+    meta_margin = np.asarray(metrics.get("meta_margin") or np.zeros_like(d), dtype=np.float64)
+    for i in np.flatnonzero(meta_margin > MARGIN_FRACTION * d):
+        out.append(
+            f"the meta-policy's conformal margin of cost {i} is {meta_margin[i]:.4g} > d/2 = "
+            f"{d[i] / 2:.4g}: its cost varies that much from task to task, so π_φ is kept below "
+            f"d − {meta_margin[i]:.4g} on average; raise meta.meta_cost_miss_rate or set "
+            "meta.violation_rule: any"
+        )
     msg = stall_warning(
         f"meta-iteration {metrics.get('iteration', '?')}",
         int(metrics.get("stalled_steps", 0)),
@@ -102,7 +111,7 @@ def meta_test_warnings(result: dict[str, Any], miss_rate=None) -> list[str]:
 
 def _cause(message: str) -> str:
     """The part of a message that names its cause (without iteration numbers and values)."""
-    if message.startswith("the calibrated margin of cost"):
+    if message.startswith(("the calibrated margin of cost", "the meta-policy's conformal")):
         return message.split(" is ")[0]
     if "adaptation steps of meta-iteration" in message:
         return "stalled-training"
