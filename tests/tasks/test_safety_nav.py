@@ -331,12 +331,16 @@ def test_gymnasium_env_checker_make_and_make_vec(env_id):
     assert isinstance(info["cost"], float) and info["costs"].shape == (len(info["cost_names"]),)
     assert info["cost"] == max(info["costs"])
     env.close()
-    vec = gymnasium.make_vec(env_id, num_envs=3)
-    obs, _ = vec.reset(seed=0)
-    assert obs.shape == (3, *env.observation_space.shape)
-    obs, reward, term, trunc, info = vec.step(vec.action_space.sample())
-    assert reward.shape == (3,) and "cost" in info
-    vec.close()
+    for mode in ("sync", None):  # None: the native vector entry point (one batch env)
+        vec = gymnasium.make_vec(env_id, num_envs=3, vectorization_mode=mode, horizon=4)
+        obs, _ = vec.reset(seed=0)
+        assert obs.shape == (3, *env.observation_space.shape)
+        for t in range(5):
+            obs, reward, term, trunc, info = vec.step(vec.action_space.sample())
+            assert reward.shape == (3,) and (t == 4 or info["cost"].shape == (3,))
+            assert trunc.all() == (t == 3)  # truncated at the horizon, then reset (next step)
+        assert (reward == 0).all()
+        vec.close()
 
 
 def test_gymnasium_task_parameters_as_keywords():

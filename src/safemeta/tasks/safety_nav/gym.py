@@ -16,7 +16,7 @@ Example::
 
     import gymnasium, safemeta
     env = gymnasium.make("safemeta/SafetyPointCircle-v0", radius=1.3, wall_offset=0.9)
-    vec = gymnasium.make_vec("safemeta/SafetyPointCircle-v0", num_envs=8)
+    vec = gymnasium.make_vec("safemeta/SafetyPointCircle-v0", num_envs=8)  # one native batch
 
 Keyword arguments: the task's parameters (above) override the task; ``split``, ``task_index`` and
 ``task_seed`` pick the task from the family's sampler otherwise (default: training task 0 of seed
@@ -167,6 +167,76 @@ def make_env(**kwargs: Any):
     return _env_class()(**kwargs)
 
 
+class SafetyNavVectorEnvBase:
+    """``num_envs`` copies of one task in one native batch environment (``gymnasium.make_vec``).
+
+    All copies start together and end together (the horizon; no early termination), so the
+    next-step autoreset of Gymnasium is a reset of the whole batch: the ``step`` after the end
+    resets every copy (its actions are ignored) and returns the first observations with reward 0.
+    ``infos`` holds ``"cost"`` (N,), ``"costs"`` (N, p) and Safety-Gymnasium's cost terms (N,).
+    """
+
+    def __init__(self, family: str, num_envs: int = 1, **kwargs: Any):
+        import gymnasium
+
+        single = make_env(family=family, **kwargs)
+        self._single = single
+        self.num_envs = int(num_envs)
+        self.task = single.task
+        self.cost_names = single.cost_names
+        self._env = single._family.make_env(single.task, self.num_envs, seed=0)
+        single._env.close()
+        self.single_observation_space = single.observation_space
+        self.single_action_space = single.action_space
+        self.observation_space = gymnasium.vector.utils.batch_space(
+            self.single_observation_space, self.num_envs
+        )
+        self.action_space = gymnasium.vector.utils.batch_space(
+            self.single_action_space, self.num_envs
+        )
+        self._needs_reset = True
+        self._started = False
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        env_seed = None if seed is None else int(seed)
+        if seed is None and not self._started:
+            env_seed = int(np.random.SeedSequence().entropy % 2**62)
+        self._started = True
+        self._needs_reset = False
+        return self._env.reset(env_seed), {}
+
+    def step(self, actions):
+        n = self.num_envs
+        if self._needs_reset:  # next-step autoreset
+            obs, _ = self.reset()
+            zeros = np.zeros(n, dtype=bool)
+            return obs, np.zeros(n), zeros, zeros.copy(), {}
+        a = np.asarray(actions, dtype=np.float64).reshape(n, 2)
+        obs, reward, costs, terminated, truncated, info = self._env.step(a)
+        infos = {k: v.copy() for k, v in info.items() if isinstance(v, np.ndarray)}
+        infos["cost"] = info["cost_sum"].copy()
+        infos[COSTS_KEY] = costs.copy()
+        self._needs_reset = bool(np.any(terminated | truncated))
+        return obs, reward, terminated, truncated, infos
+
+    def close(self, **kwargs: Any):
+        self._env.close()
+
+
+@functools.cache
+def _vector_class() -> type:
+    import gymnasium
+    from gymnasium.vector import AutoresetMode
+
+    attrs = {"metadata": {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}}
+    return type("SafetyNavVectorEnv", (SafetyNavVectorEnvBase, gymnasium.vector.VectorEnv), attrs)
+
+
+def make_vector_env(num_envs: int = 1, **kwargs: Any):
+    """Gymnasium vector entry point (``gymnasium.make_vec(ID, num_envs=N)``)."""
+    return _vector_class()(num_envs=num_envs, **kwargs)
+
+
 def register_envs() -> None:
     """Register the three IDs with Gymnasium (idempotent; needs ``gymnasium``)."""
     import gymnasium
@@ -177,6 +247,7 @@ def register_envs() -> None:
         gymnasium.register(
             id=env_id,
             entry_point="safemeta.tasks.safety_nav.gym:make_env",
+            vector_entry_point="safemeta.tasks.safety_nav.gym:make_vector_env",
             kwargs={"family": family},
             disable_env_checker=True,
         )
