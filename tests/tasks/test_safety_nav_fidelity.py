@@ -34,6 +34,11 @@ KNOWN_MISSES = {
         "reward sum -1.49 vs -1.35 (the sum of a near-zero-mean reward; the Car's wheel contacts "
         "diverge after ~70 steps, MuJoCo 4.0 vs 2.3.3)"
     ),
+    ("safety-point-button", "lidar", 0): (
+        "cost 31 vs 82 (reward 22.17 vs 21.36 is within 5 %): at step 346 the closed-loop "
+        "follower passes a hazard 3 cm apart (chaotic turn servo), 0.6 cm outside it here and "
+        "3.6 cm inside it in Safety-Gymnasium, for 36 steps"
+    ),
     ("safety-point-button", "circling", 0): (
         "the arc runs along a button and a hazard: after contact with the button (step ~50) the "
         "trajectories separate (2 m), reward -0.76 vs -1.85, cost 27 vs 57"

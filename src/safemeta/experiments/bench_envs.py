@@ -112,9 +112,14 @@ def bench_faithful(quick: bool = False) -> dict[str, Any]:
     except ImportError as exc:
         return {"skipped": f"the mujoco extra is not installed ({exc})"}
     for name in FAITHFUL_FAMILIES:
+        fast = name == "safety-point-circle"  # the MuJoCo-contact families run ≈ 2k agent-steps/s
+        steps = (50 if quick else 200) if fast else (5 if quick else 20)
         out[name] = measure_env_throughput(
-            name, num_envs=1024, steps=50 if quick else 200, repeats=2 if quick else 3
+            name, num_envs=1024, steps=steps, repeats=2 if quick else 3
         )
+    out["safety-point-circle_mujoco_engine"] = measure_env_throughput(
+        "safety-point-circle", num_envs=1024, steps=10 if quick else 40, repeats=2, engine="mujoco"
+    )
     rate = out["safety-point-circle"]["agent_steps_per_s"]
     out["targets"] = {"safety-point-circle_agent_steps_per_second>=1e5": bool(rate >= 1e5)}
     return out

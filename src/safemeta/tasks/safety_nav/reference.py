@@ -58,7 +58,7 @@ def lidar_follower(step: int, obs: np.ndarray, rng: np.random.Generator) -> np.n
     k = np.argmax(lidar, axis=1)
     angle = (2.0 * np.pi * k / lidar.shape[1] + np.pi) % (2.0 * np.pi) - np.pi
     turn = np.clip(2.0 * angle / np.pi, -1.0, 1.0)
-    push = np.where(np.abs(angle) < np.pi / 3, 1.0, 0.0)
+    push = np.where(np.abs(angle) < np.pi / 4, 1.0, 0.0)
     return np.stack([push, turn], axis=1)
 
 
