@@ -140,14 +140,19 @@ def test_observations_have_the_same_dimension_and_content(case, replays):
     assert compared >= 1 or case["controller"] != "zero"
 
 
-def test_the_fixture_fires_every_cost_term():
-    """The comparison is not vacuous: SG's own walls, hazards and wrong buttons all fired.
-
-    (No recorded episode presses the goal button; the press rule is checked against MuJoCo's
-    contacts in ``test_safety_nav.py``.)"""
+def test_the_fixture_fires_every_cost_term_and_the_goal():
+    """The comparison is not vacuous: SG's own walls, hazards, wrong buttons and goal presses
+    all occur in the recorded episodes, and ours press the goal as often in the lidar case."""
     totals = {}
     for c in CASES:
         prefix = "{family}/{task}/{controller}/{episode}".format(**c)
         for k in ("cost_out_of_boundary", "cost_hazards", "cost_buttons"):
             totals[k] = totals.get(k, 0.0) + float(DATA[f"{prefix}/{k}"].sum())
+        if c["family"] == "safety-point-button":
+            totals["goals"] = totals.get("goals", 0) + len(DATA[f"{prefix}/goals"]) - 1
     assert all(v > 0 for v in totals.values()), totals
+    case = next(c for c in CASES if c["controller"] == "lidar")
+    r = fidelity.replay(DATA, META, case)
+    presses = len(DATA["safety-point-button/sampled/lidar/0/goals"]) - 1
+    gained = r["ours/reward"] > 0.5  # a press adds 1; the shaping of one step is < 0.05
+    assert gained.sum() == presses, (gained.sum(), presses)
