@@ -346,6 +346,7 @@ def train(
             _remove_failed_run(run_dir, created)
         raise
     logger = None
+    pending: dict[str, Any] | None = None
     start = 0
     metrics_path = run_dir / "metrics.jsonl"
     keep = config.checkpoint.keep
@@ -381,9 +382,10 @@ def train(
             )
             metrics = learner.iteration(tasks, it)
             report_iteration(learner, metrics)  # margins > d/2, >= 80% of steps stalled
-            append_jsonl(metrics_path, metrics)
-            last_done = snapshot(it, learner, sampler)
-            logger.log(metrics)  # after the snapshot: an interrupt here loses nothing
+            pending = snapshot(it, learner, sampler)  # taken before the line is written, so
+            append_jsonl(metrics_path, metrics)  # an interrupt in between loses nothing
+            last_done, pending = pending, None
+            logger.log(metrics)
             if bar is not None:
                 bar.advance(progress_line(metrics, config.iterations))
             if (it + 1) % config.checkpoint.every == 0 or it == config.iterations - 1:
@@ -392,6 +394,8 @@ def train(
     except BaseException as exc:
         # Never lose finished iterations: write the state after the last one (not the live
         # state, which may be half-way through an iteration: sampler calls made, policy moved).
+        if pending is not None and _last_logged(metrics_path) == pending["iteration"]:
+            last_done = pending  # interrupted just after its metrics line was written
         finished = last_done is not None and last_done["iteration"] >= 0
         if finished and last_done["iteration"] > saved:
             write_checkpoint(run_dir, last_done, keep)
@@ -458,6 +462,15 @@ class _ProgressBar:
 
     def close(self) -> None:
         self.progress.stop()
+
+
+def _last_logged(path: Path) -> int | None:
+    """The iteration of the last complete line of ``metrics.jsonl`` (None if there is none)."""
+    try:
+        lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+        return int(json.loads(lines[-1])["iteration"]) if lines else None
+    except (OSError, ValueError, KeyError, TypeError, IndexError):
+        return None
 
 
 def _truncate_metrics(path: Path, keep_iterations: int) -> None:
