@@ -72,6 +72,12 @@ class MetaConfig:
         high_open=True,
     )
     calibration_window: int = option(500, "Most recent (predicted, realised) gaps kept.", low=1)
+    meta_cost_window: int = option(
+        100,
+        "Most recent leave-one-out task residuals kept by the `conformal` switch (the meta-policy "
+        "changes: old residuals stop being exchangeable with new ones).",
+        low=1,
+    )
 
 
 class MetaLearner(Protocol):

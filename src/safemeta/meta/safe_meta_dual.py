@@ -104,7 +104,7 @@ class SafeMetaDual(LearnerBase):
         )
         # residuals of the meta-policy's cost per task (the `conformal` switch)
         self.meta_calibrator = MarginCalibrator(
-            family.num_costs, self.meta.meta_cost_miss_rate, self.meta.calibration_window
+            family.num_costs, self.meta.meta_cost_miss_rate, self.meta.meta_cost_window
         )
         self._violation_streak = 0
         self._best_violation = np.inf
