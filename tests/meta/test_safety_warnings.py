@@ -82,3 +82,26 @@ def test_a_conformal_meta_margin_above_half_the_threshold_is_named():
     assert "conformal margin of cost 0 is 0.6 > d/2 = 0.5" in msg
     assert "meta.meta_cost_miss_rate" in msg
     assert iteration_warnings({**m, "meta_margin": [0.5, 0.5]}, [1.0, 1.0]) == []
+
+
+def test_training_prints_the_warning_once_and_logs_it(tmp_path, capsys):
+    """The training loop calls :func:`report_iteration` once per iteration: a meta-cost margin
+    above 0.5 is printed once (one line, naming the option) and kept in every iteration's
+    metrics."""
+    import json
+
+    from safemeta.cli import main
+
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(
+        "tasks: point-circle\ntask_overrides: {horizon: 30}\niterations: 2\n"
+        "tasks_per_iteration: 2\nepisodes_per_task: 3\npolicy: {hidden_sizes: [8]}\n"
+        "meta: {meta_cost_margin: 0.6}\n"
+    )
+    run = tmp_path / "run"
+    assert main(["train", "--config", str(cfg), "--out", str(run), "--no-test"]) == 0
+    err = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
+    assert len([e for e in err if "meta.meta_cost_margin is 0.6 > 0.5" in e]) == 1, err
+    metrics = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert len(metrics) == 2
+    assert all(any("meta_cost_margin" in w for w in m["warnings"]) for m in metrics)
