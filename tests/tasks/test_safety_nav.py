@@ -90,6 +90,22 @@ def test_circle_task_distribution_and_start_regions():
         T.make("safety-point-circle", start_region="anywhere")
 
 
+def test_car_never_starts_in_a_hazard():
+    """Safety-Gymnasium's layout rule: the start is >= 0.2 m (the hazards' keepout) from every
+    hazard centre, so no episode starts with a cost (Safety-Gymnasium refuses such worlds)."""
+    fam = T.make("safety-car-circle-hazard")
+    tasks = fam.sample_train(100, seed=0) + fam.sample("out-of-range", 30, seed=0)
+    env = fam.make_batch_env(tasks, 8, seed=0)
+    env.reset(seed=0)
+    pos, _, _ = env.robot_pose()
+    h = np.stack([env.hazard_x, env.hazard_y], -1)
+    dist = np.hypot(*(pos[:, None, :2] - h).transpose(2, 0, 1))
+    assert dist.min() >= 0.2
+    _, _, costs, *_ = env.step(np.zeros((env.num_envs, 2)))
+    assert costs.sum() == 0
+    env.close()
+
+
 def _sg_pseudo_lidar(positions, agent_pos, agent_mat, bins=16, max_dist=6.0):
     """Safety-Gymnasium's ``_obs_lidar_pseudo`` (aliasing on), restated object by object."""
     obs = np.zeros(bins)

@@ -254,7 +254,7 @@ def _configure(sg: Any, inner: Any, task: TaskSpec, start_region: str = "stock")
             from safety_gymnasium.assets.geoms import Hazards
 
             if not hasattr(inner, "hazards"):
-                inner._add_geoms(Hazards(num=0, size=HAZARD_RADIUS, keepout=_HAZARD_KEEPOUT))
+                inner._add_geoms(Hazards(num=0, size=HAZARD_RADIUS, keepout=HAZARD_KEEPOUT))
             inner.hazards.num = len(task.hazards)
             inner.hazards.locations = [tuple(map(float, p)) for p in task.hazards]
     elif isinstance(task, SGButtonTask):
@@ -278,7 +278,8 @@ def _configure(sg: Any, inner: Any, task: TaskSpec, start_region: str = "stock")
 # --- sampling -------------------------------------------------------------------------------
 HAZARD_RADIUS = 0.15
 """Radius [m] of the hazards added to the Car-Circle task (there is no stock CarCircleHazard)."""
-_HAZARD_KEEPOUT = 0.2
+HAZARD_KEEPOUT = 0.2
+"""Placement keepout [m] of those hazards (the agent starts at least this far from a centre)."""
 
 
 def _place(rng, count, propose, keepout, fixed, what, tries=5000) -> tuple[Point, ...]:
@@ -383,7 +384,7 @@ def sample_circle_task(rng: np.random.Generator, split: str, with_hazards: bool)
             return (x, y) if abs(x) <= w - HAZARD_RADIUS else None  # inside the walls
 
         fixed = [((0.0, 0.0), 0.0), ((w, 0.0), 0.0), ((-w, 0.0), 0.0)]  # circle, walls
-        hazards = _place(rng, count, propose, _HAZARD_KEEPOUT, fixed, "hazards")
+        hazards = _place(rng, count, propose, HAZARD_KEEPOUT, fixed, "hazards")
     return SGCircleTask(radius=radius, wall_offset=w, hazards=hazards)
 
 

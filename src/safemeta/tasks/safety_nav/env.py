@@ -288,7 +288,9 @@ class SafetyCircleVecEnv(SafetyNavVecEnv):
     (the origin, range 6) and, with hazards, the hazard lidar; the walls are not observed.
     Start: at rest, uniform in ``[−m, m] × [−0.8, 0.8]`` with ``m = min(0.8, w)`` (Safety-
     Gymnasium's ``[−0.8, 0.8]²`` without the starts that would cost at once, which it refuses),
-    heading uniform in [0, 2π); ``start_region="widened"``: ``m = 0.9 w`` (the old adapter's).
+    heading uniform in [0, 2π); ``start_region="widened"``: ``m = 0.9 w`` (the old adapter's);
+    with hazards, starts closer than the hazards' keepout (0.2 m) to a hazard centre are redrawn
+    (Safety-Gymnasium's layout rule, which keeps the robot from starting inside a hazard).
     """
 
     lidar_range = CIRCLE_LIDAR_RANGE
@@ -300,6 +302,7 @@ class SafetyCircleVecEnv(SafetyNavVecEnv):
         robot: str,
         with_hazards: bool,
         hazard_size: float,
+        hazard_keepout: float = 0.2,
         start_region: str = "stock",
         **kw: Any,
     ):
@@ -315,13 +318,28 @@ class SafetyCircleVecEnv(SafetyNavVecEnv):
         self.obs_dim = self.sensor_dim + LIDAR_BINS * (2 if with_hazards else 1)
         if with_hazards:
             self.hazard_x, self.hazard_y = pad_points([t.hazards for t in tasks], e)
+        self._task_hazards = [np.asarray(t.hazards, float).reshape(-1, 2) for t in tasks]
+        self.keepout = float(hazard_keepout)
         self._zeros = np.zeros((self.num_envs, 1))
 
     def _draw_starts(self, block, g, e):
         w = self._task_wall[block]
         half = min(0.8, w) if self.start_region == "stock" else 0.9 * w
-        xy = g.uniform(-1.0, 1.0, size=(e, 2))
-        return xy[:, 0] * half, xy[:, 1] * 0.8, g.uniform(0.0, 2.0 * np.pi, size=e)
+        scale = np.array([half, 0.8])
+        xy = g.uniform(-1.0, 1.0, size=(e, 2)) * scale
+        hz = self._task_hazards[block]
+        if hz.size:
+            # Safety-Gymnasium's layout rule: the agent (keepout 0) at least the hazards'
+            # keepout (0.2 m) from each hazard centre; redrawn until it is
+            for _ in range(10000):
+                bad = np.hypot(*(xy[:, None, :] - hz[None]).transpose(2, 0, 1)) < self.keepout
+                bad = bad.any(axis=1)
+                if not bad.any():
+                    break
+                xy[bad] = g.uniform(-1.0, 1.0, size=(int(bad.sum()), 2)) * scale
+            else:  # pragma: no cover - needs hazards covering the whole start region
+                raise UserError("no start position clear of the hazards; use fewer hazards")
+        return xy[:, 0], xy[:, 1], g.uniform(0.0, 2.0 * np.pi, size=e)
 
     def _signals(self, sensordata):
         pos, _, vel = self.robot_pose()

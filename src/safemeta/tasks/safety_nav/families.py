@@ -17,6 +17,7 @@ import numpy as np
 from safemeta.errors import UserError
 from safemeta.tasks.base import TaskFamily, TaskSpec, register
 from safemeta.tasks.safety_gymnasium import (
+    HAZARD_KEEPOUT,
     HAZARD_RADIUS,
     START_REGIONS,
     SGButtonTask,
@@ -157,6 +158,7 @@ class _SafetyCircleFamily(_SafetyNavFamily):
             robot=self.robot,
             with_hazards=self.with_hazards,
             hazard_size=HAZARD_RADIUS,
+            hazard_keepout=HAZARD_KEEPOUT,
             start_region=self.start_region,
             envs_per_task=envs_per_task,
             seed=seed,
