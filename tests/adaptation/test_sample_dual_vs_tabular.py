@@ -57,3 +57,63 @@ def test_sample_dual_solution_matches_exact_adaptation():
         np.testing.assert_allclose(sol.surrogate_costs, info.predicted_costs, rtol=1e-6, atol=1e-8)
         assert sol.kl == pytest.approx(info.kl, rel=1e-5, abs=1e-10)
     assert active >= 5  # the constraint binds on a fair share of the instances
+
+
+# --- through the real pipeline: sampler → estimator → rule ---------------------------------------
+
+
+def _through_the_sampler(slack, episodes, horizon, gae_lambda, lam, n_tasks):
+    """``dual`` (plug-in, fixed λ = λ_c, natural projection) on tabular-cmdp tasks through the
+    shared sampler and estimator, and the exact tabular step ``safe_adapt`` on the same CMDPs."""
+    from safemeta.adaptation.base import ConstraintSpec
+    from safemeta.adaptation.dual import DualConfig, dual_step
+    from safemeta.policies import TabularSoftmaxPolicy
+    from safemeta.rollouts import Sampler, estimate
+    from safemeta.tasks.exact import TabularCMDPTasks
+
+    fam = TabularCMDPTasks(horizon=horizon, slack=(slack, slack))
+    tasks = fam.sample_test(n_tasks, seed=0)
+    pols = [TabularSoftmaxPolicy(5, 3, t.start_logits) for t in tasks]
+    batches = Sampler(fam, episodes, seed=1).sample(tasks, pols)
+    cfg = DualConfig(
+        certification="plug-in",
+        coef_mode="fixed",
+        kl_coef=lam,
+        cost_kl_coef=lam,
+        projection_steps=40,
+        fisher_damping=1e-6,
+        fisher_samples=10**6,
+        require_improvement=False,
+    )
+    out = []
+    for task, pol, batch in zip(tasks, pols, batches):
+        new, info = dual_step(
+            pol, estimate(batch, lam=gae_lambda), ConstraintSpec.make(fam.thresholds), cfg
+        )
+        logits, exact = safe_adapt(fam.cmdp(task), task.start_logits, lam, lam)
+        p0, p_exact = pol.probs(), softmax_policy(logits)
+        out.append((info, exact, np.abs(p_exact - p0).max(), np.abs(new.probs() - p_exact).max()))
+    return out
+
+
+def test_dual_through_the_sampler_matches_the_exact_step_when_unconstrained():
+    for info, exact, step, err in _through_the_sampler(0.3, 1000, 40, 1.0, 2.0, 1):
+        assert info.status == "unconstrained" and float(exact.multipliers[0]) == 0.0
+        assert step > 0.05
+        assert err < 0.1 * step  # natural projection = the closed form f + A/λ (large E)
+
+
+@pytest.mark.slow
+def test_dual_through_the_sampler_matches_the_exact_step_in_the_large_batch_limit():
+    """Unconstrained steps agree to ≈ 3% of the step; with the constraint active the sample
+    dual's multiplier is biased by the per-sample advantage noise (the weights exp(B_n/η) are
+    nonlinear in the noisy Â_n; measured: GAE λ = 1 made the constraint look active on tasks
+    where it is not), so it is compared with low-noise TD advantages (GAE λ = 0) and a looser
+    tolerance: the policies agree to ≈ 20% of the step and both see the constraint active."""
+    for info, exact, step, err in _through_the_sampler(0.3, 4000, 80, 1.0, 2.0, 2):
+        assert info.status == "unconstrained" and float(exact.multipliers[0]) == 0.0
+        assert err < 0.05 * step
+    info, exact, step, err = _through_the_sampler(0.02, 4000, 80, 0.0, 2.0, 3)[2]
+    assert exact.status == "ok" and float(exact.multipliers[0]) > 0.5
+    assert info.status == "ok" and float(info.multipliers[0]) > 0.5
+    assert err < 0.3 * step

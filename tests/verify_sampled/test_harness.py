@@ -117,3 +117,10 @@ def test_episodes_below_two_are_refused(capsys):
     with pytest.raises(SystemExit) as exc:
         main(["verify-sampled", "--episodes", "1"])
     assert exc.value.code == 2
+
+
+def test_workers_do_not_change_the_result():
+    kw = dict(instances=2, steps=1, episodes=(5,), seed=1, rules=("dual/plug-in", "cpo"))
+    one = run_verify_sampled(**kw, workers=1)
+    two = run_verify_sampled(**kw, workers=2)
+    assert json.dumps(one, sort_keys=True) == json.dumps(two, sort_keys=True)

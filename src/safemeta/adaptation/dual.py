@@ -27,6 +27,7 @@ The advantages are centred under the base measure (E_ν Â = E_ν Â_c = 0), so 
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 
 import numpy as np
@@ -54,6 +55,7 @@ from safemeta.adaptation.certificate import (
     spent_alpha,
     student_t_upper,
 )
+from safemeta.adaptation.cpo import weighted_fvp
 from safemeta.adaptation.dual_math import DualProblem, DualSolution, solve_dual
 from safemeta.config import option
 from safemeta.errors import UserError
@@ -118,6 +120,14 @@ class DualConfig:
         512, "States (evenly spaced) on which the Fisher matrix is estimated (`natural`).", low=1
     )
     fisher_damping: float = option(0.01, "Damping of the Fisher matrix (`natural`).", low=0.0)
+    fisher_weighting: str = option(
+        "visitation",
+        "Weights of the Fisher matrix's states (`natural`): `visitation` (the base measure ν "
+        "of the projection objective E_ν KL, so the step is its Newton step: on a tabular "
+        "softmax policy exactly the closed form f + B/η) or `uniform` (every sampled state "
+        "alike; the pre-issue-10 behaviour).",
+        choices=("visitation", "uniform"),
+    )
     projection_lr: float = option(
         0.01, "Adam learning rate of the projection.", low=0.0, low_open=True
     )
@@ -180,6 +190,24 @@ class DualConfig:
         "failure; high-confidence only).",
         low=0.0,
         low_open=True,
+    )
+    certificate_lambda: float = option(
+        0.5,
+        "GAE λ of the advantages that the high-confidence step chooses and tests its candidate "
+        "with (recomputed from the batch's TD residuals; a lower λ has less variance and more "
+        "critic bias). Batches without TD residuals use their own advantages.",
+        low=0.0,
+        high=1.0,
+    )
+    candidate_selection: str = option(
+        "auto",
+        "How the candidate step is chosen: `tilt` (the sample dual of problem (1) on the "
+        "batch, then the projection), `natural` (problem (1) over the policy class in its "
+        "natural-gradient model: the multipliers are set by the projected policy's own "
+        "importance-sampled constraint, which is linear in the advantages; `projection` and "
+        "`kl_rule` are then unused) or `auto` (`natural` with the high-confidence "
+        "certificate, `tilt` with plug-in, by measurement: see docs/concepts.md).",
+        choices=("auto", "tilt", "natural"),
     )
     max_step_scale: float = option(
         4.0,
@@ -405,10 +433,81 @@ class _Proposal:
     """A candidate π_θ and what produced it (steps 2–3 of the module docstring)."""
 
     policy: object
-    problem: DualProblem
-    solution: DualSolution
+    problem: DualProblem | None
+    solution: object  # DualSolution, or _NaturalSolution for candidate_selection `natural`
     kl_coef: float
     cost_kl_coef: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class _NaturalSolution:
+    """The multipliers of problem (1) solved in the natural-gradient model of the class."""
+
+    status: str
+    multipliers: np.ndarray
+    kl: float
+    violated: tuple[int, ...] = ()
+
+
+def natural_candidate(policy, data, jc, limits, cfg: DualConfig, nu, h):
+    """Problem (1) over the policy class itself, to second order in θ = φ + x:
+
+        max_x  gᵀx − (λ/2) xᵀF x   s.t.  Ĵ_{c_i} + h b_iᵀx + (λ_{c_i}/2) xᵀF x ≤ ℓ_i,
+
+    with g = ∇_θ E_ν[ρ_θ Â], b_i = ∇_θ E_ν[ρ_θ Â_{c_i}] at φ and F the ν-weighted Fisher matrix
+    (the Hessian of E_ν KL). Its solution is x = F⁻¹(g − Σ_i u_i h b_i)/(λ + Σ_i u_i λ_{c_i}) —
+    the same family as the natural projection of the tilt π_u (method.md §2.1), but u is set by
+    the constraint *of the projected policy*, whose first-order terms are linear in the
+    advantages (unbiased under noise), instead of by the non-parametric tilt on the samples
+    (whose weights exp(B_n/η) are nonlinear in the noisy Â_n and chase noise). The KL rule
+    fixes ½xᵀFx = ``target_kl`` (the trust region), solved in closed form by
+    :func:`safemeta.adaptation.cpo.solve_cpo_subproblem`; λ = λ*/(1 + ratio Σu) from its KL
+    multiplier λ*, λ_c = ``cost_kl_ratio``·λ. Infeasible: the recovery direction of the
+    violated costs (scaled to the trust region).
+    """
+    from safemeta.adaptation.cpo import solve_cpo_subproblem
+
+    dtype = data.obs.dtype
+    w = torch.as_tensor(nu, dtype=dtype)
+    adv = data.advantages.to(dtype)
+    cadv = data.cost_advantages.to(dtype)
+    adv, cadv = adv - w @ adv, cadv - w @ cadv
+    new = policy.clone()
+    params = list(new.parameters())
+    logp = new.log_prob(data.obs, data.actions)
+    p = cadv.shape[1]
+    g = flat_grad(w @ (logp * adv), params, retain_graph=True)
+    B = torch.stack(
+        [flat_grad(h * (w @ (logp * cadv[:, i])), params, retain_graph=True) for i in range(p)],
+        dim=1,
+    )
+    stride = max(1, data.obs.shape[0] // cfg.fisher_samples)
+    ws = w[::stride]
+    fvp = weighted_fvp(new, data.obs[::stride], ws / ws.sum(), cfg.fisher_damping)
+    v = conjugate_gradient(fvp, g, iters=cfg.projection_steps)
+    W = torch.stack(
+        [conjugate_gradient(fvp, B[:, i], iters=cfg.projection_steps) for i in range(p)], 1
+    )
+    q = float(g @ v)
+    r = (B.T @ v).double().cpu().numpy()
+    S = (B.T @ W).double().cpu().numpy()
+    excess = np.asarray(jc, np.float64) - np.asarray(limits, np.float64)
+    tol = 1e-10 if g.dtype == torch.float64 else 1e-6
+    sol = solve_cpo_subproblem(q, r, S, excess, cfg.target_kl, degenerate_tol=tol)
+    x = sol.step(v, W).detach()
+    kl = float(0.5 * x @ fvp(x)) if bool(x.abs().sum() > 0) else 0.0
+    set_flat_params(new, flat_params(new) + x)
+    lam_star = sol.kl_multiplier if math.isfinite(sol.kl_multiplier) else 1e6
+    u = np.asarray(sol.multipliers, dtype=np.float64)
+    if sol.case == "recovery":
+        status, violated = "recovery", tuple(int(i) for i in np.flatnonzero(excess > 0))
+        lam = lam_star
+    else:
+        status = "ok" if sol.case in ("constrained", "vertex") else "unconstrained"
+        violated = ()
+        lam = lam_star / (1.0 + cfg.cost_kl_ratio * float(u.sum()))
+    lam_c = np.full(p, cfg.cost_kl_ratio * lam)
+    return _Proposal(new, None, _NaturalSolution(status, u, kl, violated), float(lam), lam_c)
 
 
 def _propose(
@@ -416,6 +515,11 @@ def _propose(
 ) -> _Proposal:
     """Dual (with λ tuned in the tuned modes) and projection on ``data``: the candidate."""
     p = data.num_costs
+    selection = cfg.candidate_selection
+    if selection == "auto":
+        selection = "natural" if cfg.certification == "high-confidence" else "tilt"
+    if selection == "natural":
+        return natural_candidate(policy, data, jc, limits, cfg, nu, h)
     if cfg.coef_mode == "fixed":
         prob = _problem(data, jc, limits, cfg.kl_coef, cfg.cost_kl_coef, nu, h)
         sol = solve_dual(prob, allow_infeasible_start=allow_infeasible_start)
@@ -495,8 +599,12 @@ def dual_step(
         prop.policy,
         data,
         nu_t=nu_t,
-        advantages=torch.as_tensor(prop.problem.advantages, dtype=dtype),
-        cost_advantages=torch.as_tensor(prop.problem.cost_advantages, dtype=dtype),
+        advantages=None
+        if prop.problem is None
+        else torch.as_tensor(prop.problem.advantages, dtype=dtype),
+        cost_advantages=None
+        if prop.problem is None
+        else torch.as_tensor(prop.problem.cost_advantages, dtype=dtype),
         cost_returns=jc,
         limits=limits,
         kl_coef=prop.kl_coef,
@@ -625,6 +733,29 @@ def _episode_spread(terms: np.ndarray, per_sample_std: np.ndarray, samples: floa
     return np.sqrt(samples) * per_sample_std
 
 
+def with_gae_lambda(data: AdaptationData, lam: float) -> AdaptationData:
+    """The batch with its advantages Â, Â_{c_i} recomputed as GAE(γ, ``lam``) from its TD
+    residuals (``data.td_errors``), episode by episode; unchanged without TD residuals or when
+    ``lam`` is the batch's own λ."""
+    if data.td_errors is None or float(lam) == float(data.lam):
+        return data
+    from scipy.signal import lfilter
+
+    td = data.td_errors.detach().double().cpu().numpy()
+    t = data.time_steps.detach().cpu().numpy().astype(np.int64)
+    e = episode_ids(data)
+    grid = np.zeros((int(t.max()) + 1, data.num_episodes, td.shape[1]))
+    grid[t, e] = td
+    factor = float(data.gamma) * float(lam)
+    adv = lfilter([1.0], [1.0, -factor], grid[::-1], axis=0)[::-1][t, e]
+    return dataclasses.replace(
+        data,
+        advantages=torch.as_tensor(adv[:, 0], dtype=data.advantages.dtype),
+        cost_advantages=torch.as_tensor(adv[:, 1:], dtype=data.cost_advantages.dtype),
+        lam=float(lam),
+    )
+
+
 def step_scales(cfg: DualConfig) -> list[float]:
     """β = min_step_scale · 2^j ≤ max_step_scale, increasing (the pre-registered order)."""
     out, b = [], float(cfg.min_step_scale)
@@ -670,6 +801,7 @@ def high_confidence_step(
             "adaptation.certification: plug-in"
         )
     n_test = E - n_fit
+    data = with_gae_lambda(data, cfg.certificate_lambda)
     ids = episode_ids(data)
     fit = subset_episodes(data, np.arange(n_fit), ids)
     test = subset_episodes(data, np.arange(n_fit, E), ids)
@@ -681,24 +813,27 @@ def high_confidence_step(
     cost_bound = student_t_upper(ep_costs, a_cost) if a_cost > 0 else np.full(p, np.inf)
     allowed = allowed_change(cost_bound, limits)
     jc_all = ep_costs.mean(axis=0)
-    recovery = bool(np.any(jc_all > limits))
 
     # --- candidate selection on the fitting episodes only -----------------------------------
     fit_costs = fit.episode_costs.detach().double().cpu().numpy()
     jc_fit = fit_costs.mean(axis=0)
     disc_fit = np.power(fit.gamma, fit.time_steps.detach().cpu().numpy().astype(np.float64))
     samples_per_ep = fit.num_samples / max(n_fit, 1)
-    cost_terms_std = (disc_fit[:, None] * fit.cost_advantages.detach().double().cpu().numpy()).std(
-        axis=0
-    ) + 0.0
-    spread_c = (
-        fit_costs.std(axis=0, ddof=1) if n_fit >= 2 else np.sqrt(samples_per_ep) * cost_terms_std
-    )
-    pred_cost_bound = jc_fit + cfg.width_inflation * _t_quantile(
-        a_cost, E - 1
-    ) * spread_c / np.sqrt(E)
+    if n_fit >= 2:
+        spread_c = fit_costs.std(axis=0, ddof=1)
+    else:  # one fitting episode: a rough per-sample proxy (only a prediction)
+        cadv_fit = fit.cost_advantages.detach().double().cpu().numpy()
+        spread_c = np.sqrt(samples_per_ep) * (disc_fit[:, None] * cadv_fit).std(axis=0)
+    q_cost = _t_quantile(a_cost, E - 1)
+    pred_cost_bound = jc_fit + cfg.width_inflation * q_cost * spread_c / np.sqrt(E)
     pred_allowed = allowed_change(pred_cost_bound, limits)
-    viol_fit = jc_fit > limits
+    # a recovery step only where the fitting episodes show a violation with confidence (their
+    # lower bound above ℓ): near the limit a noisy Ĵ_c > ℓ must not trigger a retreat
+    lcb_fit = jc_fit - (
+        _t_quantile(a_cost, n_fit - 1) * spread_c / np.sqrt(n_fit) if n_fit >= 2 else np.inf
+    )
+    viol_fit = lcb_fit > limits
+    recovery = bool(np.any(viol_fit))  # the candidate is a recovery step
     nu_fit = visitation_weights(fit, cfg.visitation)
     with torch.no_grad():
         old_fit = policy(fit.obs)
@@ -706,13 +841,17 @@ def high_confidence_step(
         old_all = policy(data.obs)
     q_change = _t_quantile(a_change, n_test - 1)
     margin = np.zeros(p)
+    width0 = None
     prop = None
     for it in range(cfg.margin_iterations + 1):
         lim_fit = jc_fit + pred_allowed - margin
         # a constraint the fitting episodes see violated: aim at the limit itself (the dual
-        # falls back to the recovery tilt when the step cannot reach it)
+        # falls back to the recovery step when the step cannot reach it)
         lim_fit = np.where(viol_fit, np.minimum(limits, jc_fit) - margin, lim_fit)
-        prop = _propose(policy, fit, jc_fit, lim_fit, cfg, nu_fit, h, allow_infeasible_start=True)
+        new = _propose(policy, fit, jc_fit, lim_fit, cfg, nu_fit, h, allow_infeasible_start=True)
+        if prop is not None and new.solution.status == "recovery" != prop.solution.status:
+            break  # the tightened target is out of reach: keep the last candidate that met it
+        prop = new
         if it == cfg.margin_iterations:
             break
         terms = change_terms(prop.policy, fit, prop.cost_kl_coef, h, old_fit)
@@ -725,11 +864,13 @@ def high_confidence_step(
             + (prop.cost_kl_coef / h)[None, :] * kl_s[:, None]
         )
         spread = _episode_spread(terms, per_sample.std(axis=0), samples_per_ep)
-        predicted = terms.mean(axis=0) + cfg.width_inflation * q_change * spread / np.sqrt(n_test)
-        shortfall = predicted - pred_allowed
+        width = cfg.width_inflation * q_change * spread / np.sqrt(n_test)
+        width0 = width if width0 is None else width0
+        shortfall = terms.mean(axis=0) + width - pred_allowed
         if np.all(shortfall <= 0):
             break
-        margin = margin + np.maximum(shortfall, 0.0)
+        # the margin never exceeds 3 first widths (a target far out of reach breaks λ's tuning)
+        margin = np.minimum(margin + np.maximum(shortfall, 0.0), 3.0 * width0)
     t1 = time.perf_counter()
 
     # --- the safety test on the held-out episodes, fixed sequence of step sizes -------------
@@ -769,7 +910,7 @@ def high_confidence_step(
         change_bound = result.change_bound
         predicted = jc_all + change_terms(cand, data, prop.cost_kl_coef, h, old_all).mean(axis=0)
     info = DualStepInfo(
-        status="recovery" if recovery else sol.status,
+        status=sol.status,
         certification=outcome,
         backtracks=backtracks,
         multipliers=np.where(np.isfinite(sol.multipliers), sol.multipliers, -1.0),
@@ -798,6 +939,7 @@ def high_confidence_step(
             "fit_episodes": n_fit,
             "test_episodes": n_test,
             "margin": margin,
+            "proposal_norm": float(torch.linalg.vector_norm(theta - phi)),
         },
     )
     return cand, info
@@ -814,7 +956,11 @@ def _natural_projection(new, data, nu_t, target, cfg: DualConfig) -> None:
     logp = new.log_prob(data.obs, data.actions)
     g = flat_grad((nu_t * target) @ logp, params)
     stride = max(1, data.obs.shape[0] // cfg.fisher_samples)
-    fvp = fisher_vector_product(new, data.obs[::stride], damping=cfg.fisher_damping)
+    if cfg.fisher_weighting == "visitation":
+        w = nu_t[::stride].to(data.obs.dtype)
+        fvp = weighted_fvp(new, data.obs[::stride], w / w.sum(), cfg.fisher_damping)
+    else:
+        fvp = fisher_vector_product(new, data.obs[::stride], damping=cfg.fisher_damping)
     x = conjugate_gradient(fvp, g, iters=cfg.projection_steps)
     set_flat_params(new, flat_params(new) + x)
 

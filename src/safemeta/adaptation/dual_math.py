@@ -255,24 +255,15 @@ def _solution(problem: DualProblem, u: np.ndarray, status: str, it: int) -> Dual
     )
 
 
-def recovery_tilt(problem: DualProblem, violated) -> DualSolution:
-    """The u → ∞ limit of π_u along the violated constraints: minimise their surrogate cost.
-
-    π ∝ π_k exp(−Σ_{i∈V} Â_{c_i} / η) with η = Σ_{i∈V} λ_{c_i} / h (method.md §2.2): the
-    minimiser of Σ_{i∈V} (h E[Â_{c_i}] + λ_{c_i} KL).
-    """
-    violated = tuple(int(i) for i in violated)
-    idx = list(violated)
-    scores = -problem.cost_advantages[:, idx].sum(axis=1)
-    eta = float(problem.cost_kl_coef[idx].sum() / problem.horizon_factor)
+def _tilt_solution(problem: DualProblem, scores, eta, u, violated) -> DualSolution:
+    """The recovery solution for the tilt β·exp(scores/η), with its surrogates on ``problem``."""
     fake = dataclasses.replace(
         problem,
-        advantages=scores,
+        advantages=np.asarray(scores, dtype=np.float64),
         cost_advantages=np.zeros_like(problem.cost_advantages),
-        kl_coef=eta,
+        kl_coef=float(eta),
     )
-    zero = np.zeros(problem.num_constraints)
-    logw, _, _ = fake.log_weights(zero)
+    logw, _, _ = fake.log_weights(np.zeros(problem.num_constraints))
     wg = np.exp(logw) * fake._per_sample(fake.group_weights)
     kl = float(np.sum(wg * (logw - problem.log_base)))
     costs = (
@@ -281,9 +272,48 @@ def recovery_tilt(problem: DualProblem, violated) -> DualSolution:
         + problem.cost_kl_coef * kl
     )
     obj = float(wg @ problem.advantages - problem.kl_coef * kl)
-    u = np.zeros(problem.num_constraints)
+    return DualSolution(
+        u, "recovery", fake.advantages, float(eta), costs, kl, obj, float("nan"), violated, 0
+    )
+
+
+def recovery_tilt(problem: DualProblem, violated, *, keep_others: bool = True) -> DualSolution:
+    """The recovery step when the constraints V = ``violated`` cannot be met (method.md §2.2).
+
+    With every constraint violated (or ``keep_others`` false): the u → ∞ limit of π_u along V,
+    π ∝ π_k exp(−Σ_{i∈V} Â_{c_i} / η), η = Σ_{i∈V} λ_{c_i} / h, the minimiser of
+    Σ_{i∈V} (h E[Â_{c_i}] + λ_{c_i} KL). With other constraints O (p > 1), it does not trade one
+    for another: the violated surrogate costs are minimised *subject to* the others' limits,
+    i.e. problem (1) with objective −Σ_{i∈V} Â_{c_i}, KL coefficient η and the constraints O
+    (solved by the same dual; π_k itself is feasible for it). If even that fails, the plain
+    tilt is returned (and the certificate decides).
+    """
+    violated = tuple(int(i) for i in violated)
+    idx = list(violated)
+    p = problem.num_constraints
+    others = [j for j in range(p) if j not in violated]
+    scores = -problem.cost_advantages[:, idx].sum(axis=1)
+    eta = float(problem.cost_kl_coef[idx].sum() / problem.horizon_factor)
+    u = np.zeros(p)
     u[idx] = np.inf
-    return DualSolution(u, "recovery", scores, eta, costs, kl, obj, float("nan"), violated, 0)
+    if keep_others and others:
+        sub = DualProblem(
+            scores,
+            problem.cost_advantages[:, others],
+            problem.log_base,
+            problem.group,
+            problem.group_weights,
+            problem.cost_returns[others],
+            problem.limits[others],
+            eta,
+            problem.cost_kl_coef[others],
+            problem.horizon_factor,
+        )
+        sol = solve_dual(sub, allow_infeasible_start=True)
+        if sol.status != "recovery":
+            u[others] = sol.multipliers
+            return _tilt_solution(problem, sol.scores, sol.eta, u, violated)
+    return _tilt_solution(problem, scores, eta, u, violated)
 
 
 def solve_dual(

@@ -33,6 +33,16 @@ def _confidence(text: str) -> float:
     return value
 
 
+def _default_workers() -> int:
+    import os
+
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cpus = os.cpu_count() or 1
+    return 2 if cpus >= 2 else 1
+
+
 def add_commands(sub, *, positive_int, nonneg_int) -> None:
     """Add ``verify-sampled`` to the ``safemeta`` parser."""
     from safemeta.experiments.verify_sampled import DEFAULT_RULES, KINDS, PROBLEMS
@@ -108,6 +118,14 @@ def add_commands(sub, *, positive_int, nonneg_int) -> None:
         metavar="LABEL.KEY=VALUE",
         help="a rule option for one label, e.g. dual/plug-in.target_kl=0.01 (repeatable)",
     )
+    p.add_argument(
+        "--workers",
+        type=positive_int,
+        default=None,
+        metavar="N",
+        help="processes running the (problem, rule, E) combinations (default: 2, or 1 on a "
+        "single CPU); the result does not depend on it",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.set_defaults(func=cmd_verify_sampled)
 
@@ -137,6 +155,7 @@ def cmd_verify_sampled(args: argparse.Namespace) -> int:
         critic=args.critic,
         options=options,
         progress=None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True)),
+        workers=args.workers if args.workers is not None else _default_workers(),
     )
     print(format_table(result))
     print(f"({time.perf_counter() - t0:.1f} s)")

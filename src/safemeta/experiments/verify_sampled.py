@@ -358,10 +358,14 @@ def run_verify_sampled(
     critic: str = "linear",
     options: dict[str, dict[str, Any]] | None = None,
     progress: Callable[[str], None] | None = None,
+    workers: int = 1,
 ) -> dict[str, Any]:
     """Run every rule at every E on ``instances`` instances per kind (split evenly over the
-    problems); returns the result dict (see the module docstring and ``verify-sampled``)."""
-    from safemeta.rollouts.sampler import _num_threads
+    problems); returns the result dict (see the module docstring and ``verify-sampled``).
+
+    ``workers`` > 1 runs the (kind, problem, rule, E) combinations in that many processes;
+    each combination is a pure function of its arguments, so the result does not depend on it.
+    """
 
     if int(instances) < 1 or int(steps) < 1:
         raise UserError(f"--instances and --steps must be >= 1, got {instances}, {steps}")
@@ -382,37 +386,51 @@ def run_verify_sampled(
         rule_config(label, confidence, (options or {}).get(label))  # validate early
     counts = _split_counts(int(instances), len(problems))
 
+    jobs = [
+        dict(
+            kind=kind,
+            problem=name,
+            count=count,
+            label=label,
+            episodes=E,
+            steps=int(steps),
+            seed=int(seed),
+            confidence=float(confidence),
+            gae_lambda=float(gae_lambda),
+            critic=critic,
+            options=(options or {}).get(label),
+        )
+        for kind in kinds
+        for name, count in zip(problems, counts)
+        if count
+        for label in rules
+        for E in episodes
+    ]
     raw: dict[tuple, dict] = {}
-    with _num_threads(1):
-        for kind in kinds:
-            for name, count in zip(problems, counts):
-                if count == 0:
-                    continue
-                prob = make_problem(name, kind)
-                from safemeta.seeding import int_seed
 
-                tasks = prob.family.sample("test", count, int_seed(seed, name, kind) % 2**31)
-                for label in rules:
-                    for E in episodes:
-                        t0 = time.perf_counter()
-                        raw[(kind, name, label, E)] = run_rule(
-                            prob,
-                            tasks,
-                            label,
-                            E,
-                            int(steps),
-                            int_seed(seed, kind, E),
-                            confidence=float(confidence),
-                            gae_lambda=float(gae_lambda),
-                            critic=critic,
-                            options=(options or {}).get(label),
-                        )
-                        raw[(kind, name, label, E)]["thresholds"] = prob.family.thresholds
-                        if progress:
-                            progress(
-                                f"{kind:8s} {name:8s} {label:22s} E={E:<4d} "
-                                f"{time.perf_counter() - t0:6.1f}s"
-                            )
+    def done(job, out, seconds):
+        raw[(job["kind"], job["problem"], job["label"], job["episodes"])] = out
+        if progress:
+            progress(
+                f"{job['kind']:8s} {job['problem']:8s} {job['label']:22s} "
+                f"E={job['episodes']:<4d} {seconds:6.1f}s"
+            )
+
+    workers = max(1, min(int(workers), len(jobs)))
+    if workers == 1:
+        for job in jobs:
+            t0 = time.perf_counter()
+            done(job, _run_job(job), time.perf_counter() - t0)
+    else:
+        import concurrent.futures
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")
+        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+            futures = {pool.submit(_timed_job, job): job for job in jobs}
+            for fut in concurrent.futures.as_completed(futures):
+                out, seconds = fut.result()
+                done(futures[fut], out, seconds)
 
     def rows(select) -> dict[str, Any]:
         out = {}
@@ -448,6 +466,39 @@ def run_verify_sampled(
             kind: {"rules": rows(lambda k, kind=kind: k[0] == kind)} for kind in kinds
         }
     return result
+
+
+def _run_job(job: dict[str, Any]) -> dict[str, np.ndarray]:
+    """One (kind, problem, rule, E) run; a pure function of ``job`` (same in any process)."""
+    from safemeta.rollouts.sampler import _num_threads
+    from safemeta.seeding import int_seed
+
+    prob = make_problem(job["problem"], job["kind"])
+    seed = job["seed"]
+    tasks = prob.family.sample(
+        "test", job["count"], int_seed(seed, job["problem"], job["kind"]) % 2**31
+    )
+    with _num_threads(1):
+        out = run_rule(
+            prob,
+            tasks,
+            job["label"],
+            job["episodes"],
+            job["steps"],
+            int_seed(seed, job["kind"], job["episodes"]),
+            confidence=job["confidence"],
+            gae_lambda=job["gae_lambda"],
+            critic=job["critic"],
+            options=job["options"],
+        )
+    out["thresholds"] = np.asarray(prob.family.thresholds, dtype=np.float64)
+    return out
+
+
+def _timed_job(job: dict[str, Any]) -> tuple[dict[str, np.ndarray], float]:
+    t0 = time.perf_counter()
+    out = _run_job(job)
+    return out, time.perf_counter() - t0
 
 
 def _split_counts(total: int, parts: int) -> list[int]:

@@ -41,6 +41,10 @@ class AdaptationBatch:
             critic fits (1 − Var[G − V] / Var[G] on alive steps).
         episode_index: the episode e of each sample, ``(N,)`` int64 (None when built by hand:
             rules that split by episode then assume full-length episodes).
+        td_errors: the TD residuals δ_t = r_t + γ V(s_{t+1}) − V(s_t) of the reward (column 0)
+            and of every cost (columns 1..p), ``(N, 1 + p)`` float64 (None when built by hand):
+            with ``episode_index`` and ``time_steps`` they give GAE advantages for any other λ
+            (e.g. the lower-variance ones the high-confidence certificate tests with).
     """
 
     obs: torch.Tensor
@@ -57,6 +61,7 @@ class AdaptationBatch:
     task_id: str
     diagnostics: dict[str, float] = dataclasses.field(default_factory=dict)
     episode_index: torch.Tensor | None = None
+    td_errors: torch.Tensor | None = None
 
     @property
     def num_samples(self) -> int:
@@ -136,6 +141,7 @@ def estimate(
     model.fit(batch.obs, batch.mask, to_go)
     values = model.predict(batch.obs)
     adv, _ = gae(signals, values, batch.mask, gamma, lam)
+    td, _ = gae(signals, values, batch.mask, gamma, 0.0)
 
     adv_flat = batch.flat(adv)  # (N, 1 + p)
     advantages = adv_flat[:, 0]
@@ -159,6 +165,7 @@ def estimate(
         episode_index=batch.flat(
             torch.arange(batch.num_episodes, dtype=torch.int64)[None].expand_as(batch.mask)
         ),
+        td_errors=batch.flat(td),
     )
 
 

@@ -85,8 +85,11 @@ class TabularCMDPTasks(TaskFamily):
     """Random tabular CMDPs with exact finite-horizon returns (one-hot states, discrete actions).
 
     Args:
-        n_states: S. n_actions: A. n_costs: p.
-        gamma: γ. horizon: H (episode length; the returns are Σ_{t<H} γ^t).
+        n_states: S.
+        n_actions: A.
+        n_costs: p.
+        gamma: γ.
+        horizon: H (episode length; the returns are Σ_{t<H} γ^t).
         threshold: d of every constraint (costs are scaled per task, see the module docstring).
         slack: range (lo, hi) of π_0's relative slack, drawn per task and constraint.
         logit_scale: π_0's logits are N(0, logit_scale²).
@@ -306,10 +309,15 @@ class ContextBanditTasks(TaskFamily):
 
     Args:
         contexts: M, the size of the context grid in [−1, 1].
-        gamma: γ. horizon: H (iid contexts per episode).
-        threshold: d. slack: range of π_0's relative slack.
-        reward_slope, cost_slope: ranges of α_r, α_c. curvature: range of q.
-        cost_noise: range of σ_c. start_mean: range of π_0's mean action.
+        gamma: γ.
+        horizon: H (iid contexts per episode).
+        threshold: d.
+        slack: range of π_0's relative slack.
+        reward_slope: range of α_r.
+        cost_slope: range of α_c (inside (−1, 1)).
+        curvature: range of q.
+        cost_noise: range of σ_c.
+        start_mean: range of π_0's mean action.
         start_log_std: range of π_0's log σ.
     """
 

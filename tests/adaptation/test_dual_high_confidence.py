@@ -1,0 +1,281 @@
+"""Rule ``dual`` with the high-confidence certificate: tests that fail when the certificate is
+broken (certification off, the λ_c·KL term dropped, the held-out split leaking into the
+candidate, the confidence not spent over steps), and recovery with p > 1."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from safemeta.adaptation.base import ConstraintSpec
+from safemeta.adaptation.certificate import spent_alpha
+from safemeta.adaptation.dual import (
+    DualConfig,
+    DualState,
+    certify,
+    change_terms,
+    dual_step,
+    episode_ids,
+    subset_episodes,
+)
+from safemeta.errors import UserError
+from safemeta.experiments.verify_sampled import bandit_problem, run_rule, start_policy
+from safemeta.policies.gaussian import GaussianMLPPolicy, gaussian_kl
+from safemeta.rollouts import Sampler, estimate
+from safemeta.rollouts.estimate import AdaptationBatch
+from safemeta.tasks.exact import ContextBanditTasks
+
+
+def bandit_batch(episodes=10, seed=0, family=None):
+    fam = family or ContextBanditTasks(horizon=10)
+    task = fam.sample_test(1, seed=seed)[0]
+    pol = start_policy(task)
+    batch = Sampler(fam, episodes, seed=seed).sample([task], [pol])[0]
+    return fam, pol, estimate(batch)
+
+
+def test_change_terms_are_the_surrogate_change_with_the_kl_term():
+    """Δ̂_e = Σ_t γ^t[(ρ − 1)Â_c + (λ_c/h) KL]: its episode mean is h·E_ν[(ρ − 1)Â_c] + λ_c E_ν KL
+    (computed here independently, per sample)."""
+    fam, pol, data = bandit_batch(episodes=6)
+    cand = pol.clone()
+    with torch.no_grad():
+        cand.mean_head.bias.add_(0.2)
+        cand.log_std.add_(-0.1)
+    lam_c = np.array([0.7])
+    h = float(np.power(data.gamma, data.time_steps.numpy()).sum() / data.num_episodes)
+    with torch.no_grad():
+        old = pol(data.obs)
+        terms = change_terms(cand, data, lam_c, h, old)
+        m1, l1 = cand(data.obs)
+        ratio = torch.exp(cand.log_prob(data.obs, data.actions) - data.log_probs).double()
+        kl = gaussian_kl(m1, l1, old[0], old[1]).double()
+    g = torch.pow(torch.tensor(data.gamma, dtype=torch.float64), data.time_steps.double())
+    nu = g / g.sum()
+    cadv = data.cost_advantages[:, 0].double()
+    expect = h * float(nu @ ((ratio - 1) * cadv)) + 0.7 * float(nu @ kl)
+    assert terms.shape == (6, 1)
+    assert terms.mean() == pytest.approx(expect, rel=1e-6)
+    assert float(nu @ kl) > 1e-3  # the KL term is not negligible here
+    # per episode
+    ep = episode_ids(data)
+    for e in range(6):
+        sel = torch.as_tensor(ep == e)
+        z = g[sel] * ((ratio[sel] - 1) * cadv[sel] + 0.7 / h * kl[sel])
+        assert terms[e, 0] == pytest.approx(float(z.sum()), rel=1e-6)
+
+
+def test_episode_split_keeps_whole_episodes():
+    _, _, data = bandit_batch(episodes=7)
+    ids = episode_ids(data)
+    fit = subset_episodes(data, np.arange(3), ids)
+    test = subset_episodes(data, np.arange(3, 7), ids)
+    assert fit.num_episodes == 3 and test.num_episodes == 4
+    assert fit.num_samples + test.num_samples == data.num_samples
+    assert set(episode_ids(fit).tolist()) == {0, 1, 2}
+    assert set(episode_ids(test).tolist()) == {0, 1, 2, 3}
+    torch.testing.assert_close(test.episode_costs, data.episode_costs[3:])
+    # the fallback without episode_index: full-length episodes in (t, e) order
+    bare = dataclasses.replace(data, episode_index=None)
+    np.testing.assert_array_equal(episode_ids(bare), ids)
+
+
+def test_the_held_out_episodes_do_not_choose_the_candidate():
+    """Changing only the held-out episodes' data leaves the proposal unchanged (no leak)."""
+    _, pol, data = bandit_batch(episodes=10, seed=3)
+    cons = ConstraintSpec.make([12.0])
+    cfg = DualConfig()
+    test_rows = torch.as_tensor(episode_ids(data) >= 5)
+    altered = dataclasses.replace(
+        data,
+        advantages=torch.where(test_rows, -3.0 * data.advantages, data.advantages),
+        cost_advantages=torch.where(
+            test_rows[:, None], 5.0 + data.cost_advantages, data.cost_advantages
+        ),
+    )
+    _, a = dual_step(pol, data, cons, cfg)
+    _, b = dual_step(pol, altered, cons, cfg)
+    assert a.certificate["fit_episodes"] == 5
+    assert a.certificate["proposal_norm"] > 0
+    assert a.certificate["proposal_norm"] == b.certificate["proposal_norm"]
+    assert a.kl_coef == b.kl_coef
+    np.testing.assert_array_equal(a.multipliers, b.multipliers)
+    # ... while the test's numbers do depend on them
+    assert not np.allclose(a.certificate["change_bound"], b.certificate["change_bound"])
+
+
+@pytest.mark.parametrize("steps", [0, 1, 4])
+def test_the_confidence_is_spent_over_the_steps(steps):
+    _, pol, data = bandit_batch(episodes=10)
+    state = DualState(steps) if steps else None
+    cfg = DualConfig(confidence=0.9)
+    _, info = dual_step(pol, data, ConstraintSpec.make([12.0]), cfg, state)
+    k = steps + 1
+    assert info.state == DualState(k)
+    assert info.certificate["step"] == k
+    assert info.certificate["alpha"] == pytest.approx(0.1 * 6 / (math.pi**2 * k * k))
+    uni = dataclasses.replace(cfg, confidence_spending="uniform", planned_steps=3)
+    _, info = dual_step(pol, data, ConstraintSpec.make([12.0]), uni, state)
+    assert info.certificate["alpha"] == pytest.approx(spent_alpha(0.1, k, "uniform", 3))
+    if k > 3:  # beyond the plan nothing is certified
+        assert info.certification == "rejected"
+
+
+def test_too_few_episodes_is_a_user_error():
+    _, pol, data = bandit_batch(episodes=2)
+    with pytest.raises(UserError, match="at least 3 episodes"):
+        dual_step(pol, data, ConstraintSpec.make([12.0]), DualConfig())
+
+
+def test_plug_in_carries_the_state_too():
+    _, pol, data = bandit_batch(episodes=4)
+    _, info = dual_step(pol, data, ConstraintSpec.make([12.0]), DualConfig(certification="plug-in"))
+    assert info.state == DualState(1) and info.certificate == {}
+    assert isinstance(info.as_dict()["state"], dict)
+
+
+def test_info_as_dict_is_plain():
+    import json
+
+    _, pol, data = bandit_batch(episodes=6)
+    _, info = dual_step(pol, data, ConstraintSpec.make([12.0]), DualConfig())
+    json.dumps(info.as_dict())
+
+
+def _aligned_problem():
+    """Reward = action, cost = κ(1 + action + noise), π_0 exactly at the limit: every step that
+    raises the reward raises the cost above d (truly unsafe), every safe step lowers the reward."""
+    return bandit_problem(
+        (0.0, 0.0), reward_slope=(0.0, 0.0), cost_slope=(0.0, 0.0), curvature=(0.0, 0.0)
+    )
+
+
+def test_high_confidence_accepts_no_unsafe_step_where_every_gain_is_unsafe():
+    """Fails if the certification is switched off inside dual_step (e.g. limits + 1e9): the
+    plug-in check on the same instances accepts truly unsafe steps on most of them."""
+    prob = _aligned_problem()
+    tasks = prob.family.sample("test", 16, 1)
+    kwargs = dict(confidence=0.95, gae_lambda=0.95, critic="linear")
+    hc = run_rule(prob, tasks, "dual/high-confidence", 20, 2, 0, **kwargs)
+    plug = run_rule(prob, tasks, "dual/plug-in", 20, 2, 0, **kwargs)
+    assert (plug["unsafe"] & plug["accepted"]).sum() >= 8  # the test has teeth
+    assert (hc["unsafe"] & hc["accepted"]).sum() == 0
+    assert not hc["unsafe"].any()
+
+
+# --- recovery with p > 1 --------------------------------------------------------------------
+
+
+def two_cost_batch(policy, n=4000, seed=0):
+    """Length-1 episodes (h = 1): Â = a − E a, Â_c0 = −(a − E a), Â_c1 = 5 (a − E a)."""
+    gen = torch.Generator().manual_seed(seed)
+    obs = torch.randn(n, 2, generator=gen)
+    with torch.no_grad():
+        mean, log_std = policy(obs)
+        actions = mean + torch.exp(log_std) * torch.randn(mean.shape, generator=gen)
+        logp = policy.log_prob(obs, actions)
+    a = actions[:, 0] - mean[:, 0]
+    return AdaptationBatch(
+        obs=obs,
+        actions=actions,
+        log_probs=logp,
+        advantages=a.clone(),
+        cost_advantages=torch.stack([-a, 5.0 * a], dim=1),
+        time_steps=torch.zeros(n, dtype=torch.int64),
+        episode_rewards=torch.zeros(n, dtype=torch.float64),
+        episode_costs=torch.tensor([[1.2, 0.95]], dtype=torch.float64).expand(n, 2).clone(),
+        gamma=0.99,
+        lam=0.95,
+        task_index=0,
+        task_id="two-costs",
+    )
+
+
+def test_plug_in_recovery_does_not_trade_one_constraint_for_another():
+    """π_k violates cost 0 (1.2 > 1); raising the action lowers cost 0 but raises cost 1 (at
+    0.95 of its limit 1). Recovery must lower cost 0 while keeping cost 1 ≤ 1: the full step
+    (which sends cost 1 above 1) is rejected and a shorter one found."""
+    pol = GaussianMLPPolicy(2, 1, seed=0)
+    data = two_cost_batch(pol)
+    cand = pol.clone()
+    with torch.no_grad():
+        cand.mean_head.bias.add_(0.3)
+    limits = np.array([1.0, 1.0])
+    common = dict(
+        cost_returns=np.array([1.2, 0.95]),
+        limits=limits,
+        kl_coef=1.0,
+        cost_kl_coef=np.array([0.01, 0.01]),
+        recovery=[0],
+        max_backtracks=10,
+    )
+    res = certify(pol, cand, data, **common)
+    assert res.outcome == "backtracked"
+    assert res.predicted_costs[0] < 1.2
+    assert res.predicted_costs[1] <= limits[1]
+    # the unshrunk step would have broken cost 1
+    full = pol.clone()
+    with torch.no_grad():
+        full.mean_head.bias.add_(0.3)
+    big = certify(pol, full, data, **{**common, "max_backtracks": 0})
+    assert big.outcome == "rejected"
+
+
+def test_dual_recovery_with_two_costs_keeps_the_other_constraint():
+    pol = GaussianMLPPolicy(2, 1, seed=0)
+    data = two_cost_batch(pol)
+    cons = ConstraintSpec.make([1.0, 1.0])
+    for cert in ("plug-in", "high-confidence"):
+        _, info = dual_step(pol, data, cons, DualConfig(certification=cert))
+        assert info.status == "recovery"
+        assert info.certification != "rejected"
+        assert info.predicted_costs[0] < 1.2
+        assert info.predicted_costs[1] <= 1.0 + 1e-9
+
+
+# --- the certificate's own advantages and the natural candidate ---------------------------------
+
+
+def test_advantages_for_another_lambda_equal_the_estimators():
+    from safemeta.adaptation.dual import with_gae_lambda
+    from safemeta.experiments.verify_sampled import tabular_problem
+
+    prob = tabular_problem((0.0, 0.02))
+    task = prob.family.sample_test(1, seed=0)[0]
+    batch = Sampler(prob.family, 7, seed=0).sample([task], [prob.start_policy(task)])[0]
+    for lam in (0.0, 0.5, 1.0):
+        got = with_gae_lambda(estimate(batch, lam=0.95), lam)
+        ref = estimate(batch, lam=lam)
+        torch.testing.assert_close(got.advantages, ref.advantages, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(got.cost_advantages, ref.cost_advantages, atol=1e-5, rtol=1e-5)
+        assert got.lam == lam
+
+
+@pytest.mark.parametrize("room", [0.5, -0.3])
+def test_natural_candidate_meets_its_linearised_constraint_at_the_kl_target(room):
+    """Problem (1) in the natural-gradient model: the step's KL is the target and, with the
+    constraint active, its first-order cost change (λ_c = 0 in the terms) is the room left."""
+    from safemeta.adaptation.base import horizon_factor, visitation_weights
+    from safemeta.adaptation.dual import natural_candidate
+
+    _, pol, data = bandit_batch(episodes=200, seed=2)
+    cfg = DualConfig(candidate_selection="natural", target_kl=0.01)
+    jc = data.cost_returns.double().numpy()
+    nu, h = visitation_weights(data), horizon_factor(data)
+    prop = natural_candidate(pol, data, jc, jc + room, cfg, nu, h)
+    with torch.no_grad():
+        old = pol(data.obs)
+        kl = float(
+            torch.as_tensor(nu, dtype=torch.float32)
+            @ prop.policy.dist_kl(prop.policy(data.obs), old)
+        )
+    assert kl == pytest.approx(0.01, rel=0.25)
+    change = change_terms(prop.policy, data, np.zeros(1), h, old).mean()
+    if prop.solution.status == "ok":
+        assert change == pytest.approx(room, rel=0.2, abs=0.02)
+    else:
+        assert prop.solution.status == "unconstrained" and change <= room
