@@ -159,6 +159,7 @@ def save(path: Path, arrays: dict, meta: dict) -> None:
     with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".tmp.npz", delete=False) as f:
         np.savez_compressed(f, __meta__=np.asarray(json.dumps(meta)), **arrays)
         tmp = Path(f.name)
+    tmp.chmod(0o644)  # NamedTemporaryFile creates 0600
     tmp.replace(path)
 
 
