@@ -72,7 +72,7 @@ TESTS: dict[str, list[str]] = {
         _M + "test_evaluator.py",
     ],
     "src/safemeta/meta/calibration.py": [_M + "test_calibration.py", _M + "test_safe_meta_dual.py"],
-    "src/safemeta/meta/evaluator.py": [_M + "test_evaluator.py", _M + "test_learners.py"],
+    "src/safemeta/meta/evaluator.py": [_M + "test_evaluator.py"],
     "src/safemeta/meta/safety_warnings.py": [_M + "test_safety_warnings.py"],
     "src/safemeta/meta/base.py": [_M + "*.py"],
     "src/safemeta/rollouts/estimate.py": ["tests/rollouts/test_rollouts_estimate.py"],
@@ -122,7 +122,7 @@ def _pyproject_for(file: str, tests: list[str]) -> str:
         'source_paths = ["src"]\n'
         f"only_mutate = {_toml_list([file])}\n"
         f"pytest_add_cli_args_test_selection = {_toml_list(tests)}\n"
-        'pytest_add_cli_args = ["-p", "no:cacheprovider", "-p", "no:randomly", "-q"]\n'
+        'pytest_add_cli_args = ["-x", "-p", "no:cacheprovider", "-p", "no:randomly", "-q"]\n'
         "use_git_change_detection = false\n"
         "timeout_multiplier = 5.0\n"
         "timeout_constant = 10.0\n"
@@ -174,7 +174,33 @@ def _results(work: Path, file: str) -> dict:
     }
 
 
-def run_file(file: str, max_children: int, keep: bool) -> dict:
+def _wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson interval of a proportion k/n."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * ((p * (1 - p) / n + z * z / (4 * n * n)) ** 0.5) / (1 + z * z / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def _all_mutant_names(work: Path, file: str, mutmut: str, env: dict, log) -> list[str]:
+    """Generate the mutants (and mutmut's test statistics) without running any: a run filtered on
+    a name that matches nothing stops right after, leaving the names in the .meta file."""
+    subprocess.run(
+        [mutmut, "run", "--max-children", "1", "__no_such_mutant__"],
+        cwd=work,
+        env=env,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+    meta = work / "mutants" / (file + ".meta")
+    if not meta.exists():
+        return []
+    return sorted(json.loads(meta.read_text()).get("exit_code_by_key", {}))
+
+
+def run_file(file: str, max_children: int, keep: bool, sample: int = 0, seed: int = 0) -> dict:
     tests = tests_for(file)
     work = WORK / _slug(file)
     if work.exists():
@@ -191,20 +217,46 @@ def run_file(file: str, max_children: int, keep: bool) -> dict:
     mutmut = shutil.which("mutmut", path=str(Path(sys.executable).parent)) or "mutmut"
     t0 = time.perf_counter()
     log = work / "mutmut.log"
+    names: list[str] = []
+    every: list[str] = []
     with open(log, "w", encoding="utf-8") as fh:
+        if sample:
+            import random
+
+            every = _all_mutant_names(work, file, mutmut, env, fh)
+            names = sorted(random.Random(seed).sample(every, min(sample, len(every))))
         proc = subprocess.run(
-            [mutmut, "run", "--max-children", str(max_children)],
+            [mutmut, "run", "--max-children", str(max_children), *names],
             cwd=work,
             env=env,
             stdout=fh,
             stderr=subprocess.STDOUT,
+        )
+    res = _results(work, file)
+    if sample and "error" not in res:
+        # counts over the sampled mutants only, with a 95% interval for the whole file
+        meta = json.loads((work / "mutants" / (file + ".meta")).read_text())["exit_code_by_key"]
+        picked = {k: meta.get(k) for k in names}
+        killed = sum(c in (1, 3, 36, 24, -24, 152, 255) for c in picked.values())
+        res.update(
+            {
+                "mutants_in_file": len(every),
+                "sampled": len(names),
+                "killed": killed,
+                "total": len(names),
+                "score": killed / len(names) if names else None,
+                "interval95": _wilson(killed, len(names)),
+                "survived": sorted(k for k, c in picked.items() if c == 0),
+                "no_tests": sorted(k for k, c in picked.items() if c in (5, 33)),
+                "other": {k: c for k, c in picked.items() if c not in (0, 1, 3, 5, 33)},
+            }
         )
     out = {
         "file": file,
         "tests": tests,
         "seconds": round(time.perf_counter() - t0, 1),
         "mutmut_exit": proc.returncode,
-        **_results(work, file),
+        **res,
     }
     if not keep and "error" not in out:
         shutil.rmtree(work / "mutants", ignore_errors=True)
@@ -218,6 +270,15 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=str(WORK / "mutation.json"), help="results JSON")
     ap.add_argument("--keep", action="store_true", help="keep each scratch mutants/ directory")
     ap.add_argument("--list", action="store_true", help="print the files and their tests only")
+    ap.add_argument(
+        "--sample",
+        type=int,
+        default=0,
+        metavar="N",
+        help="run only N mutants per file, drawn at random (seed --seed); the score is then an "
+        "estimate with a 95%% interval",
+    )
+    ap.add_argument("--seed", type=int, default=0, help="seed of --sample")
     args = ap.parse_args(argv)
     files = [str(Path(f)) for f in args.files] or targets()
     for f in files:
@@ -238,12 +299,19 @@ def main(argv=None) -> int:
     results = dict(previous)
     for f in files:
         print(f"mutation: {f} ({', '.join(tests_for(f)) or 'no tests'}) ...", flush=True)
-        r = run_file(f, args.max_children, args.keep)
+        r = run_file(f, args.max_children, args.keep, args.sample, args.seed)
         results[f] = r
         Path(args.json).write_text(json.dumps({"files": list(results.values())}, indent=1))
         if "error" in r:
             print(f"  {r['error']}", flush=True)
         else:
+            if "sampled" in r:
+                lo, hi = r["interval95"]
+                print(
+                    f"  a sample of {r['sampled']} of {r['mutants_in_file']} mutants: "
+                    f"95% interval {100 * lo:.0f}-{100 * hi:.0f}%",
+                    flush=True,
+                )
             print(
                 f"  {r['killed']}/{r['total']} killed ({100 * (r['score'] or 0):.1f}%), "
                 f"{len(r['survived'])} survived, {len(r['no_tests'])} without tests, "
@@ -262,7 +330,8 @@ def main(argv=None) -> int:
         if f in TARGETED:
             goal = "met" if score >= TARGET_SCORE else f"NOT met (< {TARGET_SCORE:.0%})"
             worst |= score < TARGET_SCORE
-        print(f"{f:<44} {r['killed']:>6}/{r['total']:<6} {100 * score:>6.1f}%  {goal}")
+        note = f"  (a sample of {r['mutants_in_file']})" if "sampled" in r else ""
+        print(f"{f:<44} {r['killed']:>6}/{r['total']:<6} {100 * score:>6.1f}%  {goal}{note}")
     print(f"\nwrote {args.json}")
     return 0
 
