@@ -89,17 +89,20 @@ def test_the_held_out_episodes_do_not_choose_the_candidate():
     _, pol, data = bandit_batch(episodes=10, seed=3)
     cons = ConstraintSpec.make([12.0])
     cfg = DualConfig()
-    test_rows = torch.as_tensor(episode_ids(data) >= 5)
+    _, a = dual_step(pol, data, cons, cfg)
+    n_fit = a.certificate["fit_episodes"]
+    assert n_fit == int(np.floor(cfg.certificate_split * 10)) and 1 <= n_fit < 8
+    test_rows = torch.as_tensor(episode_ids(data) >= n_fit)
+    td = data.td_errors  # the certificate's advantages are recomputed from these
     altered = dataclasses.replace(
         data,
         advantages=torch.where(test_rows, -3.0 * data.advantages, data.advantages),
         cost_advantages=torch.where(
             test_rows[:, None], 5.0 + data.cost_advantages, data.cost_advantages
         ),
+        td_errors=torch.where(test_rows[:, None], -3.0 * td + 0.5, td),
     )
-    _, a = dual_step(pol, data, cons, cfg)
     _, b = dual_step(pol, altered, cons, cfg)
-    assert a.certificate["fit_episodes"] == 5
     assert a.certificate["proposal_norm"] > 0
     assert a.certificate["proposal_norm"] == b.certificate["proposal_norm"]
     assert a.kl_coef == b.kl_coef

@@ -13,12 +13,18 @@ One step of problem (1) from a batch of π_k on task τ:
    const (analytic Gaussian KL, importance-sampled linear term; this is maximising the Lagrangian
    of (1) at u* over the policy class); ``projection="likelihood"`` minimises the weighted
    negative log-likelihood −Σ_n w_n log π_θ(a_n|s_n) (the MPO/AWR M-step).
-4. **Certify** by importance sampling:
-   Û_i(θ) = Ĵ_{c_i} + h·E_ν[ρ_θ Â_{c_i}] + λ_{c_i} E_ν KL(π_θ‖π_k) must be ≤ d_i + δ_i − m_i
-   and the surrogate objective E_ν[ρ_θ Â] − λ E_ν KL must be ≥ 0;
+4. **Certify**. By default (``certification="high-confidence"``, :func:`high_confidence_step`)
+   the candidate is chosen on part of the episodes — by :func:`natural_candidate`, problem (1)
+   over the policy class in its natural-gradient model — and tested on the held-out episodes
+   by :mod:`safemeta.adaptation.certificate`, with the confidence spent over the steps (the
+   rule ``state``) and constraints; the step size is the largest multiple of the proposal
+   that passes. ``certification="plug-in"`` (:func:`certify`, the pre-issue-10 check) scores
+   it on the same batch: Û_i(θ) = Ĵ_{c_i} + h·E_ν[ρ_θ Â_{c_i}] + λ_{c_i} E_ν KL(π_θ‖π_k) must
+   be ≤ d_i + δ_i − m_i and the surrogate objective E_ν[ρ_θ Â] − λ E_ν KL must be ≥ 0;
    otherwise backtrack θ ← φ + β^j (θ − φ); if no j works, keep π_k. When π_k itself violates
-   (Ĵ_c > d + δ − m), the step is the recovery tilt and certification asks that the violated
-   surrogate costs decrease.
+   (Ĵ_c > d + δ − m), the step is a recovery step (the violated costs minimised subject to the
+   other constraints), and certification asks that the violated costs decrease while no other
+   constraint leaves its limit.
 
 The advantages are centred under the base measure (E_ν Â = E_ν Â_c = 0), so that the surrogate of
 π_k itself equals Ĵ_c exactly, as in the exact problem (E_{π_k} A^{π_k} = 0).
@@ -154,16 +160,16 @@ class DualConfig:
         0, "K of the `uniform` spending (steps per adaptation); unused by `basel`.", low=0
     )
     certificate_split: float = option(
-        0.5,
-        "Fraction of the episodes that choose the candidate (critic-free dual and projection); "
-        "the rest are held out for the safety test (high-confidence only).",
+        0.3,
+        "Fraction of the episodes (rounded down, at least 1) that choose the candidate; the "
+        "rest (at least 2) are held out for the safety test (high-confidence only).",
         low=0.0,
         high=1.0,
         low_open=True,
         high_open=True,
     )
     cost_bound_share: float = option(
-        0.5,
+        0.2,
         "Share of each step's α spent on the upper bound of J_c(π_k); the rest bounds the "
         "cost change of the candidate (high-confidence only).",
         low=0.0,
@@ -493,6 +499,34 @@ def natural_candidate(policy, data, jc, limits, cfg: DualConfig, nu, h):
     S = (B.T @ W).double().cpu().numpy()
     excess = np.asarray(jc, np.float64) - np.asarray(limits, np.float64)
     tol = 1e-10 if g.dtype == torch.float64 else 1e-6
+    need = excess > 0
+    if np.any(need) and _min_linear_kl(S, excess) > cfg.target_kl:
+        # The limits cannot all be met within the KL target. Recovery without trading one
+        # constraint for another: lower the costs that must fall (Σ of their gradients) subject
+        # to the other constraints' linearised limits, in the same trust region.
+        v_rec = -W[:, need].sum(dim=1)
+        g_rec = -B[:, need].sum(dim=1)
+        q_rec = float(g_rec @ v_rec)
+        others = ~need
+        if np.any(others) and q_rec > 0:
+            sub = solve_cpo_subproblem(
+                q_rec,
+                (B[:, others].T @ v_rec).double().cpu().numpy(),
+                S[np.ix_(others, others)],
+                excess[others],
+                cfg.target_kl,
+                degenerate_tol=tol,
+            )
+            x = sub.step(v_rec, W[:, others]).detach()
+        else:
+            x = (v_rec * math.sqrt(2.0 * cfg.target_kl / max(q_rec, 1e-300))).detach()
+        kl = float(0.5 * x @ fvp(x)) if bool(x.abs().sum() > 0) else 0.0
+        set_flat_params(new, flat_params(new) + x)
+        u = np.where(need, np.inf, 0.0)
+        lam = float(math.sqrt(max(q_rec, 1e-300) / (2.0 * cfg.target_kl)))
+        lam_c = np.full(p, cfg.cost_kl_ratio * lam)
+        violated = tuple(int(i) for i in np.flatnonzero(need))
+        return _Proposal(new, None, _NaturalSolution("recovery", u, kl, violated), lam, lam_c)
     sol = solve_cpo_subproblem(q, r, S, excess, cfg.target_kl, degenerate_tol=tol)
     x = sol.step(v, W).detach()
     kl = float(0.5 * x @ fvp(x)) if bool(x.abs().sum() > 0) else 0.0
@@ -508,6 +542,24 @@ def natural_candidate(policy, data, jc, limits, cfg: DualConfig, nu, h):
         lam = lam_star / (1.0 + cfg.cost_kl_ratio * float(u.sum()))
     lam_c = np.full(p, cfg.cost_kl_ratio * lam)
     return _Proposal(new, None, _NaturalSolution(status, u, kl, violated), float(lam), lam_c)
+
+
+def _min_linear_kl(S: np.ndarray, c: np.ndarray, bound: float = 1e8) -> float:
+    """A lower bound on min ½xᵀHx s.t. Bᵀx + c ≤ 0 (S = BᵀH⁻¹B): its dual
+    max_{0 ≤ μ ≤ bound} μᵀc − ½μᵀSμ, +∞-like when the linear limits contradict each other
+    (collinear gradients pulling apart; the unbounded dual is capped instead of overflowing)."""
+    from scipy.optimize import minimize
+
+    S = 0.5 * (np.atleast_2d(S) + np.atleast_2d(S).T)
+    c = np.atleast_1d(c)
+
+    def neg(mu):
+        smu = S @ mu
+        return -(mu @ c - 0.5 * mu @ smu), -(c - smu)
+
+    x0 = np.where(c > 0, 1.0, 0.0)
+    res = minimize(neg, x0, jac=True, method="L-BFGS-B", bounds=[(0.0, bound)] * len(c))
+    return float(max(-res.fun, 0.0))
 
 
 def _propose(
@@ -772,19 +824,24 @@ def high_confidence_step(
 
     1. Spend α_k = spent_alpha(1 − confidence, k) at step k = steps + 1; per constraint a_J =
        α_k·share/p bounds J_{c_i}(π_k) and a_Δ = α_k(1 − share)/p the candidate's cost change.
-    2. Split the E episodes: the first ⌊split·E⌋ choose the candidate, the rest (≥ 2) test it.
+    2. Split the E episodes: the first ⌊split·E⌋ choose the candidate, the rest (≥ 2) test it;
+       both use GAE(``certificate_lambda``) advantages (:func:`with_gae_lambda`).
     3. UCB_J = student_t_upper(episode costs of all E episodes, a_J) and the allowed change
        A_i = max(0, ℓ_i − UCB_J,i).
-    4. Candidate selection on the fitting episodes only: the dual and projection of problem
-       (1) with limits Ĵ_fit + Â − m, where Â predicts A from the fitting episodes and the
-       margin m (updated ``margin_iterations`` times) is the predicted shortfall of the
-       candidate's test bound: m += max(0, Δ̂_fit + inflation·t·ŝ/√n_test − Â).
+    4. Candidate selection on the fitting episodes only (by default :func:`natural_candidate`;
+       ``candidate_selection: tilt`` uses the sample dual and the projection) with limits
+       Ĵ_fit + Â − m, where Â predicts A from the fitting episodes and the margin m (updated
+       ``margin_iterations`` times, at most 3 first widths) is the predicted shortfall of the
+       candidate's test bound: m += max(0, Δ̂_fit + inflation·t·ŝ/√n_test − Â). A constraint
+       whose fitting episodes show a violation with confidence (lower bound above ℓ_i) makes
+       it a recovery step, aiming at ℓ_i.
     5. Safety test on the held-out episodes, β = min_step_scale·2^j in increasing order up to
        max_step_scale, stopping at the first failure (:func:`fixed_sequence`); each test is
        :func:`safety_test` of φ + β(θ − φ).
     6. Of the certified β, take the largest whose plug-in objective (all episodes) is ≥ 0
-       (``require_improvement``; in recovery, when some Ĵ_{c_i} > ℓ_i, the largest certified
-       β); none: π_{k+1} = π_k (``rejected``).
+       (``require_improvement``; in a recovery step the largest certified β); none:
+       π_{k+1} = π_k (``rejected``). Every candidate of the certified prefix is covered by the
+       same level, so choosing among them keeps the guarantee.
     """
     t0 = time.perf_counter()
     p = data.num_costs
@@ -825,7 +882,8 @@ def high_confidence_step(
         cadv_fit = fit.cost_advantages.detach().double().cpu().numpy()
         spread_c = np.sqrt(samples_per_ep) * (disc_fit[:, None] * cadv_fit).std(axis=0)
     q_cost = _t_quantile(a_cost, E - 1)
-    pred_cost_bound = jc_fit + cfg.width_inflation * q_cost * spread_c / np.sqrt(E)
+    # the bound on J_c(π_k) does not depend on the candidate: predicted without inflation
+    pred_cost_bound = jc_fit + q_cost * spread_c / np.sqrt(E)
     pred_allowed = allowed_change(pred_cost_bound, limits)
     # a recovery step only where the fitting episodes show a violation with confidence (their
     # lower bound above ℓ): near the limit a noisy Ĵ_c > ℓ must not trigger a retreat

@@ -76,6 +76,9 @@ def add_commands(sub, *, positive_int, nonneg_int) -> None:
     p.add_argument("--seed", type=nonneg_int, default=0, help="random seed (default 0)")
     p.add_argument("--json", default=None, metavar="FILE", help="write the result as JSON")
     p.add_argument(
+        "--markdown", default=None, metavar="FILE", help="write the table as Markdown (docs)"
+    )
+    p.add_argument(
         "--rules",
         type=_csv,
         default=list(DEFAULT_RULES),
@@ -133,8 +136,9 @@ def add_commands(sub, *, positive_int, nonneg_int) -> None:
 def cmd_verify_sampled(args: argparse.Namespace) -> int:
     import time
 
-    from safemeta._io import atomic_write_json
+    from safemeta._io import atomic_write_json, atomic_write_text
     from safemeta.experiments.verify_sampled import (
+        format_markdown,
         format_table,
         parse_sets,
         run_verify_sampled,
@@ -162,4 +166,7 @@ def cmd_verify_sampled(args: argparse.Namespace) -> int:
     if args.json:
         atomic_write_json(args.json, result)
         print(f"wrote {args.json}")
+    if args.markdown:
+        atomic_write_text(args.markdown, format_markdown(result) + "\n")
+        print(f"wrote {args.markdown}")
     return 0

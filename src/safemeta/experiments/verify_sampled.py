@@ -427,7 +427,12 @@ def run_verify_sampled(
 
         ctx = multiprocessing.get_context("spawn")
         with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-            futures = {pool.submit(_timed_job, job): job for job in jobs}
+            # the slowest rules first, so that the two queues end together
+            heavy = ("ppo-lagrangian", "focops", "dual/high-confidence")
+            order = sorted(
+                jobs, key=lambda j: (j["label"].split("@")[0] not in heavy, -j["episodes"])
+            )
+            futures = {pool.submit(_timed_job, job): job for job in order}
             for fut in concurrent.futures.as_completed(futures):
                 out, seconds = fut.result()
                 done(futures[fut], out, seconds)
@@ -537,4 +542,24 @@ def format_table(result: dict[str, Any]) -> str:
     )
     target = 1.0 - result["confidence"]
     lines.append(f"target for dual/high-confidence: acc-uns and anytime ≤ {target:.3f}")
+    return "\n".join(lines)
+
+
+def format_markdown(result: dict[str, Any], rules: dict[str, Any] | None = None) -> str:
+    """The table of :func:`format_table` as Markdown (for the docs): one row per rule and E."""
+    rows = result["rules"] if rules is None else rules
+    lines = [
+        "| rule | E | accepted unsafe | anytime unsafe | mean true gain / step | mean KL | "
+        "accepted |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for label, row in rows.items():
+        for j, e in enumerate(row["episodes"]):
+            acc = row["accepted_unsafe_fraction"][j]
+            lines.append(
+                f"| `{label}` | {e} | {'–' if acc is None else f'{acc:.3f}'} | "
+                f"{row['anytime_unsafe_fraction'][j]:.3f} | "
+                f"{row['mean_true_improvement'][j]:.4f} | {row['mean_kl'][j]:.4f} | "
+                f"{row['accepted_fraction'][j]:.2f} |"
+            )
     return "\n".join(lines)
