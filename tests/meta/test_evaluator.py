@@ -241,3 +241,81 @@ def test_without_an_evaluation_sampler_the_few_shot_batch_is_measured(bandit):
         batch = [b for c, _, _, b in fs.record if c == step][i]
         assert torch.equal(data.actions, batch.actions.reshape(-1, 1))
         assert estimate(batch).num_episodes == data.num_episodes
+
+
+def test_bookkeeping_of_the_result(bandit):
+    learner = ScriptedLearner(_policy(), SCRIPT)
+    family = bandit.family((0.7,))
+    tasks = bandit.tasks(0.0, 0.5, 1.0)
+    seen = []
+    result = meta_test(
+        learner,
+        family,
+        tasks,
+        steps=2,
+        explore_episodes=4,
+        eval_episodes=30,
+        seed=0,
+        sampler=bandit.Sampler(30, _reward, _cost, seed=1),
+        few_shot_sampler=bandit.Sampler(4, _reward, _cost, seed=2),
+        progress=lambda k, entry: seen.append((k, entry)),
+    )
+    assert [k for k, _ in seen] == [0, 1, 2]
+    assert [e for _, e in seen] == result["steps"]
+    assert result["algo"] == "scripted" and result["tasks"] == ["t0", "t1", "t2"]
+    assert result["sampling_seconds"] > 0 and result["adaptation_seconds"] > 0
+    assert result["explore_episodes"] == 4 and result["eval_episodes"] == 30
+    assert result["sampler_backend"] == "bandit" and "margin" not in result
+
+
+def test_owned_samplers_are_the_documented_ones():
+    """Without samplers given, the evaluation runs on a sampler of ``eval_episodes`` seeded
+    ``seed`` and the few-shot batches on one of ``explore_episodes`` seeded
+    ``int_seed(seed, "few-shot")``: the same result as passing those samplers."""
+    from safemeta import tasks as task_api
+    from safemeta.rollouts.sampler import Sampler
+    from safemeta.seeding import int_seed
+
+    family = task_api.make("point-circle", horizon=15)
+    obs_dim, act_dim = family.obs_dim, family.act_dim
+    policy = GaussianMLPPolicy(obs_dim, act_dim, hidden_sizes=(8,), seed=0)
+    tasks = family.sample_test(2, seed=0)
+    kw = dict(steps=2, explore_episodes=3, eval_episodes=5, seed=11)
+    owned = meta_test(ScriptedLearner(policy, SCRIPT), family, tasks, **kw)
+    with Sampler(family, 5, seed=11) as ev, Sampler(family, 3, seed=int_seed(11, "few-shot")) as fs:
+        given = meta_test(
+            ScriptedLearner(policy, SCRIPT), family, tasks, sampler=ev, few_shot_sampler=fs, **kw
+        )
+        assert ev.calls == 3 and fs.calls == 2
+    strip = {"sampling_seconds", "adaptation_seconds"}
+    assert {k: v for k, v in owned.items() if k not in strip} == {
+        k: v for k, v in given.items() if k not in strip
+    }
+
+
+def test_a_large_calibrated_margin_is_reported_with_its_miss_rate(bandit, capsys):
+    family = bandit.family((1.0,))
+    learner = SafeMetaDual(
+        family,
+        _policy(),
+        bandit.Sampler(20, _reward, _cost),
+        {"coef_mode": "calibrated"},
+        MetaConfig(calibration_miss_rate=0.1),
+    )
+    learner.observe(
+        [_Info("accepted", "ok", 0.0, np.array([0.0]))] * 20, np.full((20, 1), 0.6)
+    )  # every gap 0.6 > d/2
+    result = meta_test(
+        learner,
+        family,
+        bandit.tasks(-1.0),
+        steps=1,
+        explore_episodes=5,
+        eval_episodes=5,
+        seed=0,
+        sampler=bandit.Sampler(5, _reward, _cost, seed=1),
+        few_shot_sampler=bandit.Sampler(5, _reward, _cost, seed=2),
+    )
+    assert result["margin"] == [pytest.approx(0.6)]
+    assert any("(now 0.1)" in w for w in result["warnings"])
+    assert "calibrated margin of cost 0 is 0.6" in capsys.readouterr().err
