@@ -217,6 +217,35 @@ def test_process_sampler_state_resumes_on_another_backend():
         proc.close()
 
 
+def test_shared_sampler_runs_on_the_same_workers_with_its_own_seed_and_episodes():
+    fam = T.make("car-circle-hazard", horizon=20)
+    tasks = fam.sample_train(3, seed=6)
+    pols = policies(fam, 3, seed=1)
+    proc = make_sampler(fam, 2, seed=4, backend="process", workers=2)
+    try:
+        shared = proc.share(3, seed=8)
+        assert shared.backend == "process" and shared.episodes_per_task == 3
+        own_local, shared_local = Sampler(fam, 2, seed=4), Sampler(fam, 3, seed=8)
+        pids = proc.worker_pids()
+        for _ in range(2):  # interleaved: each finds its own environments again
+            assert_same(own_local.sample(tasks, pols), proc.sample(tasks, pols))
+            assert_same(shared_local.sample(tasks, pols[0]), shared.sample(tasks, pols[0]))
+        assert shared.state_dict() == {"seed": 8, "calls": 2} == shared_local.state_dict()
+        assert proc.worker_pids() == pids  # no new worker processes
+        shared.close()  # leaves the workers running
+        assert_same(own_local.sample(tasks, pols), proc.sample(tasks, pols))
+        again = proc.share(3, seed=8)
+    finally:
+        proc.close()
+    with pytest.raises(UserError, match="closed"):
+        again.sample(tasks, pols[0])
+    local = Sampler(fam, 2, seed=4)
+    assert isinstance(local.share(3, seed=8), Sampler)
+    assert_same(
+        local.share(3, seed=8).sample(tasks, pols), Sampler(fam, 3, seed=8).sample(tasks, pols)
+    )
+
+
 def test_process_worker_killed_between_calls_is_replaced():
     fam = T.make("point-circle", horizon=15)
     tasks = fam.sample_train(4, seed=1)

@@ -19,6 +19,7 @@ def test_exponents_recover_power_laws_exactly(b_tasks, b_eps):
     points = {
         f"K={K},E={E}": {
             "iteration_seconds": c * K**b_tasks * E**b_eps,
+            "cpu_seconds": 0.7 * c * K**b_eps * E**b_tasks,  # exponents swapped
             "peak_rss_mb": 100.0 + K,
             "peak_increase_mb": 2.0 * K**0.5 * E,
         }
@@ -30,9 +31,11 @@ def test_exponents_recover_power_laws_exactly(b_tasks, b_eps):
         assert out["exponent_tasks"][str(E)] == pytest.approx(b_tasks, abs=1e-9)
         assert out["exponent_tasks_endpoints"][str(E)] == pytest.approx(b_tasks, abs=1e-9)
         assert out["memory_exponent_tasks"][str(E)] == pytest.approx(0.5, abs=1e-9)
+        assert out["cpu_exponent_tasks"][str(E)] == pytest.approx(b_eps, abs=1e-9)
         assert out["seconds"][str(E)]["10"] == pytest.approx(c * 10**b_tasks * E**b_eps)
     for K in bs.META_TASK_COUNTS:
         assert out["exponent_episodes"][str(K)] == pytest.approx(b_eps, abs=1e-9)
+        assert out["cpu_exponent_episodes"][str(K)] == pytest.approx(b_tasks, abs=1e-9)
     if b_tasks == b_eps:  # t ∝ (K·E)^b
         assert out["exponent_tasks_x_episodes"] == pytest.approx(b_tasks, abs=1e-9)
 
@@ -58,6 +61,7 @@ def test_a_grid_point_measures_time_and_peak_memory():
     assert out["agent_steps_per_batch"] == 2 * 3 * 20
     assert len(out["iteration_seconds_all"]) == 2 and out["iteration_seconds"] > 0
     assert out["parts"]["sampling_seconds"] > 0 and out["parts"]["adaptation_seconds"] > 0
+    assert 0 < out["cpu_seconds"] and out["parts"]["workers_cpu_seconds"] == 0
     assert out["peak_rss_mb"] >= out["rss_before_mb"] > 0
     assert -1.0 <= out["peak_increase_mb"] <= out["peak_rss_mb"]  # per iteration, the largest
     assert "workers_peak_rss_mb" not in out
@@ -69,6 +73,8 @@ def test_a_grid_point_on_the_process_backend_in_its_own_process():
     assert "error" not in out, out
     assert out["backend"] == "process" and out["iteration_seconds"] > 0
     assert out["workers_peak_rss_mb"] > 0  # the two workers' peaks
+    assert out["parts"]["workers_cpu_seconds"] > 0  # the workers' CPU time is counted
+    assert out["cpu_seconds"] >= out["parts"]["workers_cpu_seconds"]
 
 
 def test_meta_iteration_table_formats_every_point():

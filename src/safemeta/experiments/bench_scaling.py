@@ -30,10 +30,13 @@ per iteration K ∈ (10, 30, 100) and the episodes per task E ∈ (10, 40), on t
   ``process`` ``workers_peak_rss_mb`` (the sum of the workers' peaks: an upper bound of their
   simultaneous use); every point runs in a fresh Python process, so that one point's memory
   does not carry into the next;
+  ``cpu_seconds``: the CPU time of the iteration (the training process and, for ``process``,
+  its workers), which other programs on the machine change much less than the wall time;
 - ``backends[b].exponent_tasks[E]``: the least-squares slope b of log(seconds) against log(K)
   over K = 10, 30, 100 (time ∝ K^b), and ``exponent_tasks_endpoints[E]`` = log(t₁₀₀/t₁₀)/log 10;
   ``exponent_episodes[K]`` = log(t_{E=40}/t_{E=10})/log 4; ``exponent_tasks_x_episodes``: the
-  slope against log(K·E) over all six points; the same for the peak memory increase
+  slope against log(K·E) over all six points; the same for the CPU time
+  (``cpu_exponent_tasks``, ``cpu_exponent_episodes``) and the peak memory increase
   (``memory_exponent_tasks``);
 - ``target``: the issue's "time per meta-iteration grows at most linearly: exponent ≤ 1.05 from
   10 to 100 tasks", checked on every (back-end, E).
@@ -184,6 +187,16 @@ def _rss_mb(pid: int | str = "self", field: str = "VmRSS") -> float:
     return float("nan")
 
 
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far (Linux ``/proc/<pid>/stat``)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
 def _reset_peak(pid: int | str = "self") -> bool:
     """Reset the peak resident memory (``VmHWM``) of a process to its current value."""
     try:
@@ -228,11 +241,16 @@ def meta_iteration_point(spec: dict[str, Any]) -> dict[str, Any]:
             tasks = family.sample_train(spec["K"], seed=10_000 + r)
             rss0 = _rss_mb()
             reset = _reset_peak() and all(_reset_peak(p) for p in pids)
+            cpu0, wcpu0 = time.process_time(), sum(_cpu_seconds(p) for p in pids)
             m = learner.iteration(tasks, r + 1)
+            cpu, wcpu = time.process_time() - cpu0, sum(_cpu_seconds(p) for p in pids) - wcpu0
             peak = _rss_mb(field="VmHWM") if reset else float("nan")
             if r < 0:
                 continue
             rows.append({k: float(v) for k, v in m.items() if k.endswith("_seconds")})
+            rows[-1]["cpu_seconds"] = cpu + wcpu
+            rows[-1]["driver_cpu_seconds"] = cpu
+            rows[-1]["workers_cpu_seconds"] = wcpu
             branches.append(m.get("branch"))
             peaks.append(peak)
             before.append(rss0)
@@ -249,6 +267,7 @@ def meta_iteration_point(spec: dict[str, Any]) -> dict[str, Any]:
         "horizon": int(family.horizon),
         "agent_steps_per_batch": int(spec["K"] * spec["E"] * family.horizon),
         "iteration_seconds": med.get("iteration_seconds", float("nan")),
+        "cpu_seconds": med.get("cpu_seconds", float("nan")),
         "parts": med,
         "iteration_seconds_all": [row.get("iteration_seconds") for row in rows],
         "branches": branches,
@@ -313,6 +332,16 @@ def _exponents(points: dict[str, dict[str, Any]]) -> dict[str, Any]:
         "exponent_tasks_x_episodes": _slope(
             [K * E for E in es for K in ks], [get(K, E) for E in es for K in ks]
         ),
+        "cpu_seconds": {str(E): {str(K): get(K, E, "cpu_seconds") for K in ks} for E in es},
+        "cpu_exponent_tasks": {
+            str(E): _slope(ks, [get(K, E, "cpu_seconds") for K in ks]) for E in es
+        },
+        "cpu_exponent_episodes": {
+            str(K): _slope(
+                (es[0], es[-1]), (get(K, es[0], "cpu_seconds"), get(K, es[-1], "cpu_seconds"))
+            )
+            for K in ks
+        },
         "memory_exponent_tasks": {
             str(E): _slope(ks, [get(K, E, "peak_increase_mb") for K in ks]) for E in es
         },
@@ -352,12 +381,18 @@ def bench_meta_iterations(
         for E, v in entry["exponent_tasks"].items()
     ]
     finite = [v for _, _, v in worst if v == v]
+    cpu = [v for entry in out["backends"].values() for v in entry["cpu_exponent_tasks"].values()]
+    cpu_finite = [v for v in cpu if v == v]
     out["target"] = {
         "what": f"time per meta-iteration ∝ K^b with b <= {EXPONENT_TARGET} from K = 10 to 100 "
         "(least-squares over K = 10, 30, 100), every back-end and E",
         "exponents": {f"{b},E={E}": v for b, E, v in worst},
         "max_exponent": max(finite) if finite else float("nan"),
         "met": bool(finite) and len(finite) == len(worst) and max(finite) <= EXPONENT_TARGET,
+        "max_cpu_exponent": max(cpu_finite) if cpu_finite else float("nan"),
+        "met_on_cpu_time": bool(cpu_finite)
+        and len(cpu_finite) == len(cpu)
+        and max(cpu_finite) <= EXPONENT_TARGET,
     }
     return out
 
@@ -460,7 +495,7 @@ def format_meta_iteration_table(meta: dict[str, Any]) -> str:
         f"(median of {st['repeats']}) / peak resident MiB",
         f"{'backend':<8} {'E':>3} "
         + " ".join(f"{'K=' + str(k):>16}" for k in st["task_counts"])
-        + f" {'exponent K':>10} {'endpoints':>9}",
+        + f" {'exponent K':>10} {'endpoints':>9} {'CPU exp K':>9}",
     ]
     for backend, entry in meta["backends"].items():
         for E in st["episodes"]:
@@ -471,11 +506,15 @@ def format_meta_iteration_table(meta: dict[str, Any]) -> str:
                 cells.append(f"{'error':>16}" if sec is None else f"{sec:>8.2f} / {mem:>5.0f}")
             b = entry["exponent_tasks"][str(E)]
             b2 = entry["exponent_tasks_endpoints"][str(E)]
-            lines.append(f"{backend:<8} {E:>3} " + " ".join(cells) + f" {b:>10.3f} {b2:>9.3f}")
+            b3 = entry.get("cpu_exponent_tasks", {}).get(str(E), float("nan"))
+            lines.append(
+                f"{backend:<8} {E:>3} " + " ".join(cells) + f" {b:>10.3f} {b2:>9.3f} {b3:>9.3f}"
+            )
     t = meta["target"]
+    cpu_max = t.get("max_cpu_exponent", float("nan"))
     lines.append(
         f"target exponent <= {EXPONENT_TARGET}: {'met' if t['met'] else 'NOT met'} "
-        f"(max {t['max_exponent']:.3f})"
+        f"(max {t['max_exponent']:.3f}; on CPU time: max {cpu_max:.3f})"
     )
     return "\n".join(lines)
 

@@ -180,7 +180,8 @@ def meta_test(
     ``few_shot_sampler`` (``explore_episodes`` per task; left open), or else samplers of
     ``backend`` (``local``, ``process`` or ``ray``; ``workers``, ``address`` as in
     :func:`~safemeta.rollouts.backends.make_sampler`) with seeds ``seed`` (evaluation) and
-    ``int_seed(seed, "few-shot")``, closed at the end. Every back-end gives the same batches for
+    ``int_seed(seed, "few-shot")``, closed at the end (the few-shot sampler runs on the
+    evaluation sampler's workers: ``sampler.share``). Every back-end gives the same batches for
     the same seed, hence the same result (timings aside).
     """
     from safemeta.meta.safety_warnings import emit, meta_test_warnings
@@ -204,15 +205,19 @@ def meta_test(
             )
             owned.append(sampler)
         if few_shot_sampler is None:
-            few_shot_sampler = make_sampler(
-                family,
-                explore_episodes,
-                seed=int_seed(seed, "few-shot"),
-                backend=backend,
-                workers=workers,
-                address=address,
-            )
-            owned.append(few_shot_sampler)
+            few_seed = int_seed(seed, "few-shot")
+            if hasattr(sampler, "share"):  # on the same workers: no second pool to start
+                few_shot_sampler = sampler.share(explore_episodes, seed=few_seed)
+            else:
+                few_shot_sampler = make_sampler(
+                    family,
+                    explore_episodes,
+                    seed=few_seed,
+                    backend=backend,
+                    workers=workers,
+                    address=address,
+                )
+            owned.insert(0, few_shot_sampler)  # closed before a sampler it may share
         result = _meta_test(
             learner,
             family,

@@ -196,6 +196,17 @@ class Sampler:
         """Close the cached environments."""
         self._envs.close()
 
+    def share(self, episodes_per_task: int, seed: int = 0) -> Sampler:
+        """Another sampler of this back-end with its own E, seed and call counter (for the
+        process and Ray back-ends: on the same workers). Here: a new local sampler."""
+        return Sampler(
+            self.family,
+            episodes_per_task,
+            seed,
+            env_cache_size=self._envs.size,
+            torch_threads=self.torch_threads,
+        )
+
     def __enter__(self) -> Sampler:
         return self
 

@@ -40,6 +40,7 @@ losing a node; :meth:`DistributedSampler._live_workers`) and still return the sa
 
 from __future__ import annotations
 
+import collections
 import io
 import os
 import pickle
@@ -129,8 +130,13 @@ class RolloutWorker:
 
     Args:
         family: the task family (a copy, unpickled in the worker).
-        episodes_per_task: E.
-        sampler_seed: the driver sampler's seed (gives the environments' construction seeds).
+        episodes_per_task: E, unless a request names its own (``episodes_per_task``).
+        sampler_seed: the driver sampler's seed (gives the environments' construction seeds),
+            unless a request names its own ``make_seed``: samplers that share the workers
+            (:meth:`DistributedSampler.share`) send theirs.
+
+    The environments of the last two calls are kept (the two sample calls of a meta-iteration,
+    or the two samplers of a meta-test, then find theirs again); older ones are closed.
     """
 
     def __init__(self, family, episodes_per_task: int, sampler_seed: int):
@@ -143,31 +149,38 @@ class RolloutWorker:
             f"cost{i}" for i in range(self.num_costs)
         )
         self._envs: dict[Any, Any] = {}
+        self._recent: collections.deque = collections.deque(maxlen=2)  # keys of recent calls
         self.pid = os.getpid()
 
-    def _env(self, position: int, task):
-        """The environment of ``task`` at call position ``position`` (cached while in use)."""
+    def _env(self, position: int, task, E: int, make_seed: int):
+        """The environment of ``task`` at call position ``position`` with E copies, built with
+        ``make_seed`` (cached while in use)."""
         try:
-            key = (position, task)
+            key = (position, task, E, make_seed)
             hash(key)
         except TypeError:
-            key = (position, id(task))
+            key = (position, id(task), E, make_seed)
         env = self._envs.get(key)
         if env is None:
-            env = self.family.make_env(task, self.E, int_seed(self.make_seed, "task", position))
-            if env.num_envs != self.E:
+            env = self.family.make_env(task, E, int_seed(make_seed, "task", position))
+            if env.num_envs != E:
                 raise ValueError(
-                    f"make_env built {env.num_envs} copies for task {position}, expected {self.E}"
+                    f"make_env built {env.num_envs} copies for task {position}, expected {E}"
                 )
             self._envs[key] = env
         return key, env
 
     def _evict(self, keep: set) -> None:
+        """Close the environments of neither this call (``keep``) nor the previous one."""
+        self._recent.append(set(keep))
+        keep = set().union(*self._recent)
         for key in [k for k in self._envs if k not in keep]:
             self._envs.pop(key).close()
 
     def close(self) -> None:
-        self._evict(set())
+        self._recent.clear()
+        for key in list(self._envs):
+            self._envs.pop(key).close()
 
     def run(self, request: dict[str, Any], policies: Sequence[Any]) -> dict[str, Any]:
         """One part of a call; ``request`` as built by :meth:`DistributedSampler._requests`.
@@ -185,7 +198,9 @@ class RolloutWorker:
         a, b, K = int(req["a"]), int(req["b"]), int(req["num_tasks"])
         tasks, ids = list(req["tasks"]), list(req["task_ids"])
         call_seed, deterministic = int(req["call_seed"]), bool(req["deterministic"])
-        E, T, p = self.E, self.horizon, self.num_costs
+        E = int(req.get("episodes_per_task", self.E))
+        make_seed = int(req.get("make_seed", self.make_seed))
+        T, p = self.horizon, self.num_costs
         fam = self.family
         obs_dim, act_dim = int(fam.obs_dim), int(fam.act_dim)
         N, r0, r1 = K * E, a * E, b * E
@@ -196,7 +211,7 @@ class RolloutWorker:
 
         keys, envs = [], []
         for pos, task in zip(range(a, b), tasks):
-            key, env = self._env(pos, task)
+            key, env = self._env(pos, task, E, make_seed)
             keys.append(key)
             envs.append(env)
         self._evict(set(keys))
@@ -365,6 +380,13 @@ class DistributedSampler(Sampler):
             self._closed = True
             self._shutdown()
 
+    def share(self, episodes_per_task: int, seed: int = 0) -> SharedSampler:
+        """Another sampler (its own E, seed and call counter) on **these** workers: its batches
+        equal those of a separate sampler made with the same arguments, without starting more
+        workers (the meta-test's few-shot and evaluation samplers share one pool). Close it
+        before or with this one; closing it leaves the workers running."""
+        return SharedSampler(self, episodes_per_task, seed)
+
     def __del__(self):  # pragma: no cover - best effort at interpreter exit
         try:
             self.close()
@@ -423,6 +445,8 @@ class DistributedSampler(Sampler):
                 "call_seed": call_seed,
                 "deterministic": bool(deterministic),
                 "policy_index": index,
+                "episodes_per_task": E,
+                "make_seed": int_seed(self.seed, "make_batch_env"),
             }
             for a, b in split_tasks(K, self._live_workers())
         ]
@@ -494,6 +518,32 @@ class DistributedSampler(Sampler):
             for t in range(first, last + 1):
                 forward(stacked, groups, obs_buf[t], noise[t], act_buf[t], logp_buf[t], K, E)
         return act_buf, logp_buf
+
+
+class SharedSampler(DistributedSampler):
+    """A sampler on the workers of another one (see :meth:`DistributedSampler.share`)."""
+
+    def __init__(self, owner: DistributedSampler, episodes_per_task: int, seed: int = 0):
+        super().__init__(owner.family, episodes_per_task, seed, workers=owner.workers)
+        self.owner = owner
+        self.backend = owner.backend
+
+    def _check_owner(self) -> None:
+        if self.owner._closed:
+            raise UserError(
+                "the sampler whose workers this one shares is closed; share a running one"
+            )
+
+    def _live_workers(self) -> int:
+        self._check_owner()
+        return self.owner._live_workers()
+
+    def _run_parts(self, requests: list[dict[str, Any]], policies: bytes) -> list[Any]:
+        self._check_owner()
+        return self.owner._run_parts(requests, policies)
+
+    def _shutdown(self) -> None:
+        pass  # the workers are the owner's
 
 
 _FIELDS = ("obs", "actions", "log_probs", "rewards", "costs", "mask")

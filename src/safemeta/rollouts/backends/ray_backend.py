@@ -252,20 +252,21 @@ class RaySampler(DistributedSampler):
                 ray.kill(self._actors[w], no_restart=True)
             except Exception:  # noqa: BLE001 - already gone
                 pass
-        survivors = [a for i, a in enumerate(self._actors) if i not in dead_slots]
+        pool = [a for i, a in enumerate(self._actors) if i not in dead_slots]  # live actors
         retries = []
         lost = set()
         for n, (w, exc) in enumerate(failed):
             req = requests[w]
             part = (req["a"], req["b"])
-            actor = self._replacement(len(survivors) + len(retries) - len(lost))
+            actor = self._replacement(len(pool))
             if actor is not None:
                 self._worker_died(w, f"(Ray actor) died ({type(exc).__name__})", part, req["tasks"])
                 self._actors[w] = actor
+                pool.append(actor)
                 self.restarts += 1
-            elif survivors:
-                actor = survivors[n % len(survivors)]
-                self._worker_lost(w, exc, part, req["tasks"], len(survivors))
+            elif pool:
+                actor = pool[n % len(pool)]
+                self._worker_lost(w, exc, part, req["tasks"], len(pool))
                 lost.add(w)
             else:
                 raise WorkerError(
