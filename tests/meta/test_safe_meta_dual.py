@@ -379,3 +379,25 @@ def test_conformal_bound_is_between_the_mean_and_a_wide_max(bandit):
     # a new task exceeds the bound computed on the last batch about ≤ 5% of the time
     assert np.mean(fresh > last.mean() + q[0]) <= 0.05 + 0.02
     assert q[0] < np.max(np.concatenate(costs_seen)[:, 0]) - 0.5
+
+
+def test_leave_one_out_residuals_are_per_constraint_and_uncalibrated_steps_are_empty(bandit):
+    learner = _learner(
+        bandit,
+        bandit.Sampler(10, _reward(), _cost()),
+        thresholds=(1.0, 5.0),
+        violation_rule="conformal",
+    )
+    c = np.array([[0.1, 3.0], [0.2, 1.0], [0.6, 2.0]])
+    rule, q = learner._meta_rule(c)
+    loo = np.array([[(0.2 + 0.6) / 2, 1.5], [(0.1 + 0.6) / 2, 2.5], [(0.1 + 0.2) / 2, 2.0]])
+    assert np.allclose(learner.meta_calibrator.gaps, c - loo)
+    assert rule == "any" and np.array_equal(q, [0.0, 0.0])  # 3 residuals: not calibrated yet
+    # the info of a step not taken (infinite calibrated margin): no move, Ĵ_c as prediction
+    from safemeta.meta.safe_meta_dual import UncalibratedStep
+
+    data = estimate(bandit.Sampler(10, _reward(), _cost()).sample(bandit.tasks(0.5), _policy())[0])
+    info = UncalibratedStep.of(data)
+    assert info.kl == 0.0 and info.certification == "rejected" and info.status == "uncalibrated"
+    assert np.allclose(info.predicted_costs, data.cost_returns.numpy())
+    assert info.as_dict()["predicted_costs"] == pytest.approx(data.cost_returns.tolist())
