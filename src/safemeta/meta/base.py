@@ -32,18 +32,20 @@ class MetaConfig:
     cg_damping: float = option(0.1, "Damping of the Fisher-vector products.", low=0.0)
     line_search_steps: int = option(10, "Backtracking steps of the TRPO line search.", low=0)
     violation_rule: str = option(
-        "conformal",
-        "When the meta-policy counts as violating (Algorithm 2's switch): `conformal` (the "
-        "split-conformal upper bound of a new task's Ĵ_c, the mean over the iteration's tasks "
-        "plus the quantile of leave-one-out task residuals, above its limit; `any` while too "
-        "few residuals are known), `any` training task's Ĵ_c above its limit, or the `mean` "
-        "over tasks.",
-        choices=("conformal", "any", "mean"),
+        "any",
+        "When the meta-policy counts as violating (Algorithm 2's switch): `any` training task's "
+        "Ĵ_c above its limit, the `mean` over tasks, or `conformal` (the split-conformal upper "
+        "bound of a new task's Ĵ_c, the mean over the iteration's tasks plus the quantile of "
+        "leave-one-out task residuals, above its limit; `any` while too few residuals are "
+        "known). `any` is the default by measurement: `conformal` let held-out tasks exceed d "
+        "(see docs/limits.md).",
+        choices=("any", "mean", "conformal"),
     )
     meta_cost_margin: float = option(
-        0.0,
-        "Extra slack: the meta-policy is kept below (1 − margin)·d on training tasks (0 by "
-        "measurement: the `conformal` switch already keeps π_0 safe on held-out tasks).",
+        0.3,
+        "The meta-policy is kept below (1 − margin)·d on training tasks, so that it stays safe "
+        "on held-out tasks (π_0 of the anytime-safety claim). 0.3 by measurement: with 0 (and "
+        "the `conformal` switch) held-out tasks exceeded d at step 0.",
         low=0.0,
         high=1.0,
         high_open=True,
