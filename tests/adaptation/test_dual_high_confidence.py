@@ -282,3 +282,29 @@ def test_natural_candidate_meets_its_linearised_constraint_at_the_kl_target(room
         assert change == pytest.approx(room, rel=0.2, abs=0.02)
     else:
         assert prop.solution.status == "unconstrained" and change <= room
+
+
+def test_the_safety_test_uses_the_held_out_episodes_only():
+    """The accepted step's change bound is the t-bound of its terms on the held-out episodes
+    (recomputed here); computed on all episodes (in-sample) it would differ."""
+    from safemeta.adaptation.base import horizon_factor
+    from safemeta.adaptation.certificate import student_t_upper
+    from safemeta.adaptation.dual import with_gae_lambda
+
+    fam = ContextBanditTasks(horizon=10, slack=(0.2, 0.2))
+    _, pol, data = bandit_batch(episodes=30, seed=4, family=fam)
+    cfg = DualConfig()
+    new, info = dual_step(pol, data, ConstraintSpec.make(fam.thresholds), cfg)
+    assert info.certification != "rejected"
+    cert = info.certificate
+    d = with_gae_lambda(data, cfg.certificate_lambda)
+    ids = episode_ids(d)
+    test = subset_episodes(d, np.arange(cert["fit_episodes"], 30), ids)
+    a_change = cert["alpha"] * (1 - cfg.cost_bound_share)
+    h = horizon_factor(d)
+    with torch.no_grad():
+        held_out = change_terms(new, test, info.cost_kl_coef, h, pol(test.obs))
+        in_sample = change_terms(new, d, info.cost_kl_coef, h, pol(d.obs))
+    np.testing.assert_allclose(cert["change_bound"], student_t_upper(held_out, a_change))
+    assert not np.allclose(cert["change_bound"], student_t_upper(in_sample, a_change))
+    assert np.all(cert["change_bound"] <= cert["allowed"])

@@ -25,7 +25,9 @@ def cost_estimate_option():
     """Config field: how Ĵ_c(π_k) is estimated from the batch (see :func:`cost_estimate`)."""
     return option(
         "mean",
-        "Ĵ_c(π_k): `mean` over episodes or `ucb` (one-sided upper confidence bound).",
+        "Ĵ_c(π_k): `mean` over episodes or `ucb` (one-sided upper confidence bound). Rule "
+        "`dual` uses it with `certification: plug-in` only (the high-confidence test makes its "
+        "own bounds).",
         choices=("mean", "ucb"),
     )
 

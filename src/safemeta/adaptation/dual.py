@@ -74,10 +74,12 @@ class DualConfig:
     """Hyperparameters of the ``dual`` adaptation step (problem (1), method.md §2.3)."""
 
     coef_mode: str = option(
-        "calibrated",
+        "tuned",
         "How λ, λ_c are set: `tuned` (λ = λ_c chosen per step so the KL ≈ target_kl, the "
-        "paper's rule), `calibrated` (tuned, plus constraints tightened by the calibrated "
-        "margin m), `fixed` (kl_coef and cost_kl_coef as given, e.g. certified bounds).",
+        "paper's rule; the default since the high-confidence certificate: on point-circle the "
+        "calibrated margin on top of it rejected most steps), `calibrated` (tuned, plus "
+        "constraints tightened by the calibrated margin m), `fixed` (kl_coef and "
+        "cost_kl_coef as given, e.g. certified bounds).",
         choices=("tuned", "calibrated", "fixed"),
     )
     kl_coef: float = option(
