@@ -233,6 +233,12 @@ def run_file(file: str, max_children: int, keep: bool, sample: int = 0, seed: in
             stderr=subprocess.STDOUT,
         )
     res = _results(work, file)
+    if (
+        "error" not in res
+        and proc.returncode != 0
+        and "failed to collect stats" in log.read_text(encoding="utf-8", errors="replace")
+    ):
+        res = {"error": "mutmut's clean run failed: a selected test fails on the unmutated code"}
     if sample and "error" not in res:
         # counts over the sampled mutants only, with a 95% interval for the whole file
         meta = json.loads((work / "mutants" / (file + ".meta")).read_text())["exit_code_by_key"]
