@@ -24,8 +24,16 @@ import sys
 import time
 
 
-def _group(filename: str, rule_module: str) -> str:
+def _group(filename: str, name: str, rule_module: str) -> str:
     f = filename.replace("\\", "/")
+    if f == "~":  # a built-in: named by what it is a method of
+        if "run_backward" in name or "autograd" in name:
+            return "torch autograd"
+        if "torch" in name:
+            return "torch (ops, modules)"
+        if "numpy" in name:
+            return "numpy / scipy"
+        return "other (builtins, python)"
     if rule_module and f.endswith(rule_module):
         return "rule (" + rule_module.rsplit("/", 1)[-1] + ")"
     if "/safemeta/adaptation/" in f:
@@ -60,6 +68,7 @@ def profile(tasks: str, rule: str, repeats: int, top: int = 25) -> dict:
         t0 = time.perf_counter()
         batches = sampler.sample(test_tasks, policy)
         sampling = time.perf_counter() - t0
+    estimate(batches[0])  # warm-up (lazy imports)
     t0 = time.perf_counter()
     datas = [estimate(b) for b in batches]
     estimation = time.perf_counter() - t0
@@ -89,7 +98,7 @@ def profile(tasks: str, rule: str, repeats: int, top: int = 25) -> dict:
     groups: dict[str, float] = {}
     rows = []
     for (filename, line, name), (_, ncalls, own, cum, _) in stats.stats.items():
-        g = _group(filename, rule_module)
+        g = _group(filename, name, rule_module)
         groups[g] = groups.get(g, 0.0) + own
         rows.append(
             {

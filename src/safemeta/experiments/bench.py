@@ -33,6 +33,7 @@ def _machine() -> dict[str, Any]:
         "machine": platform.machine(),
         "cpus": os.cpu_count(),
         "numpy": np.__version__,
+        "load_average_before": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
     }
     try:
         import torch
