@@ -22,7 +22,6 @@ from safemeta.adaptation.dual import (
     episode_ids,
     subset_episodes,
 )
-from safemeta.errors import UserError
 from safemeta.experiments.verify_sampled import bandit_problem, run_rule, start_policy
 from safemeta.policies.gaussian import GaussianMLPPolicy, gaussian_kl
 from safemeta.rollouts import Sampler, estimate
@@ -128,10 +127,13 @@ def test_the_confidence_is_spent_over_the_steps(steps):
         assert info.certification == "rejected"
 
 
-def test_too_few_episodes_is_a_user_error():
+def test_too_few_episodes_rejects_the_step_and_says_why():
     _, pol, data = bandit_batch(episodes=2)
-    with pytest.raises(UserError, match="at least 3 episodes"):
-        dual_step(pol, data, ConstraintSpec.make([12.0]), DualConfig())
+    with pytest.warns(UserWarning, match="at least 3 episodes"):
+        new, info = dual_step(pol, data, ConstraintSpec.make([12.0]), DualConfig(), DualState(2))
+    assert info.certification == "rejected" and info.status == "too-few-episodes"
+    assert info.state == DualState(3) and "plug-in" in info.certificate["reason"]
+    assert torch.equal(new.mean_head.bias, pol.mean_head.bias) and new is not pol
 
 
 def test_plug_in_carries_the_state_too():

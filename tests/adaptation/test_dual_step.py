@@ -57,7 +57,8 @@ def test_step_respects_binding_constraint():
     # The constraint allows the cost to rise by 0.02 at most (h = 1, cost slope 1).
     data = bandit_data(pol, cost_return=1.0)
     cons = ConstraintSpec.make([1.02])
-    new, info = dual_step(pol, data, cons, DualConfig())
+    # the tilt and its plug-in check (the high-confidence step is tested on its own file)
+    new, info = dual_step(pol, data, cons, DualConfig(certification="plug-in"))
     assert info.status == "ok" and info.multipliers[0] > 0
     assert np.all(info.predicted_costs <= cons.limits + 1e-9)
     # The certified prediction is close to the analytic surrogate: J_c + E[shift] + λ_c KL.

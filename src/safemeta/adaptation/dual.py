@@ -534,7 +534,8 @@ def natural_candidate(policy, data, jc, limits, cfg: DualConfig, nu, h):
     kl = float(0.5 * x @ fvp(x)) if bool(x.abs().sum() > 0) else 0.0
     set_flat_params(new, flat_params(new) + x)
     lam_star = sol.kl_multiplier if math.isfinite(sol.kl_multiplier) else 1e6
-    u = np.asarray(sol.multipliers, dtype=np.float64)
+    # reported as multipliers u ≥ 0 (a degenerate "vertex" solution has face coefficients)
+    u = np.maximum(np.asarray(sol.multipliers, dtype=np.float64), 0.0)
     if sol.case == "recovery":
         status, violated = "recovery", tuple(int(i) for i in np.flatnonzero(excess > 0))
         lam = lam_star
@@ -819,6 +820,41 @@ def step_scales(cfg: DualConfig) -> list[float]:
     return out or [float(cfg.max_step_scale)]
 
 
+TOO_FEW_EPISODES = (
+    "the high-confidence certificate needs at least 3 episodes per task (1 to choose the step, "
+    "2 to test it); with fewer every step is rejected (status 'too-few-episodes'): raise the "
+    "episodes per task or set adaptation.certification: plug-in"
+)
+
+
+def _too_few_episodes(policy, data, constraints, k: int, alpha: float):
+    """The step with fewer than 3 episodes: nothing can be certified, π_{k+1} = π_k."""
+    import warnings
+
+    warnings.warn(TOO_FEW_EPISODES, UserWarning, stacklevel=3)
+    p = data.num_costs
+    jc = data.episode_costs.detach().double().cpu().numpy().mean(axis=0)
+    zeros = np.zeros(p)
+    info = DualStepInfo(
+        status="too-few-episodes",
+        certification="rejected",
+        backtracks=0,
+        multipliers=zeros,
+        kl_coef=float("nan"),
+        cost_kl_coef=np.full(p, np.nan),
+        kl=0.0,
+        weight_kl=0.0,
+        predicted_costs=jc.copy(),
+        predicted_objective=0.0,
+        cost_returns=jc,
+        limits=constraints.limits,
+        seconds={"dual_seconds": 0.0, "projection_seconds": 0.0, "certification_seconds": 0.0},
+        state=DualState(k),
+        certificate={"step": k, "alpha": alpha, "reason": TOO_FEW_EPISODES},
+    )
+    return policy.clone(), info
+
+
 def high_confidence_step(
     policy, data: AdaptationData, constraints: ConstraintSpec, cfg: DualConfig, steps: int = 0
 ):
@@ -854,11 +890,7 @@ def high_confidence_step(
     E = data.num_episodes
     n_fit = min(max(1, int(np.floor(cfg.certificate_split * E))), E - 2)
     if E < 3 or n_fit < 1:
-        raise UserError(
-            f"the high-confidence certificate needs at least 3 episodes per task (1 to choose "
-            f"the step, 2 to test it), got {E}; raise the episodes per task or set "
-            "adaptation.certification: plug-in"
-        )
+        return _too_few_episodes(policy, data, constraints, k, alpha)
     n_test = E - n_fit
     data = with_gae_lambda(data, cfg.certificate_lambda)
     ids = episode_ids(data)
