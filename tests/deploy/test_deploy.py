@@ -49,12 +49,14 @@ def _core(diagnostics):
 
 
 def test_adapt_is_the_meta_test_loop_on_one_task(meta):
-    """MetaPolicy.adapt runs exactly the meta-test's loop: same rewards, costs, certification."""
+    """MetaPolicy.adapt runs exactly the meta-test's loop: with the same few-shot batches, the
+    same steps (certification, predicted costs) and the same few-shot measurements; the
+    meta-test only adds separate evaluation episodes."""
     task = meta.task(1)
     adapted = meta.adapt(task, steps=2, episodes=4, seed=7)
     diag = adapted.diagnostics
     assert [s["step"] for s in diag] == [0, 1, 2]
-    sampler = Sampler(meta.family, 4, seed=int_seed(7, "adapt"))
+    few_shot = Sampler(meta.family, 4, seed=int_seed(7, "adapt"))
     _, _, learner = __import__("safemeta.experiments.run", fromlist=["x"]).load_run(meta.run_dir)
     ref = meta_test(
         learner,
@@ -64,16 +66,17 @@ def test_adapt_is_the_meta_test_loop_on_one_task(meta):
         explore_episodes=4,
         eval_episodes=4,
         seed=0,
-        sampler=sampler,
+        sampler=Sampler(meta.family, 4, seed=0),
+        few_shot_sampler=few_shot,
         gae_lambda=meta.config.estimation.gae_lambda,
         critic=meta.config.estimation.critic,
     )
-    for s, r in zip(diag, ref["steps"]):
-        assert s["reward"] == pytest.approx(r["reward_mean"], abs=0, rel=1e-12)
-        assert s["costs"] == pytest.approx(r["cost_mean"], rel=1e-12)
-        if s["step"]:
-            assert r["certification"][s["certification"]] == 1
-            assert s["predicted_costs"] == pytest.approx(r["predicted_costs"][0])
+    steps = ref["steps"]
+    for s in diag[:-1]:  # π_k's few-shot batch is what the meta-test adapted π_k from
+        assert s["costs"] == pytest.approx(steps[s["step"] + 1]["few_shot_cost_mean"], rel=1e-12)
+    for s, r in zip(diag[1:], steps[1:]):
+        assert r["certification"][s["certification"]] == 1
+        assert s["predicted_costs"] == pytest.approx(r["predicted_costs"][0])
     # the final policy is the loop's π_K: its file is self-describing
     assert adapted.metadata["adaptation"]["num_steps"] == 2
     assert adapted.metadata["task"]["fields"]["radius"] == pytest.approx(task.radius)
