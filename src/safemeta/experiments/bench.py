@@ -62,6 +62,9 @@ def bench_envs(quick: bool = False) -> dict[str, Any]:
     pc = out["point-circle"]
     rate = pc.get("agent_steps_per_s")
     out["targets"] = {"point-circle_agent_steps_per_second>=1e6": bool(rate and rate >= 1e6)}
+    overhead = out["half-cheetah-vel_wrapper"].get("overhead")
+    if overhead is not None:  # the wrapper's cost over the raw Gymnasium env (issue 5: ≤ 10%)
+        out["targets"]["half-cheetah-vel_wrapper_overhead<=0.10"] = bool(overhead <= 0.10)
     from safemeta.experiments.bench_envs import bench_faithful  # issue 11: the MuJoCo families
 
     out["faithful"] = bench_faithful(quick)
