@@ -324,9 +324,11 @@ def test_no_safe_policy_exits_4_as_assumption_1(tmp_path, fault_family, capsys):
         capsys,
     )
     assert rc == 4, err
-    # one line for the failure; the iterations before it printed one progress line each
-    lines = [x for x in err.strip().splitlines() if not x.startswith("iter ")]
-    assert len(lines) == 1 and "Assumption 1" in err
+    # one line for the failure; the iterations before it printed one progress line each, and
+    # the stalled-steps warning may name the cause early (every step here is a recovery step)
+    lines = err.strip().splitlines()
+    errors = [x for x in lines if not x.startswith(("iter ", "safemeta: warning:"))]
+    assert len(errors) == 1 and "Assumption 1" in errors[0] and "Traceback" not in err
     metrics = strip(tmp_path / "run")
     assert len(metrics) == 2 and all(m["branch"] == "constraint" for m in metrics)
     # the finished iterations were checkpointed (the default checkpoint.every is 10)
