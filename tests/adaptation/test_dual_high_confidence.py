@@ -84,30 +84,55 @@ def test_episode_split_keeps_whole_episodes():
 
 
 def test_the_held_out_episodes_do_not_choose_the_candidate():
-    """Changing only the held-out episodes' data leaves the proposal unchanged (no leak)."""
-    _, pol, data = bandit_batch(episodes=10, seed=3)
+    """Changing only the held-out episodes (their costs and rewards, in the source batch, then
+    estimated as usual) leaves the proposal unchanged: neither the candidate nor the critic of
+    the step sees them (no leak)."""
+    fam = ContextBanditTasks(horizon=10)
+    task = fam.sample_test(1, seed=3)[0]
+    pol = start_policy(task)
+    batch = Sampler(fam, 10, seed=3).sample([task], [pol])[0]
+    data = estimate(batch)
     cons = ConstraintSpec.make([12.0])
     cfg = DualConfig()
     _, a = dual_step(pol, data, cons, cfg)
     n_fit = a.certificate["fit_episodes"]
     assert n_fit == int(np.floor(cfg.certificate_split * 10)) and 1 <= n_fit < 8
-    test_rows = torch.as_tensor(episode_ids(data) >= n_fit)
-    td = data.td_errors  # the certificate's advantages are recomputed from these
+    assert a.certificate["critic_fitted_on"] == "fitting episodes"
+    held_out = torch.arange(batch.num_episodes) >= n_fit
     altered = dataclasses.replace(
-        data,
-        advantages=torch.where(test_rows, -3.0 * data.advantages, data.advantages),
-        cost_advantages=torch.where(
-            test_rows[:, None], 5.0 + data.cost_advantages, data.cost_advantages
-        ),
-        td_errors=torch.where(test_rows[:, None], -3.0 * td + 0.5, td),
+        batch,
+        costs=torch.where(held_out[None, :, None], 3.0 * batch.costs + 0.5, batch.costs),
+        rewards=torch.where(held_out[None, :], -2.0 * batch.rewards, batch.rewards),
     )
-    _, b = dual_step(pol, altered, cons, cfg)
+    _, b = dual_step(pol, estimate(altered), cons, cfg)
     assert a.certificate["proposal_norm"] > 0
     assert a.certificate["proposal_norm"] == b.certificate["proposal_norm"]
     assert a.kl_coef == b.kl_coef
     np.testing.assert_array_equal(a.multipliers, b.multipliers)
     # ... while the test's numbers do depend on them
     assert not np.allclose(a.certificate["change_bound"], b.certificate["change_bound"])
+    # with the batch's own critic (fitted on every episode) the proposal would have moved
+    leaky = dataclasses.replace(estimate(altered), source=None)
+    _, c = dual_step(pol, leaky, cons, cfg)
+    assert c.certificate["critic_fitted_on"] == "all episodes"
+    assert c.certificate["proposal_norm"] != a.certificate["proposal_norm"]
+
+
+def test_held_out_td_errors_use_a_critic_fitted_on_the_first_episodes():
+    """held_out_td_errors equals the TD residuals of a critic fitted by hand on the first n
+    episodes, and ignores the other episodes' data."""
+    from safemeta.rollouts import LinearFeatureCritic, discounted_returns, gae, held_out_td_errors
+
+    fam, pol, data = bandit_batch(episodes=6)
+    batch = data.source
+    signals = torch.cat([batch.rewards[:, :, None], batch.costs], dim=2).double()
+    to_go = discounted_returns(signals, batch.mask, data.gamma)
+    critic = LinearFeatureCritic()
+    critic.fit(batch.obs[:, :2], batch.mask[:, :2], to_go[:, :2])
+    td, _ = gae(signals, critic.predict(batch.obs), batch.mask, data.gamma, 0.0)
+    torch.testing.assert_close(held_out_td_errors(data, 2), batch.flat(td))
+    assert not torch.allclose(held_out_td_errors(data, 2), data.td_errors)
+    assert held_out_td_errors(dataclasses.replace(data, source=None), 2) is None
 
 
 @pytest.mark.parametrize("steps", [0, 1, 4])
@@ -299,7 +324,12 @@ def test_the_safety_test_uses_the_held_out_episodes_only():
     new, info = dual_step(pol, data, ConstraintSpec.make(fam.thresholds), cfg)
     assert info.certification != "rejected"
     cert = info.certificate
-    d = with_gae_lambda(data, cfg.certificate_lambda)
+    from safemeta.rollouts import held_out_td_errors
+
+    refit = held_out_td_errors(data, cert["fit_episodes"])  # the step's critic: fitting episodes
+    d = with_gae_lambda(
+        dataclasses.replace(data, td_errors=refit, lam=float("nan")), cfg.certificate_lambda
+    )
     ids = episode_ids(d)
     test = subset_episodes(d, np.arange(cert["fit_episodes"], 30), ids)
     a_change = cert["alpha"] * (1 - cfg.cost_bound_share)

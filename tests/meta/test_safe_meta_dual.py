@@ -299,7 +299,7 @@ def test_training_records_the_gaps_of_the_adapted_batch_and_uses_the_margin(band
 
 
 def test_meta_test_with_an_infinite_margin_takes_no_step(bandit):
-    sampler = bandit.Sampler(20, _reward(), _cost())
+    sampler = bandit.Sampler(40, _reward(), _cost())
     learner = _learner(bandit, sampler, adaptation={"coef_mode": "calibrated"})
     b0 = _bias(learner.policy)
     datas = [estimate(b) for b in sampler.sample(bandit.tasks(0.0 - b0), learner.policy)]

@@ -67,6 +67,7 @@ from safemeta.config import option
 from safemeta.errors import UserError
 from safemeta.policies.params import flat_grad, flat_params, set_flat_params
 from safemeta.policies.trust_region import conjugate_gradient, fisher_vector_product
+from safemeta.rollouts.estimate import held_out_td_errors
 
 
 @dataclasses.dataclass
@@ -892,6 +893,11 @@ def high_confidence_step(
     if E < 3 or n_fit < 1:
         return _too_few_episodes(policy, data, constraints, k, alpha)
     n_test = E - n_fit
+    # the critic of the step sees the fitting episodes only: the candidate, and the baseline of
+    # every held-out episode's test statistic, then do not depend on the held-out episodes
+    held_out = held_out_td_errors(data, n_fit)
+    if held_out is not None:
+        data = dataclasses.replace(data, td_errors=held_out, lam=float("nan"))
     data = with_gae_lambda(data, cfg.certificate_lambda)
     ids = episode_ids(data)
     fit = subset_episodes(data, np.arange(n_fit), ids)
@@ -1029,6 +1035,7 @@ def high_confidence_step(
             "step_scale": float(beta),
             "tested_scales": [float(b) for b, _ in passed],
             "fit_episodes": n_fit,
+            "critic_fitted_on": "fitting episodes" if held_out is not None else "all episodes",
             "test_episodes": n_test,
             "margin": margin,
             "proposal_norm": float(torch.linalg.vector_norm(theta - phi)),

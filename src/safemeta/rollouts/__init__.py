@@ -5,7 +5,8 @@ Needs the ``torch`` extra. Imports only ``safemeta.tasks`` below it; policies en
 
 - :class:`Sampler` (the local back-end), :class:`SamplerBackend`, :class:`Actor`,
   :class:`EpisodeBatch`;
-- :func:`estimate` → :class:`AdaptationBatch` (what the adaptation rules consume);
+- :func:`estimate` → :class:`AdaptationBatch` (what the adaptation rules consume), and
+  :func:`held_out_td_errors` (its critic refitted on some of the episodes);
 - :func:`gae`, :func:`discounted_returns`;
 - critics :class:`LinearFeatureCritic` (default), :class:`MLPCritic`, :func:`make_critic`,
   protocol :class:`Critic`.
@@ -28,7 +29,7 @@ from safemeta.rollouts.critics import (  # noqa: E402
     MLPCritic,
     make_critic,
 )
-from safemeta.rollouts.estimate import AdaptationBatch, estimate  # noqa: E402
+from safemeta.rollouts.estimate import AdaptationBatch, estimate, held_out_td_errors  # noqa: E402
 from safemeta.rollouts.gae import discounted_returns, gae  # noqa: E402
 from safemeta.rollouts.sampler import Actor, EnvCache, Sampler, SamplerBackend  # noqa: E402
 
@@ -45,5 +46,6 @@ __all__ = [
     "discounted_returns",
     "estimate",
     "gae",
+    "held_out_td_errors",
     "make_critic",
 ]

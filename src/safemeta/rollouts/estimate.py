@@ -8,6 +8,7 @@ critic, k = 1 + p outputs) on the discounted rewards- and costs-to-go, compute G
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 
@@ -45,6 +46,10 @@ class AdaptationBatch:
             and of every cost (columns 1..p), ``(N, 1 + p)`` float64 (None when built by hand):
             with ``episode_index`` and ``time_steps`` they give GAE advantages for any other λ
             (e.g. the lower-variance ones the high-confidence certificate tests with).
+        source: the :class:`EpisodeBatch` the bundle was estimated from, and ``critic_spec`` the
+            critic it was estimated with (a name, or an unfitted copy of the given instance):
+            together they let :func:`held_out_td_errors` refit the critic on a subset of the
+            episodes (None when built by hand).
     """
 
     obs: torch.Tensor
@@ -62,6 +67,8 @@ class AdaptationBatch:
     diagnostics: dict[str, float] = dataclasses.field(default_factory=dict)
     episode_index: torch.Tensor | None = None
     td_errors: torch.Tensor | None = None
+    source: EpisodeBatch | None = dataclasses.field(default=None, repr=False)
+    critic_spec: str | Critic | None = dataclasses.field(default=None, repr=False)
 
     @property
     def num_samples(self) -> int:
@@ -137,6 +144,7 @@ def estimate(
         raise UserError(f"lam (GAE λ) must be in [0, 1], got {lam}")
     signals = torch.cat([batch.rewards[:, :, None], batch.costs], dim=2).to(torch.float64)
     to_go = discounted_returns(signals, batch.mask, gamma)  # (T, E, 1 + p)
+    spec = critic if isinstance(critic, str) else copy.deepcopy(critic)  # before it is fitted
     model = make_critic(critic)
     model.fit(batch.obs, batch.mask, to_go)
     values = model.predict(batch.obs)
@@ -166,7 +174,36 @@ def estimate(
             torch.arange(batch.num_episodes, dtype=torch.int64)[None].expand_as(batch.mask)
         ),
         td_errors=batch.flat(td),
+        source=batch,
+        critic_spec=spec,
     )
+
+
+def held_out_td_errors(data: AdaptationBatch, fit_episodes: int) -> torch.Tensor | None:
+    """TD residuals δ_t of every sample of ``data`` (reward in column 0, costs after it, the
+    layout of ``AdaptationBatch.td_errors``) from a fresh critic fitted on the first
+    ``fit_episodes`` episodes only.
+
+    A test on the other episodes then sees advantages whose baseline V does not depend on them:
+    per held-out episode the advantage terms are functions of that episode alone (given the
+    fitting episodes), so the episodes' statistics stay independent draws. None when ``data``
+    has no source batch (built by hand).
+    """
+    batch = data.source
+    if batch is None or data.critic_spec is None:
+        return None
+    n = int(fit_episodes)
+    if not 1 <= n <= batch.num_episodes:
+        raise ValueError(f"fit_episodes must be in [1, {batch.num_episodes}], got {fit_episodes}")
+    gamma = float(data.gamma)
+    signals = torch.cat([batch.rewards[:, :, None], batch.costs], dim=2).to(torch.float64)
+    to_go = discounted_returns(signals, batch.mask, gamma)
+    spec = data.critic_spec
+    model = make_critic(spec if isinstance(spec, str) else copy.deepcopy(spec))
+    model.fit(batch.obs[:, :n], batch.mask[:, :n], to_go[:, :n])
+    values = model.predict(batch.obs)
+    td, _ = gae(signals, values, batch.mask, gamma, 0.0)
+    return batch.flat(td)
 
 
 def _explained_variance(targets: torch.Tensor, values: torch.Tensor, p: int) -> dict[str, float]:
