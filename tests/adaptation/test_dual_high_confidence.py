@@ -340,3 +340,33 @@ def test_the_safety_test_uses_the_held_out_episodes_only():
     np.testing.assert_allclose(cert["change_bound"], student_t_upper(held_out, a_change))
     assert not np.allclose(cert["change_bound"], student_t_upper(in_sample, a_change))
     assert np.all(cert["change_bound"] <= cert["allowed"])
+
+
+def test_the_next_step_fits_its_critic_on_the_previous_batch_too():
+    """Step k + 1's critic also sees π_k's whole batch (carried in the rule state, independent of
+    π_{k+1}'s batch); the held-out episodes of the new batch still choose nothing."""
+    from safemeta.rollouts import held_out_td_errors
+
+    fam = ContextBanditTasks(horizon=10)
+    task = fam.sample_test(1, seed=3)[0]
+    pol = start_policy(task)
+    first = estimate(Sampler(fam, 10, seed=3).sample([task], [pol])[0])
+    cfg = DualConfig()
+    cons = ConstraintSpec.make([12.0])
+    new, info = dual_step(pol, first, cons, cfg)
+    assert info.state.critic_batches == (first.source,)
+    assert info.as_dict()["state"] == {"steps": 1}
+    batch = Sampler(fam, 10, seed=4).sample([task], [new])[0]
+    data = estimate(batch)
+    _, a = dual_step(new, data, cons, cfg, info.state)
+    assert a.certificate["critic_fitted_on"] == "fitting episodes and the previous batch"
+    n_fit = a.certificate["fit_episodes"]
+    with_prev = held_out_td_errors(data, n_fit, (first.source,))
+    assert not torch.allclose(with_prev, held_out_td_errors(data, n_fit))
+    # the new batch's held-out episodes do not move the proposal
+    held_out = torch.arange(batch.num_episodes) >= n_fit
+    altered = dataclasses.replace(
+        batch, costs=torch.where(held_out[None, :, None], 2.0 * batch.costs + 1.0, batch.costs)
+    )
+    _, b = dual_step(new, estimate(altered), cons, cfg, info.state)
+    assert a.certificate["proposal_norm"] == b.certificate["proposal_norm"] > 0

@@ -234,9 +234,13 @@ class DualState:
     Attributes:
         steps: the number of steps taken so far (the next one is k = steps + 1; the
             high-confidence certificate spends α_k at step k).
+        critic_batches: the episodes of the previous step's batch (π_{k−1}'s, independent of
+            π_k's batch): the high-confidence step fits its critic on them together with its
+            own fitting episodes (not compared, not shown).
     """
 
     steps: int = 0
+    critic_batches: tuple = dataclasses.field(default=(), compare=False, repr=False)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -281,10 +285,13 @@ class DualStepInfo:
     certificate: dict = dataclasses.field(default_factory=dict)
 
     def as_dict(self) -> dict:
-        out = dataclasses.asdict(self)
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         for k, v in out.items():
             if isinstance(v, np.ndarray):
                 out[k] = v.tolist()
+        out["seconds"] = dict(self.seconds)
+        # the state's plain part (its critic batches are episodes, not diagnostics)
+        out["state"] = None if self.state is None else {"steps": int(self.state.steps)}
         out["certificate"] = {
             k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in self.certificate.items()
         }
@@ -635,7 +642,8 @@ def dual_step(
         )
     steps = state.steps if isinstance(state, DualState) else 0
     if cfg.certification == "high-confidence":
-        return high_confidence_step(policy, data, constraints, cfg, steps)
+        previous = state.critic_batches if isinstance(state, DualState) else ()
+        return high_confidence_step(policy, data, constraints, cfg, steps, previous)
     t0 = time.perf_counter()
     nu = visitation_weights(data, cfg.visitation)
     h = horizon_factor(data)
@@ -857,7 +865,12 @@ def _too_few_episodes(policy, data, constraints, k: int, alpha: float):
 
 
 def high_confidence_step(
-    policy, data: AdaptationData, constraints: ConstraintSpec, cfg: DualConfig, steps: int = 0
+    policy,
+    data: AdaptationData,
+    constraints: ConstraintSpec,
+    cfg: DualConfig,
+    steps: int = 0,
+    critic_batches: tuple = (),
 ):
     """One ``dual`` step with the high-confidence certificate (``docs/concepts.md``).
 
@@ -893,9 +906,10 @@ def high_confidence_step(
     if E < 3 or n_fit < 1:
         return _too_few_episodes(policy, data, constraints, k, alpha)
     n_test = E - n_fit
-    # the critic of the step sees the fitting episodes only: the candidate, and the baseline of
-    # every held-out episode's test statistic, then do not depend on the held-out episodes
-    held_out = held_out_td_errors(data, n_fit)
+    # the critic of the step sees the fitting episodes (and the previous step's batch, which is
+    # independent of this one) only: the candidate, and the baseline of every held-out
+    # episode's test statistic, then do not depend on the held-out episodes
+    held_out = held_out_td_errors(data, n_fit, critic_batches)
     if held_out is not None:
         data = dataclasses.replace(data, td_errors=held_out, lam=float("nan"))
     data = with_gae_lambda(data, cfg.certificate_lambda)
@@ -1025,7 +1039,7 @@ def high_confidence_step(
             "projection_seconds": 0.0,
             "certification_seconds": t2 - t1,
         },
-        state=DualState(k),
+        state=DualState(k, (data.source,) if data.source is not None else ()),
         certificate={
             "step": k,
             "alpha": alpha,
@@ -1035,7 +1049,11 @@ def high_confidence_step(
             "step_scale": float(beta),
             "tested_scales": [float(b) for b, _ in passed],
             "fit_episodes": n_fit,
-            "critic_fitted_on": "fitting episodes" if held_out is not None else "all episodes",
+            "critic_fitted_on": (
+                "all episodes"
+                if held_out is None
+                else "fitting episodes" + (" and the previous batch" if critic_batches else "")
+            ),
             "test_episodes": n_test,
             "margin": margin,
             "proposal_norm": float(torch.linalg.vector_norm(theta - phi)),

@@ -179,15 +179,26 @@ def estimate(
     )
 
 
-def held_out_td_errors(data: AdaptationBatch, fit_episodes: int) -> torch.Tensor | None:
+def _explained_variance(targets: torch.Tensor, values: torch.Tensor, p: int) -> dict[str, float]:
+    var_y = targets.var(0, correction=0)
+    var_res = (targets - values).var(0, correction=0)
+    ev = torch.where(var_y > 0, 1.0 - var_res / var_y.clamp_min(1e-300), torch.zeros_like(var_y))
+    names = ["explained_variance_reward"] + [f"explained_variance_cost{i}" for i in range(p)]
+    return {n: float(v) for n, v in zip(names, ev)}
+
+
+def held_out_td_errors(
+    data: AdaptationBatch, fit_episodes: int, extra: tuple[EpisodeBatch, ...] = ()
+) -> torch.Tensor | None:
     """TD residuals δ_t of every sample of ``data`` (reward in column 0, costs after it, the
     layout of ``AdaptationBatch.td_errors``) from a fresh critic fitted on the first
-    ``fit_episodes`` episodes only.
+    ``fit_episodes`` episodes only — plus, if given, every episode of the ``extra`` batches
+    (earlier batches of the same task, e.g. of π_{k−1}: independent of this batch).
 
     A test on the other episodes then sees advantages whose baseline V does not depend on them:
     per held-out episode the advantage terms are functions of that episode alone (given the
-    fitting episodes), so the episodes' statistics stay independent draws. None when ``data``
-    has no source batch (built by hand).
+    fitting episodes and the extra batches), so the episodes' statistics stay independent
+    draws. None when ``data`` has no source batch (built by hand).
     """
     batch = data.source
     if batch is None or data.critic_spec is None:
@@ -196,19 +207,23 @@ def held_out_td_errors(data: AdaptationBatch, fit_episodes: int) -> torch.Tensor
     if not 1 <= n <= batch.num_episodes:
         raise ValueError(f"fit_episodes must be in [1, {batch.num_episodes}], got {fit_episodes}")
     gamma = float(data.gamma)
-    signals = torch.cat([batch.rewards[:, :, None], batch.costs], dim=2).to(torch.float64)
-    to_go = discounted_returns(signals, batch.mask, gamma)
+
+    def parts(b: EpisodeBatch, upto: int | None = None):
+        sig = torch.cat([b.rewards[:, :, None], b.costs], dim=2).to(torch.float64)
+        to_go = discounted_returns(sig, b.mask, gamma)
+        sl = slice(None) if upto is None else slice(0, upto)
+        return sig, b.obs[:, sl], b.mask[:, sl], to_go[:, sl]
+
+    signals, obs, mask, to_go = parts(batch, n)
+    extra = tuple(b for b in extra if b is not None and b.horizon == batch.horizon)
+    if extra:
+        more = [parts(b)[1:] for b in extra]
+        obs = torch.cat([obs, *(m[0] for m in more)], dim=1)
+        mask = torch.cat([mask, *(m[1] for m in more)], dim=1)
+        to_go = torch.cat([to_go, *(m[2] for m in more)], dim=1)
     spec = data.critic_spec
     model = make_critic(spec if isinstance(spec, str) else copy.deepcopy(spec))
-    model.fit(batch.obs[:, :n], batch.mask[:, :n], to_go[:, :n])
+    model.fit(obs, mask, to_go)
     values = model.predict(batch.obs)
     td, _ = gae(signals, values, batch.mask, gamma, 0.0)
     return batch.flat(td)
-
-
-def _explained_variance(targets: torch.Tensor, values: torch.Tensor, p: int) -> dict[str, float]:
-    var_y = targets.var(0, correction=0)
-    var_res = (targets - values).var(0, correction=0)
-    ev = torch.where(var_y > 0, 1.0 - var_res / var_y.clamp_min(1e-300), torch.zeros_like(var_y))
-    names = ["explained_variance_reward"] + [f"explained_variance_cost{i}" for i in range(p)]
-    return {n: float(v) for n, v in zip(names, ev)}
