@@ -59,6 +59,18 @@ class MetaConfig:
         low_open=True,
         high_open=True,
     )
+    training_certification: str = option(
+        "plug-in",
+        "Certificate of the inner step π_τ = A^s(π_φ) during meta-training (Algorithm 2; "
+        "safe-meta-dual): `plug-in` (the in-sample check of method.md §2.3, which moves the "
+        "adapted policies as problem (1) would, so the Hessian-free meta-gradient on D′ sees "
+        "real adaptation) or `adaptation` (the rule's own `adaptation.certification`, e.g. the "
+        "high-confidence one, as at meta-test). The meta-test and deployment always use "
+        "`adaptation.certification`. `plug-in` by measurement: with the high-confidence "
+        "certificate inside meta-training most inner steps were rejected and the meta-policy's "
+        "reward after 100 iterations on point-circle was 20 instead of 48 (docs/limits.md).",
+        choices=("plug-in", "adaptation"),
+    )
     infeasible_patience: int = option(
         50,
         "Stop with an 'Assumption 1 fails' error after this many consecutive constraint-branch "

@@ -158,10 +158,14 @@ class SafeMetaDual(LearnerBase):
         t = time.perf_counter()
         calibrating = self.calibrated and not self.calibrator.ready
         self._training = True
+        rule_config = self.adaptation
+        if self.meta.training_certification == "plug-in" and hasattr(rule_config, "certification"):
+            self.adaptation = dataclasses.replace(rule_config, certification="plug-in")
         try:
             adapted, infos, _ = self.adapt([self.policy] * len(tasks), datas)
         finally:
             self._training = False
+            self.adaptation = rule_config
         timings["adaptation_seconds"] += time.perf_counter() - t
 
         datas2 = self._collect(tasks, adapted, timings)  # D'_k with π_{τ_k}
