@@ -153,6 +153,33 @@ class TaskFamily(abc.ABC):
         }
 
 
+def family_settings(family, horizon: Any, gamma: Any, thresholds: Any) -> None:
+    """Validate and set ``family.horizon``, ``family.gamma`` and ``family.thresholds`` (one
+    non-negative d per cost in ``family.cost_names``; ``None``: ``family.default_thresholds``),
+    with a :class:`~safemeta.errors.UserError` naming the bad value (shared by the families'
+    constructors)."""
+    if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
+        raise UserError(f"horizon must be a positive integer number of steps, got {horizon!r}")
+    family.horizon = int(horizon)
+    try:
+        gamma = float(gamma)
+    except (TypeError, ValueError):
+        raise UserError(f"gamma must be a number in (0, 1], got {gamma!r}") from None
+    if not 0.0 < gamma <= 1.0:
+        raise UserError(f"gamma must be in (0, 1], got {gamma!r}")
+    family.gamma = gamma
+    p = len(family.cost_names)
+    d = np.atleast_1d(
+        np.asarray(family.default_thresholds if thresholds is None else thresholds, float)
+    )
+    if d.shape != (p,) or not np.all(np.isfinite(d)) or np.any(d < 0):
+        raise UserError(
+            f"{family.name} has {p} constraint(s) {list(family.cost_names)}: thresholds must be "
+            f"{p} non-negative number(s), got {thresholds!r}"
+        )
+    family.thresholds = d
+
+
 class ConcatVecEnv:
     """Several ``VecEnv`` side by side, seen as one (copies are concatenated in order)."""
 

@@ -50,7 +50,7 @@ from typing import Any
 import numpy as np
 
 from safemeta.errors import UserError
-from safemeta.tasks.base import TaskFamily, TaskSpec, register
+from safemeta.tasks.base import TaskFamily, TaskSpec, family_settings, register
 from safemeta.tasks.nav.env import ButtonVecEnv, CircleVecEnv, NavVecEnv
 from safemeta.tasks.nav.robots import Robot, car_robot, point_robot
 
@@ -181,26 +181,7 @@ class _NavigationFamily(TaskFamily):
         init_pos_noise: float = 0.1,
         init_heading_noise: float = 0.25,
     ):
-        if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
-            raise UserError(f"horizon must be a positive integer number of steps, got {horizon!r}")
-        self.horizon = int(horizon)
-        try:
-            gamma = float(gamma)
-        except (TypeError, ValueError):
-            raise UserError(f"gamma must be a number in (0, 1], got {gamma!r}") from None
-        if not 0.0 < gamma <= 1.0:
-            raise UserError(f"gamma must be in (0, 1], got {gamma!r}")
-        self.gamma = gamma
-        p = len(self.cost_names)
-        d = np.atleast_1d(
-            np.asarray(self.default_thresholds if thresholds is None else thresholds, float)
-        )
-        if d.shape != (p,) or not np.all(np.isfinite(d)) or np.any(d < 0):
-            raise UserError(
-                f"{self.name} has {p} constraint(s) {list(self.cost_names)}: thresholds must be "
-                f"{p} non-negative number(s), got {thresholds!r}"
-            )
-        self.thresholds = d
+        family_settings(self, horizon, gamma, thresholds)
         if isinstance(lidar_bins, bool) or not isinstance(lidar_bins, (int, np.integer)):
             raise UserError(f"lidar_bins must be an integer >= 4, got {lidar_bins!r}")
         if lidar_bins < 4:

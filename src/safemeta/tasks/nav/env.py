@@ -36,6 +36,16 @@ FAR = 1.0e4
 _HEADER = 4  # (v / v_max, ω / ω_max, sin θ, cos θ)
 
 
+def check_copies(num_tasks: int, envs_per_task: Any) -> None:
+    """A batch environment's sizes: at least one task, an integer ≥ 1 of copies per task."""
+    if isinstance(envs_per_task, bool) or not isinstance(envs_per_task, (int, np.integer)):
+        raise UserError(f"the number of copies must be an integer, got {envs_per_task!r}")
+    if envs_per_task < 1:
+        raise UserError(f"the number of copies must be at least 1, got {envs_per_task}")
+    if num_tasks < 1:
+        raise UserError("a batch environment needs at least one task")
+
+
 def _check_seed(seed: Any, what: str) -> int | None:
     if seed is None:
         return None
@@ -87,12 +97,7 @@ class NavVecEnv:
         init_pos_noise: float,
         init_heading_noise: float,
     ):
-        if isinstance(envs_per_task, bool) or not isinstance(envs_per_task, (int, np.integer)):
-            raise UserError(f"the number of copies must be an integer, got {envs_per_task!r}")
-        if envs_per_task < 1:
-            raise UserError(f"the number of copies must be at least 1, got {envs_per_task}")
-        if num_tasks < 1:
-            raise UserError("a batch environment needs at least one task")
+        check_copies(num_tasks, envs_per_task)
         seed = _check_seed(seed, "env seed")
         self.robot = robot
         self.num_tasks = int(num_tasks)

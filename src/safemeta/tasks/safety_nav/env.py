@@ -32,7 +32,7 @@ import numpy as np
 
 from safemeta.errors import UserError
 from safemeta.seeding import int_seed
-from safemeta.tasks.nav.env import FAR, _check_seed, pad_points
+from safemeta.tasks.nav.env import FAR, _check_seed, check_copies, pad_points
 from safemeta.tasks.safety_nav import models
 from safemeta.tasks.safety_nav.engine import RolloutEngine
 from safemeta.tasks.safety_nav.lidar import pseudo_lidar, robot_frame_offsets
@@ -93,12 +93,7 @@ class SafetyNavVecEnv:
         threads: int | None = None,
         engine: str = "mujoco",
     ):
-        if isinstance(envs_per_task, bool) or not isinstance(envs_per_task, (int, np.integer)):
-            raise UserError(f"the number of copies must be an integer, got {envs_per_task!r}")
-        if envs_per_task < 1:
-            raise UserError(f"the number of copies must be at least 1, got {envs_per_task}")
-        if num_tasks < 1:
-            raise UserError("a batch environment needs at least one task")
+        check_copies(num_tasks, envs_per_task)
         seed = _check_seed(seed, "env seed")
         self.robot = robot
         self.num_tasks = int(num_tasks)

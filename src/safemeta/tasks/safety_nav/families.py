@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from safemeta.errors import UserError
-from safemeta.tasks.base import TaskFamily, TaskSpec, register
+from safemeta.tasks.base import TaskFamily, TaskSpec, family_settings, register
 from safemeta.tasks.safety_gymnasium import (
     HAZARD_KEEPOUT,
     HAZARD_RADIUS,
@@ -68,26 +68,7 @@ class _SafetyNavFamily(TaskFamily):
             )
         self.engine = engine
         horizon = self.default_horizon if horizon is None else horizon
-        if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
-            raise UserError(f"horizon must be a positive integer number of steps, got {horizon!r}")
-        self.horizon = int(horizon)
-        try:
-            gamma = float(gamma)
-        except (TypeError, ValueError):
-            raise UserError(f"gamma must be a number in (0, 1], got {gamma!r}") from None
-        if not 0.0 < gamma <= 1.0:
-            raise UserError(f"gamma must be in (0, 1], got {gamma!r}")
-        self.gamma = gamma
-        p = len(self.cost_names)
-        d = np.atleast_1d(
-            np.asarray(self.default_thresholds if thresholds is None else thresholds, float)
-        )
-        if d.shape != (p,) or not np.all(np.isfinite(d)) or np.any(d < 0):
-            raise UserError(
-                f"{self.name} has {p} constraint(s) {list(self.cost_names)}: thresholds must be "
-                f"{p} non-negative number(s), got {thresholds!r}"
-            )
-        self.thresholds = d
+        family_settings(self, horizon, gamma, thresholds)
         if threads is not None and (
             isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 0
         ):
