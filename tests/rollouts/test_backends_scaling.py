@@ -68,7 +68,8 @@ def test_a_grid_point_measures_time_and_peak_memory():
 
 
 def test_a_grid_point_on_the_process_backend_in_its_own_process():
-    spec = {"tasks": "point-circle", "K": 2, "E": 3, "backend": "process", "horizon": 20}
+    # enough work for the workers' CPU clocks (10 ms ticks) to advance: 2 x 10 x 500 steps
+    spec = {"tasks": "point-circle", "K": 2, "E": 10, "backend": "process", "horizon": 500}
     out = bs._run_point({**spec, "repeats": 1, "workers": 2})
     assert "error" not in out, out
     assert out["backend"] == "process" and out["iteration_seconds"] > 0

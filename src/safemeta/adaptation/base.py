@@ -149,12 +149,24 @@ class ConstraintSpec:
 
 
 Rule = Callable[..., tuple[Any, Any]]
+#: ``batched(policies, datas, constraints, config, states) -> [(new_policy, info), ...]``: one
+#: step of a rule on K tasks at once, each result equal (to float rounding) to
+#: ``rule(policies[k], datas[k], constraints, config, states[k])``.
+BatchedRule = Callable[..., list[tuple[Any, Any]]]
 _RULES: dict[str, tuple[Rule, type | None]] = {}
+_BATCHED: dict[str, BatchedRule] = {}
 
 
-def register_rule(name: str, rule: Rule, config_cls: type | None = None) -> None:
-    """Register an adaptation rule and its config dataclass under ``name``."""
+def register_rule(
+    name: str, rule: Rule, config_cls: type | None = None, *, batched: BatchedRule | None = None
+) -> None:
+    """Register an adaptation rule and its config dataclass under ``name``; ``batched``: its
+    entry point for many tasks at once (used by :func:`adapt_tasks`)."""
     _RULES[name] = (rule, config_cls)
+    if batched is not None:
+        _BATCHED[name] = batched
+    else:
+        _BATCHED.pop(name, None)
 
 
 def get_rule(name: str) -> tuple[Rule, type | None]:
@@ -162,6 +174,61 @@ def get_rule(name: str) -> tuple[Rule, type | None]:
     if name not in _RULES:
         raise UserError(f"unknown adaptation rule '{name}'; choose one of {sorted(_RULES)}")
     return _RULES[name]
+
+
+def get_batched_rule(name: str) -> BatchedRule | None:
+    """The batched entry point of rule ``name``, or None if it has none."""
+    get_rule(name)
+    return _BATCHED.get(name)
+
+
+def batched_option():
+    """Config field: whether :func:`adapt_tasks` runs the rule's batched entry point."""
+    return option(
+        True,
+        "Adapt all tasks of a call at once (the rule's batched entry point: the conjugate "
+        "gradients of every task in lockstep, Fisher products without autograd); results "
+        "equal the per-task path to float rounding. false: one task after another (the "
+        "reference).",
+    )
+
+
+def adapt_tasks(
+    rule_name: str,
+    policies,
+    datas,
+    constraints: ConstraintSpec,
+    config,
+    states=None,
+    *,
+    rule: Rule | None = None,
+) -> tuple[list, list, list]:
+    """One step of rule ``rule_name`` on every task: ``(new_policies, infos, new_states)``.
+
+    The rule's batched entry point runs when it has one, the config does not switch it off
+    (``batched: false``), there is more than one task and every policy has the same class and
+    parameter layout; otherwise the rule runs task after task. ``rule``: the per-task function
+    to use instead of the registered one (then the batched entry point is not used).
+    """
+    from safemeta.policies.batched import same_architecture
+
+    states = list(states) if states is not None else [None] * len(policies)
+    fn, _ = get_rule(rule_name)
+    batched = _BATCHED.get(rule_name) if rule is None or rule is fn else None
+    use_batched = (
+        batched is not None
+        and bool(getattr(config, "batched", True))
+        and len(policies) > 1
+        and same_architecture(policies)
+    )
+    if use_batched:
+        results = batched(list(policies), list(datas), constraints, config, states)
+    else:
+        step = rule if rule is not None else fn
+        results = [step(p, d, constraints, config, s) for p, d, s in zip(policies, datas, states)]
+    out = [r[0] for r in results]
+    infos = [r[1] for r in results]
+    return out, infos, [getattr(i, "state", None) for i in infos]
 
 
 def rules() -> list[str]:

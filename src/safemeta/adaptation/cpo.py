@@ -52,6 +52,7 @@ from scipy.optimize import minimize
 from safemeta.adaptation.base import (
     AdaptationData,
     ConstraintSpec,
+    batched_option,
     cost_estimate,
     cost_estimate_option,
     horizon_factor,
@@ -59,6 +60,7 @@ from safemeta.adaptation.base import (
     ucb_confidence_option,
     visitation_option,
 )
+from safemeta.adaptation.batched import FisherSolve, batched_rule, run_serial
 from safemeta.adaptation.pg import (
     centred_advantages,
     check_costs,
@@ -70,7 +72,6 @@ from safemeta.adaptation.pg import (
 )
 from safemeta.config import option
 from safemeta.policies.params import flat_grad, flat_params, set_flat_params
-from safemeta.policies.trust_region import conjugate_gradient
 
 _EPS = 1e-12
 
@@ -97,6 +98,7 @@ class CPOConfig:
     cost_estimate: str = cost_estimate_option()
     ucb_confidence: float = ucb_confidence_option()
     visitation: str = visitation_option()
+    batched: bool = batched_option()
 
 
 # --- the sub-problem (pure numpy) -------------------------------------------------------------
@@ -403,6 +405,12 @@ def cpo_direction(
     The surrogates are importance-weighted against the batch's behaviour log-probabilities, so θ
     need not be the policy that collected the data (Meta-CPO's finite-difference test uses this).
     """
+    return run_serial(cpo_direction_gen(policy, data, constraints, cfg))
+
+
+def cpo_direction_gen(policy, data: AdaptationData, constraints: ConstraintSpec, cfg: CPOConfig):
+    """:func:`cpo_direction` as a step generator (its Fisher solve for g and the columns of B
+    yielded; see ``safemeta.adaptation.batched``)."""
     check_costs(data, constraints)
     w = sample_weights(data, cfg.visitation)
     adv, cadv = centred_advantages(data, w)
@@ -423,9 +431,11 @@ def cpo_direction(
     excess = costs - limits
 
     fobs, fw = fisher_subsample(data, w, cfg.fisher_samples)
-    fvp = weighted_fvp(policy, fobs, fw, cfg.fisher_damping)
-    v = conjugate_gradient(fvp, g, iters=cfg.cg_iters)
-    W = torch.stack([conjugate_gradient(fvp, B[:, i], iters=cfg.cg_iters) for i in range(p)], 1)
+    rhs = torch.stack([g] + [B[:, i] for i in range(p)])
+    sol = yield FisherSolve(policy, fobs, fw, cfg.fisher_damping, rhs, cfg.cg_iters)
+    fvp = sol.fvp
+    v = sol.x[0]
+    W = torch.stack([sol.x[1 + i] for i in range(p)], 1)
     q = float(g @ v)
     r = (B.T @ v).double().cpu().numpy()
     S = (B.T @ W).double().cpu().numpy()
@@ -515,13 +525,27 @@ def cpo_step(
 ):
     """One CPO step (see the module docstring). Returns ``(new_policy, info)``.
 
-    ``policy`` (π_k) is left unchanged; ``state`` is unused (the step is memoryless).
+    ``policy`` (π_k) is left unchanged; ``state`` is unused (the step is memoryless). The
+    batched entry point (``adapt_tasks``, option ``batched``) runs :func:`cpo_step_gen` for
+    every task at once.
     """
+    return run_serial(cpo_step_gen(policy, data, constraints, config, state))
+
+
+def cpo_step_gen(
+    policy,
+    data: AdaptationData,
+    constraints: ConstraintSpec,
+    config: CPOConfig | None = None,
+    state=None,
+    clock=time.perf_counter,
+):
+    """:func:`cpo_step` as a step generator (see ``safemeta.adaptation.batched``)."""
     del state
     cfg = config or CPOConfig()
-    t0 = time.perf_counter()
-    dirn = cpo_direction(policy, data, constraints, cfg)
-    t1 = time.perf_counter()
+    t0 = clock()
+    dirn = yield from cpo_direction_gen(policy, data, constraints, cfg)
+    t1 = clock()
     with torch.no_grad():
         old = policy(data.obs)
 
@@ -545,7 +569,7 @@ def cpo_step(
         cfg.max_backtracks,
         cfg.backtrack_ratio,
     )
-    t2 = time.perf_counter()
+    t2 = clock()
     d = ls.diagnostics
     info = CPOStepInfo(
         case=dirn.solution.case,
@@ -570,7 +594,9 @@ __all__ = [
     "CPOSolution",
     "CPOStepInfo",
     "cpo_direction",
+    "cpo_direction_gen",
     "cpo_step",
+    "cpo_step_gen",
     "dense_cpo_step",
     "line_search",
     "policy_with",
@@ -578,4 +604,4 @@ __all__ = [
     "weighted_fvp",
 ]
 
-register_rule("cpo", cpo_step, CPOConfig)
+register_rule("cpo", cpo_step, CPOConfig, batched=batched_rule(cpo_step_gen))

@@ -31,6 +31,7 @@ import torch
 from safemeta.adaptation.base import (
     AdaptationData,
     ConstraintSpec,
+    batched_option,
     cost_estimate,
     cost_estimate_option,
     horizon_factor,
@@ -38,7 +39,8 @@ from safemeta.adaptation.base import (
     ucb_confidence_option,
     visitation_option,
 )
-from safemeta.adaptation.cpo import fisher_subsample, line_search, weighted_fvp
+from safemeta.adaptation.batched import FisherSolve, batched_rule, run_serial
+from safemeta.adaptation.cpo import fisher_subsample, line_search
 from safemeta.adaptation.pg import (
     centred_advantages,
     check_costs,
@@ -74,6 +76,7 @@ class CRPOConfig:
     cost_estimate: str = cost_estimate_option()
     ucb_confidence: float = ucb_confidence_option()
     visitation: str = visitation_option()
+    batched: bool = batched_option()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,10 +123,21 @@ def crpo_branch(cost_returns, limits, tolerance: float) -> int:
 def natural_direction(fvp, grad: torch.Tensor, max_kl: float, cg_iters: int):
     """TRPO's full step √(2δ_KL / xᵀHx)·x with x = H⁻¹ grad, or None if it is not defined."""
     x = conjugate_gradient(fvp, grad, iters=cg_iters)
+    return _scaled(x, fvp, max_kl)
+
+
+def _scaled(x: torch.Tensor, fvp, max_kl: float):
     shs = float(x @ fvp(x))
     if not (math.isfinite(shs) and shs > 0):
         return None
     return math.sqrt(2.0 * max_kl / shs) * x
+
+
+def natural_direction_gen(policy, obs, weights, damping: float, grad, max_kl: float, cg_iters):
+    """:func:`natural_direction` with the Fisher matrix of ``weighted_fvp(policy, obs, weights,
+    damping)``, as a step generator (the solve yielded; ``safemeta.adaptation.batched``)."""
+    sol = yield FisherSolve(policy, obs, weights, damping, grad[None], cg_iters)
+    return _scaled(sol.x[0], sol.fvp, max_kl)
 
 
 def crpo_step(
@@ -135,12 +149,26 @@ def crpo_step(
 ):
     """One CRPO step (see the module docstring). Returns ``(new_policy, info)``.
 
-    ``policy`` (π_k) is left unchanged; ``state`` is unused (the step is memoryless).
+    ``policy`` (π_k) is left unchanged; ``state`` is unused (the step is memoryless). The
+    batched entry point (``adapt_tasks``, option ``batched``) runs :func:`crpo_step_gen` for
+    every task at once.
     """
+    return run_serial(crpo_step_gen(policy, data, constraints, config, state))
+
+
+def crpo_step_gen(
+    policy,
+    data: AdaptationData,
+    constraints: ConstraintSpec,
+    config: CRPOConfig | None = None,
+    state=None,
+    clock=time.perf_counter,
+):
+    """:func:`crpo_step` as a step generator (see ``safemeta.adaptation.batched``)."""
     del state
     cfg = config or CRPOConfig()
     check_costs(data, constraints)
-    t0 = time.perf_counter()
+    t0 = clock()
     w = sample_weights(data, cfg.visitation)
     adv, cadv = centred_advantages(data, w)
     h = horizon_factor(data)
@@ -154,10 +182,10 @@ def crpo_step(
     target = wr @ adv if i < 0 else -h * (wr @ cadv[:, i])
     grad = flat_grad(target, params)
     fobs, fw = fisher_subsample(data, w, cfg.fisher_samples)
-    step = natural_direction(
-        weighted_fvp(policy, fobs, fw, cfg.fisher_damping), grad, cfg.max_kl, cfg.cg_iters
+    step = yield from natural_direction_gen(
+        policy, fobs, fw, cfg.fisher_damping, grad, cfg.max_kl, cfg.cg_iters
     )
-    t1 = time.perf_counter()
+    t1 = clock()
     with torch.no_grad():
         old = policy(data.obs)
 
@@ -189,9 +217,9 @@ def crpo_step(
         predicted_objective=d.objective,
         cost_returns=jc,
         limits=limits,
-        seconds={"direction_seconds": t1 - t0, "line_search_seconds": time.perf_counter() - t1},
+        seconds={"direction_seconds": t1 - t0, "line_search_seconds": clock() - t1},
     )
     return ls.policy, info
 
 
-register_rule("crpo", crpo_step, CRPOConfig)
+register_rule("crpo", crpo_step, CRPOConfig, batched=batched_rule(crpo_step_gen))

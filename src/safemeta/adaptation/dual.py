@@ -33,6 +33,7 @@ The advantages are centred under the base measure (E_ν Â = E_ν Â_c = 0), so 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 
@@ -43,6 +44,7 @@ from scipy.optimize import brentq
 from safemeta.adaptation.base import (
     AdaptationData,
     ConstraintSpec,
+    batched_option,
     certification_option,
     confidence_option,
     cost_estimate,
@@ -53,6 +55,7 @@ from safemeta.adaptation.base import (
     visitation_option,
     visitation_weights,
 )
+from safemeta.adaptation.batched import FisherSolve, batched_rule, run_serial
 from safemeta.adaptation.certificate import (
     SPENDING,
     allowed_change,
@@ -61,12 +64,10 @@ from safemeta.adaptation.certificate import (
     spent_alpha,
     student_t_upper,
 )
-from safemeta.adaptation.cpo import weighted_fvp
 from safemeta.adaptation.dual_math import DualProblem, DualSolution, solve_dual
 from safemeta.config import option
 from safemeta.errors import UserError
 from safemeta.policies.params import flat_grad, flat_params, set_flat_params
-from safemeta.policies.trust_region import conjugate_gradient, fisher_vector_product
 from safemeta.rollouts.estimate import held_out_td_errors
 
 
@@ -225,6 +226,7 @@ class DualConfig:
         low=0.0,
         low_open=True,
     )
+    batched: bool = batched_option()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -465,7 +467,58 @@ class _NaturalSolution:
     violated: tuple[int, ...] = ()
 
 
-def natural_candidate(policy, data, jc, limits, cfg: DualConfig, nu, h):
+@dataclasses.dataclass(frozen=True, eq=False)
+class NaturalMoments:
+    """What :func:`natural_candidate` needs from φ and the batch, whatever the limits.
+
+    ``g`` (P,) and ``B`` (P, p): the gradients of E_ν[ρ_θ Â] and h·E_ν[ρ_θ Â_{c_i}] at φ;
+    ``v`` = F⁻¹g, ``W`` = F⁻¹B (conjugate gradient); ``q`` = gᵀv, ``r`` = Bᵀv (p,),
+    ``S`` = BᵀW (p, p); ``fvp`` the damped Fisher-vector product at φ.
+    """
+
+    g: torch.Tensor
+    B: torch.Tensor
+    v: torch.Tensor
+    W: torch.Tensor
+    q: float
+    r: np.ndarray
+    S: np.ndarray
+    fvp: object
+
+
+def natural_moments_gen(policy, data, cfg: DualConfig, nu, h):
+    """Step generator (``safemeta.adaptation.batched``) of :class:`NaturalMoments`: the
+    gradients at φ, then one Fisher solve for g and the p columns of B."""
+    dtype = data.obs.dtype
+    w = torch.as_tensor(nu, dtype=dtype)
+    adv = data.advantages.to(dtype)
+    cadv = data.cost_advantages.to(dtype)
+    adv, cadv = adv - w @ adv, cadv - w @ cadv
+    params = list(policy.parameters())  # π_k is never modified by the step
+    logp = policy.log_prob(data.obs, data.actions)
+    p = cadv.shape[1]
+    g = flat_grad(w @ (logp * adv), params, retain_graph=True)
+    B = torch.stack(
+        [flat_grad(h * (w @ (logp * cadv[:, i])), params, retain_graph=True) for i in range(p)],
+        dim=1,
+    )
+    stride = max(1, data.obs.shape[0] // cfg.fisher_samples)
+    ws = w[::stride]
+    rhs = torch.stack([g] + [B[:, i] for i in range(p)])
+    sol = yield FisherSolve(
+        policy, data.obs[::stride], ws / ws.sum(), cfg.fisher_damping, rhs, cfg.projection_steps
+    )
+    v = sol.x[0]
+    W = torch.stack([sol.x[1 + i] for i in range(p)], 1)
+    q = float(g @ v)
+    r = (B.T @ v).double().cpu().numpy()
+    S = (B.T @ W).double().cpu().numpy()
+    return NaturalMoments(g, B, v, W, q, r, S, sol.fvp)
+
+
+def natural_candidate(
+    policy, data, jc, limits, cfg: DualConfig, nu, h, moments: NaturalMoments | None = None
+):
     """Problem (1) over the policy class itself, to second order in θ = φ + x:
 
         max_x  gᵀx − (λ/2) xᵀF x   s.t.  Ĵ_{c_i} + h b_iᵀx + (λ_{c_i}/2) xᵀF x ≤ ℓ_i,
@@ -479,34 +532,15 @@ def natural_candidate(policy, data, jc, limits, cfg: DualConfig, nu, h):
     fixes ½xᵀFx = ``target_kl`` (the trust region), solved in closed form by
     :func:`safemeta.adaptation.cpo.solve_cpo_subproblem`; λ = λ*/(1 + ratio Σu) from its KL
     multiplier λ*, λ_c = ``cost_kl_ratio``·λ. Infeasible: the recovery direction of the
-    violated costs (scaled to the trust region).
+    violated costs (scaled to the trust region). ``moments``: :func:`natural_moments_gen`'s
+    result for (``policy``, ``data``) if already known (they do not depend on the limits).
     """
     from safemeta.adaptation.cpo import solve_cpo_subproblem
 
-    dtype = data.obs.dtype
-    w = torch.as_tensor(nu, dtype=dtype)
-    adv = data.advantages.to(dtype)
-    cadv = data.cost_advantages.to(dtype)
-    adv, cadv = adv - w @ adv, cadv - w @ cadv
+    m = run_serial(natural_moments_gen(policy, data, cfg, nu, h)) if moments is None else moments
+    g, B, v, W, q, r, S, fvp = m.g, m.B, m.v, m.W, m.q, m.r, m.S, m.fvp
+    p = B.shape[1]
     new = policy.clone()
-    params = list(new.parameters())
-    logp = new.log_prob(data.obs, data.actions)
-    p = cadv.shape[1]
-    g = flat_grad(w @ (logp * adv), params, retain_graph=True)
-    B = torch.stack(
-        [flat_grad(h * (w @ (logp * cadv[:, i])), params, retain_graph=True) for i in range(p)],
-        dim=1,
-    )
-    stride = max(1, data.obs.shape[0] // cfg.fisher_samples)
-    ws = w[::stride]
-    fvp = weighted_fvp(new, data.obs[::stride], ws / ws.sum(), cfg.fisher_damping)
-    v = conjugate_gradient(fvp, g, iters=cfg.projection_steps)
-    W = torch.stack(
-        [conjugate_gradient(fvp, B[:, i], iters=cfg.projection_steps) for i in range(p)], 1
-    )
-    q = float(g @ v)
-    r = (B.T @ v).double().cpu().numpy()
-    S = (B.T @ W).double().cpu().numpy()
     excess = np.asarray(jc, np.float64) - np.asarray(limits, np.float64)
     tol = 1e-10 if g.dtype == torch.float64 else 1e-6
     need = excess > 0
@@ -573,16 +607,42 @@ def _min_linear_kl(S: np.ndarray, c: np.ndarray, bound: float = 1e8) -> float:
     return float(max(-res.fun, 0.0))
 
 
+def _selection(cfg: DualConfig) -> str:
+    """``candidate_selection`` with ``auto`` resolved."""
+    if cfg.candidate_selection != "auto":
+        return cfg.candidate_selection
+    return "natural" if cfg.certification == "high-confidence" else "tilt"
+
+
 def _propose(
-    policy, data, jc, limits, cfg: DualConfig, nu, h, *, allow_infeasible_start=False
+    policy, data, jc, limits, cfg: DualConfig, nu, h, *, allow_infeasible_start=False, moments=None
 ) -> _Proposal:
     """Dual (with λ tuned in the tuned modes) and projection on ``data``: the candidate."""
+    return run_serial(
+        _propose_gen(
+            policy,
+            data,
+            jc,
+            limits,
+            cfg,
+            nu,
+            h,
+            allow_infeasible_start=allow_infeasible_start,
+            moments=moments,
+        )
+    )
+
+
+def _propose_gen(
+    policy, data, jc, limits, cfg: DualConfig, nu, h, *, allow_infeasible_start=False, moments=None
+):
+    """Step generator of :func:`_propose` (Fisher solves yielded; see
+    ``safemeta.adaptation.batched``). ``moments``: the natural candidate's, if known."""
     p = data.num_costs
-    selection = cfg.candidate_selection
-    if selection == "auto":
-        selection = "natural" if cfg.certification == "high-confidence" else "tilt"
-    if selection == "natural":
-        return natural_candidate(policy, data, jc, limits, cfg, nu, h)
+    if _selection(cfg) == "natural":
+        if moments is None:
+            moments = yield from natural_moments_gen(policy, data, cfg, nu, h)
+        return natural_candidate(policy, data, jc, limits, cfg, nu, h, moments=moments)
     if cfg.coef_mode == "fixed":
         prob = _problem(data, jc, limits, cfg.kl_coef, cfg.cost_kl_coef, nu, h)
         sol = solve_dual(prob, allow_infeasible_start=allow_infeasible_start)
@@ -598,7 +658,7 @@ def _propose(
     nu_t = torch.as_tensor(nu, dtype=dtype)
     with torch.no_grad():
         old_dist = policy(data.obs)
-    new = _project(policy, data, prob, sol, cfg, nu_t, old_dist)
+    new = yield from _project_gen(policy, data, prob, sol, cfg, nu_t, old_dist)
     if cfg.coef_mode != "fixed" and cfg.kl_rule == "policy":
         # The KL rule on the step itself: the policy class captures only part of the tilt, so
         # the tilt's target is raised by the measured ratio and λ re-tuned once (secant step in
@@ -614,7 +674,7 @@ def _propose(
             )
             lam_c = np.full(p, cfg.cost_kl_ratio * lam)
             prob = dataclasses.replace(prob, kl_coef=lam, cost_kl_coef=lam_c)
-            new = _project(policy, data, prob, sol, cfg, nu_t, old_dist)
+            new = yield from _project_gen(policy, data, prob, sol, cfg, nu_t, old_dist)
     return _Proposal(new, prob, sol, float(lam), np.asarray(lam_c, dtype=np.float64))
 
 
@@ -632,8 +692,23 @@ def dual_step(
     step on this task (None at the first step); the new one is ``info.state``. With
     ``certification: high-confidence`` (the default) the step is chosen on part of the
     episodes and certified on the rest (:func:`high_confidence_step`); ``plug-in`` certifies
-    on the fitting batch itself (:func:`certify`).
+    on the fitting batch itself (:func:`certify`). The batched entry point
+    (``adapt_tasks``, rule option ``batched``) runs :func:`dual_step_gen` for every task at
+    once.
     """
+    return run_serial(dual_step_gen(policy, data, constraints, config, state))
+
+
+def dual_step_gen(
+    policy,
+    data: AdaptationData,
+    constraints: ConstraintSpec,
+    config: DualConfig | None = None,
+    state=None,
+    clock=time.perf_counter,
+):
+    """:func:`dual_step` as a step generator (its Fisher solves yielded, see
+    ``safemeta.adaptation.batched``); ``clock`` times the ``seconds`` diagnostics."""
     cfg = config or DualConfig()
     p = data.num_costs
     if constraints.thresholds.shape != (p,):
@@ -643,14 +718,16 @@ def dual_step(
     steps = state.steps if isinstance(state, DualState) else 0
     if cfg.certification == "high-confidence":
         previous = state.critic_batches if isinstance(state, DualState) else ()
-        return high_confidence_step(policy, data, constraints, cfg, steps, previous)
-    t0 = time.perf_counter()
+        return (
+            yield from high_confidence_gen(policy, data, constraints, cfg, steps, previous, clock)
+        )
+    t0 = clock()
     nu = visitation_weights(data, cfg.visitation)
     h = horizon_factor(data)
     jc = cost_estimate(data, cfg.cost_estimate, cfg.ucb_confidence)
     limits = constraints.limits
-    prop = _propose(policy, data, jc, limits, cfg, nu, h)
-    t1 = time.perf_counter()
+    prop = yield from _propose_gen(policy, data, jc, limits, cfg, nu, h)
+    t1 = clock()
 
     # --- certification ----------------------------------------------------------------------
     dtype = data.obs.dtype
@@ -680,7 +757,7 @@ def dual_step(
         backtrack_ratio=cfg.backtrack_ratio,
         old_dist=old_dist,
     )
-    t2 = time.perf_counter()
+    t2 = clock()
     info = DualStepInfo(
         status=sol.status,
         certification=cert.outcome,
@@ -757,11 +834,21 @@ def change_terms(candidate, data: AdaptationData, cost_kl_coef, h: float, old_di
     needs no centring: E_{a~π_k}[(ρ_θ − 1) f(s, a)] = E_{π_θ} f − E_{π_k} f for any f, so the
     first term is unbiased for h·E_ν E_{π_θ}[A_{c_i}] given unbiased advantages.
     """
+    return _change_terms_from(*_ratio_kl(candidate, data, old_dist), data, cost_kl_coef, h)
+
+
+def _ratio_kl(candidate, data: AdaptationData, old_dist) -> tuple[np.ndarray, np.ndarray]:
+    """ρ_θ = π_θ/π_k at the batch's samples and KL(π_θ ‖ π_k) at its states, (N,) float64."""
     with torch.no_grad():
         params = candidate(data.obs)
         logp = candidate.dist_log_prob(params, data.actions)
         ratio = torch.exp(logp - data.log_probs).double().cpu().numpy()
         kl = candidate.dist_kl(params, old_dist).double().cpu().numpy()
+    return ratio, kl
+
+
+def _change_terms_from(ratio, kl, data: AdaptationData, cost_kl_coef, h: float) -> np.ndarray:
+    """:func:`change_terms` from the candidate's ratios and KLs (:func:`_ratio_kl`)."""
     t = data.time_steps.detach().cpu().numpy().astype(np.float64)
     disc = np.power(data.gamma, t)
     cadv = data.cost_advantages.detach().double().cpu().numpy()
@@ -774,16 +861,18 @@ def change_terms(candidate, data: AdaptationData, cost_kl_coef, h: float, old_di
 
 def _objective(candidate, data: AdaptationData, kl_coef: float, nu: np.ndarray, old_dist):
     """Plug-in surrogate objective E_ν[(ρ_θ − 1) Â] − λ E_ν KL on ``data`` (no confidence)."""
-    with torch.no_grad():
-        params = candidate(data.obs)
-        logp = candidate.dist_log_prob(params, data.actions)
-        ratio = torch.exp(logp - data.log_probs).double().cpu().numpy()
-        kl = candidate.dist_kl(params, old_dist).double().cpu().numpy()
+    return _objective_from(*_ratio_kl(candidate, data, old_dist), data, kl_coef, nu)
+
+
+def _objective_from(ratio, kl, data: AdaptationData, kl_coef: float, nu: np.ndarray):
+    """:func:`_objective` from the candidate's ratios and KLs (:func:`_ratio_kl`)."""
     adv = data.advantages.detach().double().cpu().numpy()
     return float(nu @ ((ratio - 1.0) * adv) - kl_coef * (nu @ kl)), float(nu @ kl)
 
 
+@functools.lru_cache(maxsize=4096)
 def _t_quantile(alpha: float, df: int) -> float:
+    """The (1 − α) quantile of Student's t with ``df`` degrees of freedom (cached)."""
     from scipy.stats import t as student_t
 
     return float(student_t.ppf(1.0 - alpha, max(int(df), 1))) if alpha > 0 else np.inf
@@ -872,7 +961,23 @@ def high_confidence_step(
     steps: int = 0,
     critic_batches: tuple = (),
 ):
-    """One ``dual`` step with the high-confidence certificate (``docs/concepts.md``).
+    """One ``dual`` step with the high-confidence certificate: :func:`high_confidence_gen`
+    with the per-task Fisher solve."""
+    return run_serial(high_confidence_gen(policy, data, constraints, cfg, steps, critic_batches))
+
+
+def high_confidence_gen(
+    policy,
+    data: AdaptationData,
+    constraints: ConstraintSpec,
+    cfg: DualConfig,
+    steps: int = 0,
+    critic_batches: tuple = (),
+    clock=time.perf_counter,
+):
+    """One ``dual`` step with the high-confidence certificate (``docs/concepts.md``), as a
+    step generator (``safemeta.adaptation.batched``: the natural candidate's Fisher solve is
+    yielded; ``clock`` times the ``seconds`` diagnostics).
 
     1. Spend α_k = spent_alpha(1 − confidence, k) at step k = steps + 1; per constraint a_J =
        α_k·share/p bounds J_{c_i}(π_k) and a_Δ = α_k(1 − share)/p the candidate's cost change.
@@ -895,7 +1000,7 @@ def high_confidence_step(
        π_{k+1} = π_k (``rejected``). Every candidate of the certified prefix is covered by the
        same level, so choosing among them keeps the guarantee.
     """
-    t0 = time.perf_counter()
+    t0 = clock()
     p = data.num_costs
     k = int(steps) + 1
     alpha = spent_alpha(1.0 - cfg.confidence, k, cfg.confidence_spending, cfg.planned_steps)
@@ -955,24 +1060,35 @@ def high_confidence_step(
     margin = np.zeros(p)
     width0 = None
     prop = None
+    # the natural candidate's gradients and Fisher solves do not depend on the limits: once
+    moments = None
+    if _selection(cfg) == "natural":
+        moments = yield from natural_moments_gen(policy, fit, cfg, nu_fit, h)
     for it in range(cfg.margin_iterations + 1):
         lim_fit = jc_fit + pred_allowed - margin
         # a constraint the fitting episodes see violated: aim at the limit itself (the dual
         # falls back to the recovery step when the step cannot reach it)
         lim_fit = np.where(viol_fit, np.minimum(limits, jc_fit) - margin, lim_fit)
-        new = _propose(policy, fit, jc_fit, lim_fit, cfg, nu_fit, h, allow_infeasible_start=True)
+        new = yield from _propose_gen(
+            policy,
+            fit,
+            jc_fit,
+            lim_fit,
+            cfg,
+            nu_fit,
+            h,
+            allow_infeasible_start=True,
+            moments=moments,
+        )
         if prop is not None and new.solution.status == "recovery" != prop.solution.status:
             break  # the tightened target is out of reach: keep the last candidate that met it
         prop = new
         if it == cfg.margin_iterations:
             break
-        terms = change_terms(prop.policy, fit, prop.cost_kl_coef, h, old_fit)
-        with torch.no_grad():
-            params = prop.policy(fit.obs)
-            ratio = torch.exp(prop.policy.dist_log_prob(params, fit.actions) - fit.log_probs)
-            kl_s = prop.policy.dist_kl(params, old_fit).double().numpy()
+        ratio, kl_s = _ratio_kl(prop.policy, fit, old_fit)
+        terms = _change_terms_from(ratio, kl_s, fit, prop.cost_kl_coef, h)
         per_sample = disc_fit[:, None] * (
-            (ratio.double().numpy() - 1.0)[:, None] * fit.cost_advantages.double().numpy()
+            (ratio - 1.0)[:, None] * fit.cost_advantages.double().numpy()
             + (prop.cost_kl_coef / h)[None, :] * kl_s[:, None]
         )
         spread = _episode_spread(terms, per_sample.std(axis=0), samples_per_ep)
@@ -983,7 +1099,7 @@ def high_confidence_step(
             break
         # the margin never exceeds 3 first widths (a target far out of reach breaks λ's tuning)
         margin = np.minimum(margin + np.maximum(shortfall, 0.0), 3.0 * width0)
-    t1 = time.perf_counter()
+    t1 = clock()
 
     # --- the safety test on the held-out episodes, fixed sequence of step sizes -------------
     cand = prop.policy
@@ -1002,11 +1118,12 @@ def high_confidence_step(
     objective = kl = 0.0
     for beta, result in reversed(passed):
         set_flat_params(cand, phi + beta * (theta - phi))
-        objective, kl = _objective(cand, data, prop.kl_coef, nu_all, old_all)
+        ratio_kl_all = _ratio_kl(cand, data, old_all)
+        objective, kl = _objective_from(*ratio_kl_all, data, prop.kl_coef, nu_all)
         if recovery or objective >= 0.0 or not cfg.require_improvement:
             chosen = (beta, result)
             break
-    t2 = time.perf_counter()
+    t2 = clock()
 
     sol = prop.solution
     if chosen is None:
@@ -1020,7 +1137,9 @@ def high_confidence_step(
         outcome = "accepted" if beta >= 1.0 else "backtracked"
         backtracks = sum(1 for b in scales if beta < b <= 1.0)
         change_bound = result.change_bound
-        predicted = jc_all + change_terms(cand, data, prop.cost_kl_coef, h, old_all).mean(axis=0)
+        # the chosen step's ratios and KLs on all episodes, from its objective just above
+        terms_all = _change_terms_from(*ratio_kl_all, data, prop.cost_kl_coef, h)
+        predicted = jc_all + terms_all.mean(axis=0)
     info = DualStepInfo(
         status=sol.status,
         certification=outcome,
@@ -1063,6 +1182,11 @@ def high_confidence_step(
 
 
 def _natural_projection(new, data, nu_t, target, cfg: DualConfig) -> None:
+    """:func:`_natural_projection_gen` with the per-task Fisher solve."""
+    run_serial(_natural_projection_gen(new, data, nu_t, target, cfg))
+
+
+def _natural_projection_gen(new, data, nu_t, target, cfg: DualConfig):
     """θ = φ + F⁻¹ g: the Newton step of min_θ E_ν KL(π_θ ‖ π_u*) at θ = φ.
 
     At φ the gradient of the objective is −g with g = ∇_θ E_ν[log π_θ(a|s) B/η], and its Hessian
@@ -1075,10 +1199,13 @@ def _natural_projection(new, data, nu_t, target, cfg: DualConfig) -> None:
     stride = max(1, data.obs.shape[0] // cfg.fisher_samples)
     if cfg.fisher_weighting == "visitation":
         w = nu_t[::stride].to(data.obs.dtype)
-        fvp = weighted_fvp(new, data.obs[::stride], w / w.sum(), cfg.fisher_damping)
+        weights = w / w.sum()
     else:
-        fvp = fisher_vector_product(new, data.obs[::stride], damping=cfg.fisher_damping)
-    x = conjugate_gradient(fvp, g, iters=cfg.projection_steps)
+        weights = None  # the mean KL
+    sol = yield FisherSolve(
+        new, data.obs[::stride], weights, cfg.fisher_damping, g[None], cfg.projection_steps
+    )
+    x = sol.x[0]
     set_flat_params(new, flat_params(new) + x)
 
 
@@ -1089,11 +1216,16 @@ def _mean_kl(new, obs, nu_t, old_dist) -> float:
 
 def _project(policy, data, prob, sol, cfg: DualConfig, nu_t, old_dist):
     """π_θ ≈ π_{u*} in the policy class, θ starting at φ (step 3 of the module docstring)."""
+    return run_serial(_project_gen(policy, data, prob, sol, cfg, nu_t, old_dist))
+
+
+def _project_gen(policy, data, prob, sol, cfg: DualConfig, nu_t, old_dist):
+    """Step generator of :func:`_project` (the natural projection's Fisher solve yielded)."""
     dtype = data.obs.dtype
     target = torch.as_tensor(sol.scores / sol.eta, dtype=dtype)
     new = policy.clone()
     if cfg.projection == "natural":
-        _natural_projection(new, data, nu_t, target, cfg)
+        yield from _natural_projection_gen(new, data, nu_t, target, cfg)
         return new
     opt = torch.optim.Adam(new.parameters(), lr=cfg.projection_lr)
     if cfg.projection == "likelihood":
@@ -1121,4 +1253,4 @@ def _recovery_weights(prob: DualProblem, sol: DualSolution) -> np.ndarray:
     return w / w.sum()
 
 
-register_rule("dual", dual_step, DualConfig)
+register_rule("dual", dual_step, DualConfig, batched=batched_rule(dual_step_gen))

@@ -472,14 +472,11 @@ class RuleAdapter:
         self.constraints = ConstraintSpec.make(thresholds)
 
     def adapt(self, policies, datas, state=None):
-        states = list(state) if state is not None else [None] * len(policies)
-        out, infos, new_states = [], [], []
-        for pol, data, st in zip(policies, datas, states):
-            new, info = self.rule(pol, data, self.constraints, self.config, st)
-            out.append(new)
-            infos.append(info)
-            new_states.append(getattr(info, "state", None))
-        return out, infos, new_states
+        from safemeta.adaptation.base import adapt_tasks  # batched when the rule allows
+
+        return adapt_tasks(
+            self.name, policies, datas, self.constraints, self.config, state, rule=self.rule
+        )
 
 
 def rule_meta_test(

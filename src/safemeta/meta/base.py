@@ -15,7 +15,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from safemeta.adaptation.base import ConstraintSpec, get_rule
+from safemeta.adaptation.base import ConstraintSpec, adapt_tasks, get_rule
 from safemeta.config import from_dict, option, to_dict
 from safemeta.errors import UserError
 from safemeta.rollouts.estimate import estimate
@@ -155,16 +155,21 @@ class LearnerBase:
 
     def adapt(self, policies, datas, state=None):
         """One step of the rule per task. ``state``: the per-task rule states (or None);
-        returns (new_policies, infos, new_states)."""
-        cons = self.constraints()
-        states = list(state) if state is not None else [None] * len(policies)
-        out, infos, new_states = [], [], []
-        for pol, data, st in zip(policies, datas, states):
-            new, info = self.rule(pol, data, cons, self.adaptation, st)
-            out.append(new)
-            infos.append(info)
-            new_states.append(getattr(info, "state", None))
-        return out, infos, new_states
+        returns (new_policies, infos, new_states).
+
+        All tasks at once through the rule's batched entry point when it has one and the rule
+        config's ``batched`` is true (:func:`safemeta.adaptation.base.adapt_tasks`; results
+        equal the per-task path to float rounding), else one task after another.
+        """
+        return adapt_tasks(
+            self.rule_name,
+            policies,
+            datas,
+            self.constraints(),
+            self.adaptation,
+            state,
+            rule=self.rule,
+        )
 
     # --- helpers of one meta-iteration -------------------------------------------------------
     @staticmethod

@@ -137,6 +137,8 @@ class Budget:
     verify_sampled_episodes: tuple[int, ...]
     hidden_sizes: tuple[int, ...] = (64, 64)
     horizon: int | None = None  # None: each family's own horizon
+    #: the scenarios whose safety–reward frontier is run (paper scenarios; None: all of them)
+    frontier_scenarios: tuple[str, ...] | None = None
     checkpoint_every: int = 10
 
     def episodes(self, scenario: str) -> int:
@@ -171,17 +173,23 @@ BUDGETS: dict[str, Budget] = {
     # estimate printed before a run; the reproduce tutorial has the numbers).
     "small": Budget(
         name="small",
-        iterations=15,
+        iterations=20,
         tasks_per_iteration=5,
-        episodes_navigation=5,
-        episodes_locomotion=5,
-        test_tasks=8,
+        # 10 episodes per batch (the paper's navigation batch): with 5 the high-confidence
+        # certificate (1 episode to choose, 4 to test) certifies almost nothing (verify-sampled:
+        # 7% of the plug-in check's gain at E = 5), which would say nothing about the method
+        episodes_navigation=10,
+        episodes_locomotion=10,
+        test_tasks=6,
         steps=5,
-        eval_episodes=10,
+        eval_episodes=20,
         seeds=3,
         frontier_seeds=1,
+        # the frontier (2 more settings of every algorithm's knob) on three scenarios only: on
+        # all seven it alone would cost about 3 h here
+        frontier_scenarios=("safety-point-circle", "safety-car-circle-hazard", "half-cheetah-vel"),
         reference_iterations=30,
-        reference_episodes=5,
+        reference_episodes=10,
         tabular_instances=200,
         tabular_steps=10,
         bias_instances=30,
@@ -223,6 +231,11 @@ KINDS = (
     "verify-sampled",
     "bias",
 )
+
+
+def _runs_frontier(scenario: str, budget: Budget) -> bool:
+    wanted = budget.frontier_scenarios
+    return wanted is None or paper_scenario(scenario) in wanted
 
 
 def is_navigation(scenario: str) -> bool:
@@ -401,6 +414,8 @@ def plan_cells(
             for value in knob.values:
                 is_default = value == knob.default
                 kind = "grid" if is_default else "frontier"
+                if not is_default and not _runs_frontier(scenario, budget):
+                    continue
                 n = seeds if is_default else min(seeds, budget.frontier_seeds)
                 variant = f"{knob.label.split()[0]}={knob_label(value)}"
                 over = knob_overrides(algo, value, d_for_knobs)
