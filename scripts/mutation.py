@@ -49,9 +49,10 @@ _A, _M = "tests/adaptation/", "tests/meta/"
 TESTS: dict[str, list[str]] = {
     "src/safemeta/adaptation/dual.py": [
         _A + "test_dual_step.py",
+        _A + "test_batched.py",
         _A + "test_sample_dual_vs_tabular.py",
         _A + "test_certificate*.py",
-        _A + "test_high_confidence*.py",
+        _A + "test_dual_high_confidence.py",
         _M + "test_dual_step_certificate.py",
     ],
     "src/safemeta/adaptation/dual_math.py": [
@@ -62,7 +63,7 @@ TESTS: dict[str, list[str]] = {
     ],
     "src/safemeta/adaptation/certificate.py": [
         _A + "test_certificate*.py",
-        _A + "test_high_confidence*.py",
+        _A + "test_dual_high_confidence.py",
         _A + "test_dual_step.py",
         _M + "test_dual_step_certificate.py",
     ],
@@ -76,6 +77,8 @@ TESTS: dict[str, list[str]] = {
     "src/safemeta/meta/safety_warnings.py": [_M + "test_safety_warnings.py"],
     "src/safemeta/meta/base.py": [_M + "*.py"],
     "src/safemeta/rollouts/estimate.py": ["tests/rollouts/test_rollouts_estimate.py"],
+    "src/safemeta/adaptation/batched.py": [_A + "test_batched.py"],
+    "src/safemeta/policies/batched.py": [_A + "test_batched.py"],
 }
 _BASELINE_RULE_TESTS = [_A + "test_baseline_rules.py"]
 _BASELINE_LEARNER_TESTS = [_M + "test_learners.py", _M + "test_maml.py", _M + "test_meta_cpo.py"]

@@ -235,6 +235,13 @@ def test_grid_resumes_after_interruption_reports_failures_and_skips_finished(
             assert all(c <= 10.0 for c in t["selected_costs"])
     summary = json.loads((out / "report" / "summary.json").read_text())
     algos = summary["scenarios"]["point-circle"]["algorithms"]
+    # point-circle stands in for safety-point-circle: the other six are named as left out
+    assert summary["scenarios_left_out"] == [
+        s for s in plan.SCENARIOS if s != "safety-point-circle"
+    ]
+    assert (
+        "Not in this grid: safety-car-circle-hazard" in (out / "report" / "report.md").read_text()
+    )
     assert (
         set(algos) == set(KNOBS)
         and "reference_reward" in algos["safe-meta-dual"]

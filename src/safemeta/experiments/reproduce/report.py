@@ -24,6 +24,7 @@ from safemeta.experiments.reproduce.plan import (
     KNOBS,
     REFERENCE_ALGO,
     RULE_KL_SETTINGS,
+    SCENARIOS,
     paper_scenario,
 )
 
@@ -712,6 +713,14 @@ def write_report(cells, records: dict[str, dict | None], meta: dict, out_dir: Pa
             "fewer meta-iterations, test tasks, adaptation steps and seeds. Read the shape of the "
             "results (who stays below d at every step, who improves), not the numbers."
         )
+    ran = {paper_scenario(sc) for sc in meta["scenarios"]}
+    left_out = [sc for sc in SCENARIOS if sc not in ran]
+    if left_out:
+        page.p(
+            f"Not in this grid: {', '.join(left_out)} (of the paper's seven scenarios); "
+            "nothing in this report speaks for them."
+        )
+    summary["scenarios_left_out"] = left_out
     if meta.get("command"):
         page.p("Command:")
         page.pre(meta["command"])
