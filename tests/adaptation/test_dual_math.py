@@ -148,3 +148,63 @@ def test_shape_errors_name_the_field():
         DualProblem.build(np.zeros(3), np.zeros((4, 1)), [0.0], [1.0], 1.0, 1.0, 10.0)
     with pytest.raises(ValueError, match="NaN"):
         DualProblem.build(np.array([0.0, np.nan]), np.zeros((2, 1)), [0.0], [1.0], 1.0, 1.0, 10.0)
+
+
+def test_p1_active_root_reports_status_ok():
+    """A binding p = 1 constraint: status ``ok``, u* > 0, the tilt on the constraint."""
+    rng = np.random.default_rng(8)
+    seen = 0
+    for _ in range(50):
+        prob = random_problem(rng, p=1)
+        sol = solve_dual(prob)
+        assert sol.status in ("ok", "unconstrained")
+        if sol.status == "ok":
+            seen += 1
+            assert sol.multipliers[0] > 0
+    assert seen >= 10
+
+
+def test_recovery_with_p2_keeps_the_other_constraint_and_names_the_violated_one():
+    """p = 2, π_k violates constraint 0 only: the recovery tilt minimises c_0's surrogate subject
+    to c_1's limit (u_0 = ∞, u_1 the sub-problem's finite multiplier), reports V = (0,), and its
+    c_1 surrogate stays within c_1's limit."""
+    from safemeta.adaptation.dual_math import recovery_tilt
+
+    rng = np.random.default_rng(12)
+    checked = 0
+    for _ in range(40):
+        n = 30
+        adv = rng.normal(size=n)
+        cadv = rng.normal(size=(n, 2))
+        cadv[:, 1] -= 0.8 * cadv[:, 0]  # lowering c_0 raises c_1: the limit of c_1 binds
+        jc = np.array([1.3, 0.9])
+        lim = np.array([1.0, 1.0])
+        prob = DualProblem.build(adv, cadv, jc, lim, 1.0, [1.0, 1.0], 10.0)
+        sol = recovery_tilt(prob, (0,))
+        assert sol.status == "recovery" and sol.violated == (0,)
+        assert np.isinf(sol.multipliers[0])
+        assert np.isfinite(sol.multipliers[1]) and sol.multipliers[1] >= 0
+        assert sol.surrogate_costs[1] <= lim[1] + 1e-6
+        plain = recovery_tilt(prob, (0,), keep_others=False)
+        if sol.multipliers[1] > 0:  # the other constraint was active: a different tilt
+            checked += 1
+            assert plain.surrogate_costs[1] > lim[1] - 1e-9 or not np.allclose(
+                plain.scores, sol.scores
+            )
+            assert sol.surrogate_costs[0] < prob.cost_returns[0]
+    assert checked >= 5
+
+
+def test_groups_without_weight_are_refused():
+    with pytest.raises(ValueError, match="positive total weight"):
+        DualProblem.build(
+            np.zeros(3),
+            np.zeros((3, 1)),
+            [0.0],
+            [1.0],
+            1.0,
+            1.0,
+            10.0,
+            np.array([1.0, 1.0, 0.0]),
+            np.array([0, 0, 1]),
+        )

@@ -62,9 +62,11 @@ def stall_warning(where: str, stalled: int, total: int, *, option_hint: str = ""
     if total <= 0 or stalled < STALL_FRACTION * total:
         return None
     hint = option_hint or (
-        "the steps cannot be certified at this margin and step size: raise "
-        "meta.calibration_miss_rate (a smaller calibrated margin) or set adaptation.coef_mode: "
-        "tuned, lower adaptation.target_kl, or raise the thresholds"
+        "recovery steps mean the policy was above its limits on those tasks (expected early in "
+        "meta-training); rejected steps could not be certified from the batch: use more "
+        "episodes per task (the high-confidence certificate tests a step on 70% of them), "
+        "lower adaptation.confidence or adaptation.target_kl, raise the thresholds, or with "
+        "adaptation.coef_mode: calibrated raise meta.calibration_miss_rate"
     )
     return (
         f"{stalled} of {total} adaptation steps of {where} were rejected by the certification "
