@@ -159,6 +159,29 @@ def test_too_few_episodes_rejects_the_step_and_says_why():
     assert info.certification == "rejected" and info.status == "too-few-episodes"
     assert info.state == DualState(3) and "plug-in" in info.certificate["reason"]
     assert torch.equal(new.mean_head.bias, pol.mean_head.bias) and new is not pol
+    np.testing.assert_array_equal(info.multipliers, np.zeros(1))  # a plain (p,) array
+    import json
+
+    json.dumps(info.as_dict())
+
+
+def test_episode_subset_finds_the_episode_ids_itself():
+    _, _, data = bandit_batch(episodes=5)
+    ids = episode_ids(data)
+    a = subset_episodes(data, np.array([1, 3]))
+    b = subset_episodes(data, np.array([1, 3]), ids)
+    assert a.num_episodes == b.num_episodes == 2
+    torch.testing.assert_close(a.obs, b.obs)
+    torch.testing.assert_close(a.episode_costs, data.episode_costs[[1, 3]])
+
+
+def test_the_certificate_reports_its_margin_and_split():
+    _, pol, data = bandit_batch(episodes=10)
+    _, info = dual_step(pol, data, ConstraintSpec.make([12.0]), DualConfig())
+    cert = info.certificate
+    assert cert["fit_episodes"] == 3 and cert["test_episodes"] == 7
+    m = np.asarray(cert["margin"], dtype=np.float64)
+    assert m.shape == (1,) and np.all(m >= 0)
 
 
 def test_plug_in_carries_the_state_too():
