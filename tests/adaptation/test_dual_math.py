@@ -208,3 +208,18 @@ def test_groups_without_weight_are_refused():
             np.array([1.0, 1.0, 0.0]),
             np.array([0, 0, 1]),
         )
+
+
+def test_p2_binding_solution_reports_status_ok():
+    """p > 1 (L-BFGS-B path): a binding solution says ``ok`` and is feasible."""
+    rng = np.random.default_rng(9)
+    seen = 0
+    for _ in range(40):
+        prob = random_problem(rng, p=2)
+        sol = solve_dual(prob)
+        assert sol.status in ("ok", "unconstrained", "recovery")
+        if sol.status == "ok":
+            seen += 1
+            assert np.any(sol.multipliers > 0)
+            assert np.all(sol.surrogate_costs <= prob.limits + 1e-6)
+    assert seen >= 10
