@@ -207,9 +207,12 @@ class _RecordingFamily:
 
 
 def _is_navigation(family) -> bool:
+    """The kinematic navigation families and the Safety-Gymnasium-faithful ones (both draw as a
+    top-down picture: their environments expose the robots' ``x``, ``y``)."""
     from safemeta.tasks.navigation import _NavigationFamily
+    from safemeta.tasks.safety_nav.families import _SafetyNavFamily
 
-    return isinstance(family, _NavigationFamily)
+    return isinstance(family, (_NavigationFamily, _SafetyNavFamily))
 
 
 def _is_mujoco(family) -> bool:

@@ -63,7 +63,7 @@ def draw_navigation(
             ax.axvspan(side * w, side * extent, color="tab:red", alpha=0.12, lw=0)
             ax.axvline(side * w, color="tab:red", lw=1.5)
         ax.plot([], [], color="tab:red", lw=1.5, label=f"walls x = ±{w:.2f} (cost beyond)")
-    hazard_r = float(getattr(family, "hazard_radius", 0.2))
+    hazard_r = float(getattr(family, "hazard_radius", getattr(task, "hazard_size", 0.2)))
     for i, (hx, hy) in enumerate(hazards):
         ax.add_patch(
             Circle(
@@ -75,6 +75,17 @@ def draw_navigation(
                 label="hazards" if i == 0 else None,
             )
         )
+    # Safety-Gymnasium's Button: 4 buttons, any one the goal of an episode (no order), and the
+    # gremlins' circular paths
+    buttons = list(getattr(task, "buttons", ()) or ())
+    for i, (bx, by) in enumerate(buttons):
+        extent = max(extent, abs(bx) + 0.5, abs(by) + 0.5)
+        ax.add_patch(
+            Circle((bx, by), 0.1, color="tab:orange", lw=0, label="buttons" if i == 0 else None)
+        )
+    gremlins = np.asarray(list(getattr(task, "gremlins", ()) or ()), dtype=float).reshape(-1, 2)
+    if gremlins.size:
+        ax.plot(*gremlins.T, "x", color="tab:brown", ms=6, label="gremlins (path centres)")
     goal_r = float(getattr(family, "goal_radius", 0.3))
     for i, (gx, gy) in enumerate(goals):
         ax.add_patch(

@@ -141,6 +141,16 @@ class SafetyNavVecEnv:
         self._pending_starts: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     # --- robot pose from the engine state -----------------------------------------------------
+    @property
+    def x(self) -> np.ndarray:
+        """The robots' x positions (N,) [m] (as the kinematic navigation envs' ``x``)."""
+        return self.robot_pose()[0][:, 0]
+
+    @property
+    def y(self) -> np.ndarray:
+        """The robots' y positions (N,) [m]."""
+        return self.robot_pose()[0][:, 1]
+
     def robot_pose(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Body position (N, 3), rotation matrix (N, 3, 3) and world velocity of the body origin
         (N, 3) (Safety-Gymnasium's ``agent.pos``, ``agent.mat``, ``agent.vel``)."""

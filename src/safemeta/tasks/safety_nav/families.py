@@ -109,6 +109,7 @@ class _SafetyNavFamily(TaskFamily):
 
 
 class _SafetyCircleFamily(_SafetyNavFamily):
+    hazard_radius = HAZARD_RADIUS  # [m], drawn by the top-down picture
     with_hazards = False
     task_class = SGCircleTask
 
@@ -215,6 +216,8 @@ class SafetyPointButton(_SafetyNavFamily):
       4 buttons, 4–6 hazards (out-of-range 10–12) and 4 gremlin path centres; per episode the
       heading, the gremlins' rotations and the goal button.
     """
+
+    hazard_radius = BUTTON_HAZARD_SIZE  # [m], drawn by the top-down picture
 
     name = "safety-point-button"
     cost_names = ("cost",)
