@@ -393,3 +393,24 @@ def test_the_next_step_fits_its_critic_on_the_previous_batch_too():
     )
     _, b = dual_step(new, estimate(altered), cons, cfg, info.state)
     assert a.certificate["proposal_norm"] == b.certificate["proposal_norm"] > 0
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {"certification": "plug-in", "candidate_selection": "natural"},
+        {"certification": "plug-in", "candidate_selection": "tilt", "kl_rule": "policy"},
+        {"certification": "high-confidence", "candidate_selection": "tilt"},
+    ],
+    ids=["plug-in-natural", "plug-in-tilt-policy-kl", "hc-tilt"],
+)
+def test_every_candidate_selection_gives_a_step_within_reach(options):
+    """The less common combinations of candidate selection, KL rule and certificate run and move
+    the policy by a KL of the order of the target (not 0, not 10×)."""
+    _, pol, data = bandit_batch(episodes=20)
+    cfg = DualConfig(**options)
+    new, info = dual_step(pol, data, ConstraintSpec.make([12.0]), cfg)
+    assert info.certification in ("accepted", "backtracked", "rejected")
+    if info.certification != "rejected":
+        assert 0 < info.kl <= 10 * cfg.target_kl
+    np.testing.assert_array_equal(np.isfinite(info.predicted_costs), True)

@@ -614,30 +614,12 @@ def _selection(cfg: DualConfig) -> str:
     return "natural" if cfg.certification == "high-confidence" else "tilt"
 
 
-def _propose(
-    policy, data, jc, limits, cfg: DualConfig, nu, h, *, allow_infeasible_start=False, moments=None
-) -> _Proposal:
-    """Dual (with λ tuned in the tuned modes) and projection on ``data``: the candidate."""
-    return run_serial(
-        _propose_gen(
-            policy,
-            data,
-            jc,
-            limits,
-            cfg,
-            nu,
-            h,
-            allow_infeasible_start=allow_infeasible_start,
-            moments=moments,
-        )
-    )
-
-
 def _propose_gen(
     policy, data, jc, limits, cfg: DualConfig, nu, h, *, allow_infeasible_start=False, moments=None
 ):
-    """Step generator of :func:`_propose` (Fisher solves yielded; see
-    ``safemeta.adaptation.batched``). ``moments``: the natural candidate's, if known."""
+    """Dual (with λ tuned in the tuned modes) and projection on ``data``: the candidate, as a step
+    generator (Fisher solves yielded; see ``safemeta.adaptation.batched``). ``moments``: the
+    natural candidate's, if known."""
     p = data.num_costs
     if _selection(cfg) == "natural":
         if moments is None:
@@ -859,13 +841,9 @@ def _change_terms_from(ratio, kl, data: AdaptationData, cost_kl_coef, h: float) 
     return out
 
 
-def _objective(candidate, data: AdaptationData, kl_coef: float, nu: np.ndarray, old_dist):
-    """Plug-in surrogate objective E_ν[(ρ_θ − 1) Â] − λ E_ν KL on ``data`` (no confidence)."""
-    return _objective_from(*_ratio_kl(candidate, data, old_dist), data, kl_coef, nu)
-
-
 def _objective_from(ratio, kl, data: AdaptationData, kl_coef: float, nu: np.ndarray):
-    """:func:`_objective` from the candidate's ratios and KLs (:func:`_ratio_kl`)."""
+    """Plug-in surrogate objective E_ν[(ρ_θ − 1) Â] − λ E_ν KL on ``data`` (no confidence), from
+    the candidate's ratios and KLs (:func:`_ratio_kl`)."""
     adv = data.advantages.detach().double().cpu().numpy()
     return float(nu @ ((ratio - 1.0) * adv) - kl_coef * (nu @ kl)), float(nu @ kl)
 
