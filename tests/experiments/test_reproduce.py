@@ -346,6 +346,12 @@ def test_shards_split_the_cells_and_a_last_run_finds_them_done(tmp_path, capsys)
     ]
     assert main(base + ["--shard", "0/2"]) == 0
     assert [p.name for p in (out / "cells").glob("*.json")] == ["tabular__verify-tabular.json"]
+    # --report-only runs nothing, reports the unfinished cell and exits 1
+    capsys.readouterr()
+    assert main(base + ["--report-only"]) == 1
+    assert len(list((out / "cells").glob("*.json"))) == 1
+    assert "tabular/meta-gradient-bias" in (out / "report" / "report.md").read_text()
+    assert "1 finished, 1 not" in capsys.readouterr().out
     assert main(base + ["--shard", "1/2"]) == 0
     assert len(list((out / "cells").glob("*.json"))) == 2
     capsys.readouterr()

@@ -62,6 +62,12 @@ def add_commands(sub, *, positive_int, nonneg_int) -> None:
         "--dry-run", action="store_true", help="print the plan and its estimated time only"
     )
     p.add_argument(
+        "--report-only",
+        action="store_true",
+        help="run no cell: write the report from the cells finished so far (the unfinished ones "
+        "are listed in it); exit 1 if some are unfinished",
+    )
+    p.add_argument(
         "--measure-rates",
         action="store_true",
         help="measure the estimate's rates on this machine (one meta-iteration per algorithm "
@@ -110,6 +116,7 @@ def _reproduce(args: argparse.Namespace) -> int:
         only=only,
         command=command,
         shard=shard,
+        report_only=args.report_only,
     )
     if args.dry_run:
         return 0
@@ -117,4 +124,6 @@ def _reproduce(args: argparse.Namespace) -> int:
     print(f"report: {result['report']}")
     rest = len(result["not_finished"])
     print(f"cells: {len(result['cells']) - rest} finished, {rest} not (yet)")
+    if args.report_only:
+        return 1 if rest else 0
     return 1 if failed else 0  # 1: some cells did not finish (listed above and in the report)

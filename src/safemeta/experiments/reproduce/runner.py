@@ -159,6 +159,7 @@ def reproduce(
     command: str | None = None,
     shard: tuple[int, int] | None = None,
     log=_stderr,
+    report_only: bool = False,
 ) -> dict[str, Any]:
     """Run (or resume) the grid and write the report; see the module docstring.
 
@@ -170,6 +171,7 @@ def reproduce(
     machines sharing ``out``, e.g. the nodes of a cluster, each run one shard; a cell whose input
     is in another shard not yet finished fails and is retried by the next run). Each shard holds
     its own lock; the report is written by every run from whatever cells have finished.
+    ``report_only``: run no cell, only write the report (e.g. after interrupting the shards).
     """
     if budget not in BUDGETS:
         raise UserError(f"unknown budget '{budget}'; choose from {', '.join(BUDGETS)}")
@@ -181,6 +183,8 @@ def reproduce(
         if not (n >= 1 and 0 <= i < n):
             raise UserError(f"--shard must be I/N with 0 <= I < N, got {i}/{n}")
         mine = [c for k, c in enumerate(cells) if k % n == i]
+    if report_only:
+        mine = []
     out = Path(out)
     est.load_measured(out / "rates.json")
     text, estimate = estimate_table(cells, b, out)
@@ -196,6 +200,8 @@ def reproduce(
     statuses: dict[str, str] = {}
     actual = predicted = 0.0
     lock = "reproduce" if shard is None else f"reproduce-{shard[0]}of{shard[1]}"
+    if report_only:
+        lock = "reproduce-report"
     with _lock(out, lock):
         todo = [c for c in mine if not is_done(read_record(out, c), c)]
         remaining = sum(est.cell_seconds(c, b)[0] for c in todo)
@@ -254,6 +260,7 @@ def reproduce(
         "seeds": seeds if seeds is not None else b.seeds,
         "only": list(only),
         "shard": list(shard) if shard else None,
+        "report_only": bool(report_only),
         "command": command,
         "commit": _commit(),
         "machine": machine(),
