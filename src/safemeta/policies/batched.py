@@ -38,16 +38,10 @@ from collections.abc import Callable, Sequence
 import torch
 import torch.nn.functional as F
 
-from safemeta.policies.params import flat_params
 
 #: ``apply(V, active) -> A V``: a batch of matrix-vector products, ``V`` of shape (K, M, P) and
 #: ``active`` a (K, M) bool mask (rows that are not active may be returned as anything finite).
 BatchedAvp = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
-
-
-def stack_flat_params(policies: Sequence[torch.nn.Module]) -> torch.Tensor:
-    """θ of every policy as rows, ``(K, P)`` (copies; the order of ``flat_params``)."""
-    return torch.stack([flat_params(p) for p in policies])
 
 
 def architecture(policy) -> tuple:
@@ -326,5 +320,4 @@ __all__ = [
     "batched_conjugate_gradient",
     "fisher_operator",
     "same_architecture",
-    "stack_flat_params",
 ]

@@ -1,0 +1,58 @@
+"""The autograd-free Fisher operators of ``safemeta.policies.batched`` against the autograd
+reference ``safemeta.adaptation.cpo.weighted_fvp`` (double backprop), for every activation the
+hand-written operator covers, state-dependent and state-independent std, and the generic
+``torch.func`` operator; and the batched conjugate gradient against the per-system one."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from safemeta.adaptation.cpo import weighted_fvp
+from safemeta.policies.batched import (
+    BatchedFisher,
+    _FuncFisher,
+    batched_conjugate_gradient,
+    fisher_operator,
+)
+from safemeta.policies.gaussian import GaussianMLPPolicy
+from safemeta.policies.params import flat_params
+from safemeta.policies.trust_region import conjugate_gradient
+
+
+def _problem(activation, state_dependent, hidden=(8, 6), seed=0):
+    g = torch.Generator().manual_seed(seed)
+    pol = GaussianMLPPolicy(
+        5, 2, hidden, activation=activation, state_dependent_std=state_dependent, seed=seed
+    )
+    obs = torch.randn(40, 5, generator=g)
+    w = torch.rand(40, generator=g)
+    return pol, obs, w / w.sum(), g
+
+
+@pytest.mark.parametrize("state_dependent", [False, True])
+@pytest.mark.parametrize("activation", ["tanh", "relu", "elu", "gelu"])
+def test_fisher_operator_equals_the_autograd_fvp(activation, state_dependent):
+    pol, obs, w, g = _problem(activation, state_dependent)
+    P = flat_params(pol).numel()
+    V = torch.randn(3, P, generator=g)
+    ref = weighted_fvp(pol, obs, w, 0.01)
+    for op in (fisher_operator(pol, obs, w, 0.01), _FuncFisher(pol, obs, w, 0.01)):
+        out = op.matmat(V)
+        for m in range(3):
+            torch.testing.assert_close(out[m], ref(V[m]), rtol=1e-4, atol=1e-6)
+        torch.testing.assert_close(op(V[0]), ref(V[0]), rtol=1e-4, atol=1e-6)
+
+
+def test_batched_cg_equals_the_per_system_cg():
+    ops, refs, rhs = [], [], []
+    for k in range(3):
+        pol, obs, w, g = _problem("tanh", False, seed=k)
+        ops.append(fisher_operator(pol, obs, w, 0.05))
+        refs.append(weighted_fvp(pol, obs, w, 0.05))
+        rhs.append(torch.randn(2, flat_params(pol).numel(), generator=g))
+    x = batched_conjugate_gradient(BatchedFisher(ops), torch.stack(rhs), iters=10)
+    for k in range(3):
+        for m in range(2):
+            expect = conjugate_gradient(refs[k], rhs[k][m], iters=10)
+            torch.testing.assert_close(x[k, m], expect, rtol=1e-3, atol=1e-5)
