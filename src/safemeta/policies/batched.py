@@ -38,7 +38,6 @@ from collections.abc import Callable, Sequence
 import torch
 import torch.nn.functional as F
 
-
 #: ``apply(V, active) -> A V``: a batch of matrix-vector products, ``V`` of shape (K, M, P) and
 #: ``active`` a (K, M) bool mask (rows that are not active may be returned as anything finite).
 BatchedAvp = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
