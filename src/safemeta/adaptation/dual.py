@@ -1159,11 +1159,6 @@ def high_confidence_gen(
     return cand, info
 
 
-def _natural_projection(new, data, nu_t, target, cfg: DualConfig) -> None:
-    """:func:`_natural_projection_gen` with the per-task Fisher solve."""
-    run_serial(_natural_projection_gen(new, data, nu_t, target, cfg))
-
-
 def _natural_projection_gen(new, data, nu_t, target, cfg: DualConfig):
     """θ = φ + F⁻¹ g: the Newton step of min_θ E_ν KL(π_θ ‖ π_u*) at θ = φ.
 
@@ -1192,13 +1187,9 @@ def _mean_kl(new, obs, nu_t, old_dist) -> float:
         return float(nu_t @ new.dist_kl(new(obs), old_dist))
 
 
-def _project(policy, data, prob, sol, cfg: DualConfig, nu_t, old_dist):
-    """π_θ ≈ π_{u*} in the policy class, θ starting at φ (step 3 of the module docstring)."""
-    return run_serial(_project_gen(policy, data, prob, sol, cfg, nu_t, old_dist))
-
-
 def _project_gen(policy, data, prob, sol, cfg: DualConfig, nu_t, old_dist):
-    """Step generator of :func:`_project` (the natural projection's Fisher solve yielded)."""
+    """π_θ ≈ π_{u*} in the policy class, θ starting at φ (step 3 of the module docstring), as a
+    step generator (the natural projection's Fisher solve yielded)."""
     dtype = data.obs.dtype
     target = torch.as_tensor(sol.scores / sol.eta, dtype=dtype)
     new = policy.clone()
