@@ -19,6 +19,10 @@ from safemeta.policies.gaussian import GaussianMLPPolicy
 from safemeta.policies.params import flat_params
 from safemeta.policies.trust_region import conjugate_gradient
 
+# torch's forward-mode AD (the torch.func operator's jvp) loads its decompositions through the
+# deprecated torch.jit.script on first use: torch's warning, not ours
+pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit.script` is deprecated")
+
 
 def _problem(activation, state_dependent, hidden=(8, 6), seed=0):
     g = torch.Generator().manual_seed(seed)
