@@ -27,6 +27,7 @@ Pieces (each a pure function, tested on known distributions):
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable, Sequence
 
@@ -55,21 +56,29 @@ def spent_alpha(alpha: float, step: int, spending: str = "basel", planned_steps:
     raise ValueError(f"spending must be one of {SPENDING}, got {spending!r}")
 
 
+@functools.lru_cache(maxsize=4096)
+def t_quantile(p: float, df: int) -> float:
+    """The p-quantile of Student's t with ``df`` degrees of freedom (``scipy.stats.t.ppf``'s
+    value: the same ``scipy.special.stdtrit``, without the distribution wrapper's overhead;
+    cached, since a step tests a handful of (α, n) pairs many times)."""
+    from scipy.special import stdtrit
+
+    return float(stdtrit(int(df), float(p)))
+
+
 def student_t_upper(values: np.ndarray, alpha: float) -> np.ndarray:
     """One-sided (1 − α) upper bound on the mean of iid ``values`` (n, ...) along axis 0.
 
     mean + t_{1−α, n−1} · s / √n with s the sample standard deviation (ddof 1). Needs n ≥ 2;
     ``alpha == 0`` gives +∞ (nothing certified).
     """
-    from scipy.stats import t as student_t
-
     x = np.asarray(values, dtype=np.float64)
     n = x.shape[0]
     if n < 2:
         raise ValueError("a Student-t bound needs at least 2 values")
     if alpha <= 0.0:
         return np.full(x.shape[1:], np.inf)
-    q = float(student_t.ppf(1.0 - alpha, n - 1))
+    q = t_quantile(1.0 - alpha, n - 1)
     return x.mean(axis=0) + q * x.std(axis=0, ddof=1) / math.sqrt(n)
 
 

@@ -1030,10 +1030,13 @@ def high_confidence_gen(
     viol_fit = lcb_fit > limits
     recovery = bool(np.any(viol_fit))  # the candidate is a recovery step
     nu_fit = visitation_weights(fit, cfg.visitation)
+    # rows of the fitting and held-out episodes in ``data`` (fit ⊕ test scattered back gives
+    # every per-sample array of the whole batch without another forward pass over it)
+    fit_rows = torch.as_tensor(np.flatnonzero(ids < n_fit), dtype=torch.int64)
+    test_rows = torch.as_tensor(np.flatnonzero(ids >= n_fit), dtype=torch.int64)
     with torch.no_grad():
         old_fit = policy(fit.obs)
         old_test = policy(test.obs)
-        old_all = policy(data.obs)
     q_change = _t_quantile(a_change, n_test - 1)
     margin = np.zeros(p)
     width0 = None
@@ -1085,18 +1088,31 @@ def high_confidence_gen(
     theta = flat_params(cand).detach()
     scales = step_scales(cfg)
 
+    tested: dict[float, tuple[np.ndarray, np.ndarray]] = {}  # β -> held-out (ratio, KL)
+
     def test_scale(beta: float):
         set_flat_params(cand, phi + beta * (theta - phi))
-        terms = change_terms(cand, test, prop.cost_kl_coef, h, old_test)
+        tested[beta] = _ratio_kl(cand, test, old_test)
+        terms = _change_terms_from(*tested[beta], test, prop.cost_kl_coef, h)
         return safety_test(terms, cost_bound, limits, a_change)
+
+    def ratio_kl_on_all(beta: float):  # the candidate at β on every sample of ``data``
+        set_flat_params(cand, phi + beta * (theta - phi))
+        on_fit = _ratio_kl(cand, fit, old_fit)
+        out = []
+        for f, t in zip(on_fit, tested[beta]):
+            a = np.empty(data.obs.shape[0], dtype=np.float64)
+            a[fit_rows.numpy()] = f
+            a[test_rows.numpy()] = t
+            out.append(a)
+        return tuple(out)
 
     passed, _ = fixed_sequence(scales, test_scale)
     nu_all = visitation_weights(data, cfg.visitation)
     chosen = None
     objective = kl = 0.0
     for beta, result in reversed(passed):
-        set_flat_params(cand, phi + beta * (theta - phi))
-        ratio_kl_all = _ratio_kl(cand, data, old_all)
+        ratio_kl_all = ratio_kl_on_all(beta)
         objective, kl = _objective_from(*ratio_kl_all, data, prop.kl_coef, nu_all)
         if recovery or objective >= 0.0 or not cfg.require_improvement:
             chosen = (beta, result)

@@ -78,12 +78,16 @@ OUTSIDE_SAMPLING_TARGETS = {"point-circle": 0.30, "half-cheetah-vel": 0.10}
 
 
 def bench_adaptation(tasks: str = "point-circle", quick: bool = False) -> dict[str, Any]:
-    """Time one meta-test adaptation step (10 tasks, 10 episodes each) and split it."""
+    """Time one meta-test adaptation step (10 tasks, 10 episodes each) and split it.
+
+    ``rule_seconds`` is the ``dual`` rule as every learner runs it (``adapt_tasks``: the tasks'
+    steps batched); ``rule_seconds_per_task_path`` the per-task reference (``dual_step`` task
+    after task) on the same batches, timed in the same repeat. The shares use the former."""
     import numpy as np
     import torch
 
     from safemeta import tasks as task_api
-    from safemeta.adaptation.base import ConstraintSpec
+    from safemeta.adaptation.base import ConstraintSpec, adapt_tasks
     from safemeta.adaptation.dual import DualConfig, dual_step
     from safemeta.policies.gaussian import GaussianMLPPolicy
     from safemeta.rollouts.estimate import estimate
@@ -102,12 +106,18 @@ def bench_adaptation(tasks: str = "point-circle", quick: bool = False) -> dict[s
         t1 = time.perf_counter()
         datas = [estimate(b) for b in batches]
         t2 = time.perf_counter()
+        # the rule as the library runs it (meta-test, Algorithm 2, deploy: ``adapt_tasks``,
+        # every task's step batched) ...
         parts = {"dual_seconds": 0.0, "projection_seconds": 0.0, "certification_seconds": 0.0}
-        for d in datas:
-            _, info = dual_step(policy, d, cons, DualConfig())
+        _, infos, _ = adapt_tasks("dual", [policy] * len(datas), datas, cons, DualConfig())
+        for info in infos:
             for k in parts:
                 parts[k] += info.seconds[k]
         t3 = time.perf_counter()
+        # ... and the per-task reference path (``dual_step`` task after task), for comparison
+        for d in datas:
+            dual_step(policy, d, cons, DualConfig())
+        t4 = time.perf_counter()
         if rep < 0:
             continue
         rows.append(
@@ -115,6 +125,7 @@ def bench_adaptation(tasks: str = "point-circle", quick: bool = False) -> dict[s
                 "sampling_seconds": t1 - t0,
                 "estimation_seconds": t2 - t1,
                 "rule_seconds": t3 - t2,
+                "rule_seconds_per_task_path": t4 - t3,
                 **parts,
                 "total_seconds": t3 - t0,
             }
