@@ -64,7 +64,12 @@ from safemeta.adaptation.certificate import (
     spent_alpha,
     student_t_upper,
 )
-from safemeta.adaptation.dual_math import DualProblem, DualSolution, solve_dual
+from safemeta.adaptation.dual_math import (
+    DualProblem,
+    DualSolution,
+    fixed_coef_natural_multipliers,
+    solve_dual,
+)
 from safemeta.config import option
 from safemeta.errors import UserError
 from safemeta.policies.params import flat_grad, flat_params, set_flat_params
@@ -531,8 +536,11 @@ def natural_candidate(
     (whose weights exp(B_n/η) are nonlinear in the noisy Â_n and chase noise). The KL rule
     fixes ½xᵀFx = ``target_kl`` (the trust region), solved in closed form by
     :func:`safemeta.adaptation.cpo.solve_cpo_subproblem`; λ = λ*/(1 + ratio Σu) from its KL
-    multiplier λ*, λ_c = ``cost_kl_ratio``·λ. Infeasible: the recovery direction of the
-    violated costs (scaled to the trust region). ``moments``: :func:`natural_moments_gen`'s
+    multiplier λ*, λ_c = ``cost_kl_ratio``·λ. With ``coef_mode: fixed`` λ and λ_c are the
+    given ``kl_coef`` and ``cost_kl_coef`` and u minimises the model's dual
+    (:func:`~safemeta.adaptation.dual_math.fixed_coef_natural_multipliers`), with no KL
+    target. Infeasible: the recovery direction of the violated costs (scaled to the trust
+    region ``target_kl``, in every mode). ``moments``: :func:`natural_moments_gen`'s
     result for (``policy``, ``data``) if already known (they do not depend on the limits).
     """
     from safemeta.adaptation.cpo import solve_cpo_subproblem
@@ -544,7 +552,16 @@ def natural_candidate(
     excess = np.asarray(jc, np.float64) - np.asarray(limits, np.float64)
     tol = 1e-10 if g.dtype == torch.float64 else 1e-6
     need = excess > 0
-    if np.any(need) and _min_linear_kl(S, excess) > cfg.target_kl:
+    fixed = None
+    if cfg.coef_mode == "fixed":  # λ, λ_c as given: the multipliers from the model's dual
+        lam_c_fixed = np.full(p, float(cfg.cost_kl_coef))
+        fixed = fixed_coef_natural_multipliers(q, r, S, excess, cfg.kl_coef, lam_c_fixed)
+    infeasible = (
+        not fixed[1]
+        if fixed is not None
+        else bool(np.any(need) and _min_linear_kl(S, excess) > cfg.target_kl)
+    )
+    if infeasible and np.any(need):
         # The limits cannot all be met within the KL target. Recovery without trading one
         # constraint for another: lower the costs that must fall (Σ of their gradients) subject
         # to the other constraints' linearised limits, in the same trust region.
@@ -570,7 +587,19 @@ def natural_candidate(
         lam = float(math.sqrt(max(q_rec, 1e-300) / (2.0 * cfg.target_kl)))
         lam_c = np.full(p, cfg.cost_kl_ratio * lam)
         violated = tuple(int(i) for i in np.flatnonzero(need))
+        if fixed is not None:
+            lam, lam_c = float(cfg.kl_coef), np.full(p, float(cfg.cost_kl_coef))
         return _Proposal(new, None, _NaturalSolution("recovery", u, kl, violated), lam, lam_c)
+    if fixed is not None:
+        u = fixed[0]
+        lam = float(cfg.kl_coef)
+        lam_c = np.full(p, float(cfg.cost_kl_coef))
+        big_l = lam + float(lam_c @ u)
+        x = ((v - W @ torch.as_tensor(u, dtype=v.dtype)) / big_l).detach()
+        kl = float(0.5 * x @ fvp(x)) if bool(x.abs().sum() > 0) else 0.0
+        set_flat_params(new, flat_params(new) + x)
+        status = "ok" if np.any(u > 0) else "unconstrained"
+        return _Proposal(new, None, _NaturalSolution(status, u, kl, ()), lam, lam_c)
     sol = solve_cpo_subproblem(q, r, S, excess, cfg.target_kl, degenerate_tol=tol)
     x = sol.step(v, W).detach()
     kl = float(0.5 * x @ fvp(x)) if bool(x.abs().sum() > 0) else 0.0

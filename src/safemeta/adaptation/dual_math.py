@@ -406,3 +406,56 @@ def solve_dual(
                 break
         u = u + hi * direction
     return _solution(problem, u, "ok", int(res.nit))
+
+
+def fixed_coef_natural_multipliers(
+    q: float,
+    r: np.ndarray,
+    S: np.ndarray,
+    excess: np.ndarray,
+    kl_coef: float,
+    cost_kl_coef: np.ndarray,
+    bound: float = 1e8,
+) -> tuple[np.ndarray, bool]:
+    """Multipliers u of problem (1) in the natural-gradient model with λ, λ_c *given*
+    (``coef_mode: fixed``):
+
+        max_x  gᵀx − (λ/2) xᵀF x   s.t.  c_i + B_iᵀx + (λ_{c_i}/2) xᵀF x ≤ 0,   c = Ĵ_c − ℓ,
+
+    from the moments q = gᵀF⁻¹g, r = BᵀF⁻¹g (p,), S = BᵀF⁻¹B (p, p). With Λ(u) = λ + Σ u_i λ_{c_i}
+    the Lagrangian's maximiser is x(u) = F⁻¹(g − B u)/Λ(u) and the dual
+
+        D(u) = (q − 2 uᵀr + uᵀS u) / (2 Λ(u)) − uᵀc
+
+    is convex on u ≥ 0 (a maximum of functions affine in u); its minimiser gives the step.
+    Returns ``(u, feasible)``; ``feasible`` is False when D is unbounded below (no x meets every
+    constraint: the minimiser runs to ``bound``).
+    """
+    S = 0.5 * (np.atleast_2d(S) + np.atleast_2d(S).T)
+    r = np.atleast_1d(np.asarray(r, dtype=np.float64))
+    c = np.atleast_1d(np.asarray(excess, dtype=np.float64))
+    lam_c = np.broadcast_to(np.asarray(cost_kl_coef, dtype=np.float64), c.shape)
+    lam = float(kl_coef)
+    if not (lam > 0.0 and np.all(lam_c > 0.0)):
+        raise ValueError("fixed natural multipliers need kl_coef > 0 and cost_kl_coef > 0")
+
+    def dual(u):
+        big_l = lam + lam_c @ u
+        su = S @ u
+        num = q - 2.0 * (u @ r) + u @ su
+        val = num / (2.0 * big_l) - u @ c
+        grad = (su - r) / big_l - num * lam_c / (2.0 * big_l * big_l) - c
+        return val, grad
+
+    x0 = np.zeros_like(c)
+    res = minimize(
+        dual,
+        x0,
+        jac=True,
+        method="L-BFGS-B",
+        bounds=[(0.0, bound)] * len(c),
+        options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 2000},
+    )
+    u = np.clip(np.asarray(res.x, dtype=np.float64), 0.0, bound)
+    feasible = bool(np.all(u < 0.5 * bound))
+    return u, feasible
