@@ -437,3 +437,19 @@ def test_measure_rates_times_a_real_iteration():
     r = measure_rates(["point-circle"], algorithms=["meta-crpo"], log=lambda m: None)
     e = r["point-circle"]
     assert e["iteration"]["meta-crpo"] > 0 and e["per_step"] > 0 and "dual" in e["adapt_per_task"]
+
+
+def test_frontier_sentence_keeps_numbers_whole():
+    from safemeta.experiments.reproduce.report import _frontier_sentence
+
+    words = (
+        "Every algorithm violated. Frontier: a never within d (least: 1.38·d at confidence 0.95); "
+        "b best within d: reward -0.0405 at penalty κ 5 (worst 0.78·d). Time relative to a: x."
+    )
+    assert _frontier_sentence(words) == (
+        "a never within d (least: 1.38·d at confidence 0.95); "
+        "b best within d: reward -0.0405 at penalty κ 5 (worst 0.78·d)."
+    )
+    assert _frontier_sentence("Frontier: c best within d: reward 3.5.") == (
+        "c best within d: reward 3.5."
+    )

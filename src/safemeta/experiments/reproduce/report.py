@@ -1096,10 +1096,18 @@ def _sweep_words(rows: dict[str, list[dict]], key: str) -> str:
     return "; ".join(parts) + "."
 
 
+def _frontier_sentence(words: str) -> str:
+    """The "Frontier: ..." sentence of a scenario's words (it ends at the first ". " that
+    starts the next sentence, or at the end; numbers like 1.38 contain dots, not ". ")."""
+    rest = words.split("Frontier: ", 1)[1]
+    end = rest.find(". ")
+    return rest if end < 0 else rest[: end + 1]
+
+
 def _frontier_words(summary) -> str:
     return (
         " ".join(
-            f"{s}: {v['words'].split('Frontier: ')[1].split('.')[0]}."
+            f"{s}: {_frontier_sentence(v['words'])}"
             for s, v in summary["scenarios"].items()
             if "Frontier: " in v["words"]
         )
