@@ -120,3 +120,54 @@ def test_fixed_mode_step_shrinks_as_lambda_grows_on_a_real_batch():
     assert coefs == [0.5, 5.0, 50.0]
     # unconstrained: x = F⁻¹g/λ, so the proposal scales exactly as 1/λ
     np.testing.assert_allclose(np.array(norms) * np.array(coefs), norms[0] * coefs[0], rtol=1e-4)
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+@pytest.mark.parametrize("family_name", ["context-bandit", "car-circle-hazard"])
+def test_fixed_mode_binding_step_meets_the_model_constraint(family_name):
+    """With limits below Ĵ_c (but reachable), the fixed-λ candidate lies on the boundary of
+    its second-order model: c_i + B_iᵀx + (λ_c/2) xᵀFx = 0 for the binding constraints, ≤ 0
+    for the others."""
+    from safemeta import tasks as task_api
+    from safemeta.adaptation.base import horizon_factor, visitation_weights
+    from safemeta.adaptation.batched import run_serial
+    from safemeta.adaptation.dual import (
+        DualConfig,
+        natural_candidate,
+        natural_moments_gen,
+    )
+    from safemeta.policies.gaussian import GaussianMLPPolicy
+    from safemeta.policies.params import flat_params
+    from safemeta.rollouts.estimate import estimate
+    from safemeta.rollouts.sampler import Sampler
+
+    family = task_api.make(family_name)
+    policy = GaussianMLPPolicy(family.obs_dim, family.act_dim, seed=1)
+    task = family.sample_test(1, seed=0)
+    data = estimate(Sampler(family, 30, seed=5).sample(task, policy)[0])
+    cfg = DualConfig(coef_mode="fixed", kl_coef=2.0, cost_kl_coef=2.0)
+    nu, h = visitation_weights(data, cfg.visitation), horizon_factor(data)
+    m = run_serial(natural_moments_gen(policy, data, cfg, nu, h))
+    jc = data.episode_costs.double().mean(0).numpy()
+    # limits a little below Ĵ_c (each reachable alone: S_ii/(2 λ_c) is the most the model lowers)
+    reach = np.diag(m.S) / (2.0 * cfg.cost_kl_coef)
+    assert np.all(reach > 0), "the batch must see costs"
+    limits = jc - 0.2 * reach
+    prop = natural_candidate(policy, data, jc, limits, cfg, nu, h, moments=m)
+    x = (flat_params(prop.policy) - flat_params(policy)).detach()
+    u = prop.solution.multipliers
+    assert prop.solution.status == "ok" and np.any(u > 0)
+    # the model as the solver has it (as for CPO's subproblem): q, r, S = BᵀW from the same
+    # conjugate-gradient solves as x, S symmetrised (BᵀW is symmetric only up to the solves'
+    # tolerance, and so is the operator's own xᵀFx)
+    big_l = cfg.kl_coef + cfg.cost_kl_coef * u.sum()
+    S = 0.5 * (m.S + m.S.T)
+    quad = (m.q - 2.0 * u @ m.r + u @ S @ u) / big_l**2
+    assert quad == pytest.approx(float(x @ m.fvp(x)), rel=0.05)
+    model = jc - limits + (m.r - S @ u) / big_l + 0.5 * cfg.cost_kl_coef * quad
+    assert np.all(model <= 1e-4 * reach.max())
+    binding = u > 1e-8
+    np.testing.assert_allclose(model[binding], 0.0, atol=1e-4 * reach.max())
+    # and the step is the stationary point x = F⁻¹(g − Bu)/Λ
+    expect = (m.v - m.W @ torch.as_tensor(u, dtype=m.v.dtype)) / big_l
+    np.testing.assert_allclose(x.numpy(), expect.numpy(), rtol=1e-5, atol=1e-7)
