@@ -35,6 +35,13 @@ ROWS = [
     ),
     (
         "point-circle",
+        "after-pooled",
+        "h10-pool/point-circle-s?",
+        "after + `fit_on_previous_batch` (the default since 2026-12-15 07:20): the same "
+        "meta-policies as the row above, meta-tested again",
+    ),
+    (
+        "point-circle",
         "intermediate",
         "h10b-after/point-circle-any03-s?",
         "intermediate (7e99b9f, not kept): high-confidence certificate in meta-training and "
@@ -63,6 +70,12 @@ ROWS = [
         "after",
         "h10-final/half-cheetah-vel-s?",
         "after, final defaults (as for point-circle)",
+    ),
+    (
+        "half-cheetah-vel",
+        "after-pooled",
+        "h10-pool/half-cheetah-vel-s?",
+        "after + `fit_on_previous_batch` (as for point-circle)",
     ),
     (
         "half-cheetah-vel",

@@ -366,15 +366,16 @@ def test_the_safety_test_uses_the_held_out_episodes_only():
 
 
 def test_the_next_step_fits_its_critic_on_the_previous_batch_too():
-    """Step k + 1's critic also sees π_k's whole batch (carried in the rule state, independent of
-    π_{k+1}'s batch); the held-out episodes of the new batch still choose nothing."""
+    """With the batch split (``fit_on_previous_batch: false``), step k + 1's critic also sees
+    π_k's whole batch (carried in the rule state, independent of π_{k+1}'s batch); the held-out
+    episodes of the new batch still choose nothing."""
     from safemeta.rollouts import held_out_td_errors
 
     fam = ContextBanditTasks(horizon=10)
     task = fam.sample_test(1, seed=3)[0]
     pol = start_policy(task)
     first = estimate(Sampler(fam, 10, seed=3).sample([task], [pol])[0])
-    cfg = DualConfig()
+    cfg = DualConfig(fit_on_previous_batch=False)
     cons = ConstraintSpec.make([12.0])
     new, info = dual_step(pol, first, cons, cfg)
     assert info.state.critic_batches == (first.source,)

@@ -177,6 +177,14 @@ class DualConfig:
         low_open=True,
         high_open=True,
     )
+    fit_on_previous_batch: bool = option(
+        True,
+        "High-confidence only: from the second step of an adaptation on, choose the candidate "
+        "on the previous step's batch (π_{k−1}'s episodes, independent of this batch; π_k's "
+        "own after a rejected step) and test it on all of this batch's episodes, instead of "
+        "splitting this batch (measured on verify-sampled and the meta-test: "
+        "docs/concepts.md).",
+    )
     cost_bound_share: float = option(
         0.2,
         "Share of each step's α spent on the upper bound of J_c(π_k); the rest bounds the "
@@ -244,10 +252,15 @@ class DualState:
         critic_batches: the episodes of the previous step's batch (π_{k−1}'s, independent of
             π_k's batch): the high-confidence step fits its critic on them together with its
             own fitting episodes (not compared, not shown).
+        policy_params: the flat parameters of the policy the step returned: with
+            ``fit_on_previous_batch`` the next step reuses ``critic_batches`` as its fitting
+            data only if its policy is this one (a state passed with another policy, or from
+            another adaptation, falls back to splitting the batch).
     """
 
     steps: int = 0
     critic_batches: tuple = dataclasses.field(default=(), compare=False, repr=False)
+    policy_params: torch.Tensor | None = dataclasses.field(default=None, compare=False, repr=False)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -729,8 +742,11 @@ def dual_step_gen(
     steps = state.steps if isinstance(state, DualState) else 0
     if cfg.certification == "high-confidence":
         previous = state.critic_batches if isinstance(state, DualState) else ()
+        earlier = _previous_batch_for(policy, data, cfg, state)
         return (
-            yield from high_confidence_gen(policy, data, constraints, cfg, steps, previous, clock)
+            yield from high_confidence_gen(
+                policy, data, constraints, cfg, steps, previous, clock, earlier=earlier
+            )
         )
     t0 = clock()
     nu = visitation_weights(data, cfg.visitation)
@@ -960,6 +976,64 @@ def _too_few_episodes(policy, data, constraints, k: int, alpha: float):
     return policy.clone(), info
 
 
+def _previous_batch_for(policy, data: AdaptationData, cfg: DualConfig, state):
+    """The previous step's batch if ``fit_on_previous_batch`` may use it: the previous step
+    returned exactly this policy (the state belongs to this adaptation), and both batches have
+    sources of the same horizon and number of costs; else None."""
+    if not (cfg.fit_on_previous_batch and isinstance(state, DualState)):
+        return None
+    if state.policy_params is None or not state.critic_batches or data.source is None:
+        return None
+    prev = state.critic_batches[0]
+    if prev is None or prev.horizon != data.source.horizon:
+        return None
+    if prev.num_costs != data.source.num_costs:
+        return None
+    params = flat_params(policy).detach()
+    if params.shape != state.policy_params.shape or not torch.equal(params, state.policy_params):
+        return None
+    return prev
+
+
+def _join_batches(earlier, data: AdaptationData) -> AdaptationData:
+    """``earlier``'s episodes followed by ``data``'s, estimated as ``data`` was (γ, GAE λ,
+    critic kind); the TD residuals are refitted by the caller."""
+    import copy
+
+    from safemeta.rollouts.estimate import estimate
+
+    src = data.source
+    joined = dataclasses.replace(
+        src,
+        obs=torch.cat([earlier.obs, src.obs], dim=1),
+        actions=torch.cat([earlier.actions, src.actions], dim=1),
+        log_probs=torch.cat([earlier.log_probs, src.log_probs], dim=1),
+        rewards=torch.cat([earlier.rewards, src.rewards], dim=1),
+        costs=torch.cat([earlier.costs, src.costs], dim=1),
+        mask=torch.cat([earlier.mask, src.mask], dim=1),
+    )
+    spec = data.critic_spec
+    critic = spec if isinstance(spec, str) or spec is None else copy.deepcopy(spec)
+    return estimate(joined, data.gamma, data.lam, critic if critic is not None else "linear")
+
+
+def _current_source(data: AdaptationData, earlier):
+    """The episodes of this step's own batch (the joined batch's later part)."""
+    src = data.source
+    if earlier is None:
+        return src
+    n = earlier.num_episodes
+    return dataclasses.replace(
+        src,
+        obs=src.obs[:, n:],
+        actions=src.actions[:, n:],
+        log_probs=src.log_probs[:, n:],
+        rewards=src.rewards[:, n:],
+        costs=src.costs[:, n:],
+        mask=src.mask[:, n:],
+    )
+
+
 def high_confidence_step(
     policy,
     data: AdaptationData,
@@ -981,6 +1055,7 @@ def high_confidence_gen(
     steps: int = 0,
     critic_batches: tuple = (),
     clock=time.perf_counter,
+    earlier=None,
 ):
     """One ``dual`` step with the high-confidence certificate (``docs/concepts.md``), as a
     step generator (``safemeta.adaptation.batched``: the natural candidate's Fisher solve is
@@ -989,7 +1064,9 @@ def high_confidence_gen(
     1. Spend α_k = spent_alpha(1 − confidence, k) at step k = steps + 1; per constraint a_J =
        α_k·share/p bounds J_{c_i}(π_k) and a_Δ = α_k(1 − share)/p the candidate's cost change.
     2. Split the E episodes: the first ⌊split·E⌋ choose the candidate, the rest (≥ 2) test it;
-       both use GAE(``certificate_lambda``) advantages (:func:`with_gae_lambda`).
+       both use GAE(``certificate_lambda``) advantages (:func:`with_gae_lambda`). With
+       ``earlier`` (the previous step's batch, see ``fit_on_previous_batch``) the candidate is
+       chosen on all of ``earlier``'s episodes and tested on all E of this batch.
     3. UCB_J = student_t_upper(episode costs of all E episodes, a_J) and the allowed change
        A_i = max(0, ℓ_i − UCB_J,i).
     4. Candidate selection on the fitting episodes only (by default :func:`natural_candidate`;
@@ -1014,9 +1091,18 @@ def high_confidence_gen(
     a_cost = alpha * cfg.cost_bound_share / p
     a_change = alpha * (1.0 - cfg.cost_bound_share) / p
     E = data.num_episodes
-    n_fit = min(max(1, int(np.floor(cfg.certificate_split * E))), E - 2)
-    if E < 3 or n_fit < 1:
-        return _too_few_episodes(policy, data, constraints, k, alpha)
+    if earlier is not None and E >= 2:
+        # fit on the earlier batch, test on every episode of this one (order: earlier episodes
+        # first); the critic sees the earlier batch only. The earlier episodes are π_{k−1}'s
+        # (π_k's after a rejected step), used as they are: they only choose the candidate.
+        data = _join_batches(earlier, data)
+        n_fit, critic_batches = earlier.num_episodes, ()
+        E = data.num_episodes
+    else:
+        earlier = None
+        n_fit = min(max(1, int(np.floor(cfg.certificate_split * E))), E - 2)
+        if E < 3 or n_fit < 1:
+            return _too_few_episodes(policy, data, constraints, k, alpha)
     n_test = E - n_fit
     # the critic of the step sees the fitting episodes (and the previous step's batch, which is
     # independent of this one) only: the candidate, and the baseline of every held-out
@@ -1032,7 +1118,11 @@ def high_confidence_gen(
     h = horizon_factor(data)
 
     # --- the bound on J_c(π_k), all episodes (they are iid draws of π_k's cost) -----------
+    # (with an earlier batch: this batch's episodes only)
     ep_costs = data.episode_costs.detach().double().cpu().numpy()
+    if earlier is not None:
+        ep_costs = ep_costs[n_fit:]
+    n_cost = ep_costs.shape[0]
     cost_bound = student_t_upper(ep_costs, a_cost) if a_cost > 0 else np.full(p, np.inf)
     allowed = allowed_change(cost_bound, limits)
     jc_all = ep_costs.mean(axis=0)
@@ -1047,9 +1137,9 @@ def high_confidence_gen(
     else:  # one fitting episode: a rough per-sample proxy (only a prediction)
         cadv_fit = fit.cost_advantages.detach().double().cpu().numpy()
         spread_c = np.sqrt(samples_per_ep) * (disc_fit[:, None] * cadv_fit).std(axis=0)
-    q_cost = _t_quantile(a_cost, E - 1)
+    q_cost = _t_quantile(a_cost, n_cost - 1)
     # the bound on J_c(π_k) does not depend on the candidate: predicted without inflation
-    pred_cost_bound = jc_fit + q_cost * spread_c / np.sqrt(E)
+    pred_cost_bound = jc_fit + q_cost * spread_c / np.sqrt(n_cost)
     pred_allowed = allowed_change(pred_cost_bound, limits)
     # a recovery step only where the fitting episodes show a violation with confidence (their
     # lower bound above ℓ): near the limit a noisy Ĵ_c > ℓ must not trigger a retreat
@@ -1181,7 +1271,11 @@ def high_confidence_gen(
             "projection_seconds": 0.0,
             "certification_seconds": t2 - t1,
         },
-        state=DualState(k, (data.source,) if data.source is not None else ()),
+        state=DualState(
+            k,
+            (_current_source(data, earlier),) if data.source is not None else (),
+            flat_params(cand).detach().clone(),
+        ),
         certificate={
             "step": k,
             "alpha": alpha,
@@ -1194,8 +1288,11 @@ def high_confidence_gen(
             "critic_fitted_on": (
                 "all episodes"
                 if held_out is None
+                else "the previous batch"
+                if earlier is not None
                 else "fitting episodes" + (" and the previous batch" if critic_batches else "")
             ),
+            "fit_on_previous_batch": earlier is not None,
             "test_episodes": n_test,
             "margin": margin,
             "proposal_norm": float(torch.linalg.vector_norm(theta - phi)),

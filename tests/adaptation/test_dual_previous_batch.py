@@ -1,0 +1,111 @@
+"""``fit_on_previous_batch`` (the default): from the second step on, the high-confidence step
+chooses its candidate on the previous step's batch and tests it on every episode of the new
+one; the bound on J_c(π_k) uses the new batch only. Only when the previous step returned
+exactly this policy (the state belongs to this adaptation); otherwise the batch is split."""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from safemeta.adaptation.base import ConstraintSpec
+from safemeta.adaptation.certificate import spent_alpha, student_t_upper
+from safemeta.adaptation.dual import DualConfig, DualState, dual_step
+from safemeta.experiments.verify_sampled import start_policy
+from safemeta.policies.params import flat_params
+from safemeta.rollouts import Sampler, estimate
+from safemeta.tasks.exact import ContextBanditTasks
+
+
+def _two_batches(e_prev=6, e_now=5, seed=0):
+    fam = ContextBanditTasks(horizon=10)
+    task = fam.sample_test(1, seed=seed)[0]
+    pol = start_policy(task)
+    sampler = Sampler(fam, e_prev, seed=seed)
+    prev = sampler.sample([task], [pol])[0]
+    now = Sampler(fam, e_now, seed=seed + 1).sample([task], [pol])[0]
+    return fam, pol, prev, estimate(now)
+
+
+def test_second_step_fits_on_the_previous_batch_and_bounds_jc_on_the_new_one():
+    fam, pol, prev, data = _two_batches()
+    cons = ConstraintSpec.make(np.asarray(fam.thresholds, dtype=np.float64))
+    cfg = DualConfig()
+    state = DualState(1, (prev,), flat_params(pol).detach().clone())
+    _, info = dual_step(pol, data, cons, cfg, state)
+    cert = info.certificate
+    assert cert["fit_on_previous_batch"] is True
+    assert cert["fit_episodes"] == prev.num_episodes == 6
+    assert cert["test_episodes"] == data.num_episodes == 5
+    assert cert["critic_fitted_on"] == "the previous batch"
+    alpha = spent_alpha(1.0 - cfg.confidence, 2, cfg.confidence_spending, cfg.planned_steps)
+    a_cost = alpha * cfg.cost_bound_share / data.num_costs
+    ub = student_t_upper(data.episode_costs.double().numpy(), a_cost)
+    np.testing.assert_allclose(cert["cost_bound"], ub, rtol=1e-12)
+    np.testing.assert_allclose(info.cost_returns, data.episode_costs.double().numpy().mean(0))
+    # the next step's state carries this batch only (not the joined one)
+    assert info.state.critic_batches[0].num_episodes == 5
+    assert info.state.steps == 2
+
+
+@pytest.mark.parametrize("why", ["option off", "policy changed", "no parameters", "no batch"])
+def test_the_batch_is_split_unless_the_state_is_this_policys(why):
+    fam, pol, prev, data = _two_batches()
+    cons = ConstraintSpec.make(np.asarray(fam.thresholds, dtype=np.float64))
+    params = flat_params(pol).detach().clone()
+    cfg = DualConfig(fit_on_previous_batch=why != "option off")
+    if why == "policy changed":
+        params = params + 1e-6
+    state = DualState(
+        1, () if why == "no batch" else (prev,), None if why == "no parameters" else params
+    )
+    _, info = dual_step(pol, data, cons, cfg, state)
+    assert info.certificate["fit_on_previous_batch"] is False
+    assert info.certificate["fit_episodes"] == 1  # ⌊0.3 · 5⌋ of this batch
+    assert info.certificate["test_episodes"] == 4
+
+
+@pytest.mark.parametrize("limit", ["unreachable", "loose"])
+def test_a_step_returns_the_state_its_next_step_fits_on(limit):
+    """End to end, after a rejected step (π unchanged) and after an accepted one."""
+    fam, pol, prev, data = _two_batches(e_prev=5, e_now=5, seed=3)
+    p = data.num_costs
+    cons = ConstraintSpec.make(np.full(p, -1e6 if limit == "unreachable" else 1e6))
+    cfg = DualConfig()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        new, info = dual_step(pol, estimate(prev), cons, cfg, None)
+        assert info.certificate["fit_on_previous_batch"] is False  # step 1: nothing earlier
+        if limit == "unreachable":
+            assert info.certification == "rejected"
+            assert torch.equal(flat_params(new), flat_params(pol))
+        else:
+            assert info.certification in ("accepted", "backtracked")
+        _, info2 = dual_step(new, data, cons, cfg, info.state)
+        assert info2.certificate["fit_on_previous_batch"] is True
+        assert info2.certificate["fit_episodes"] == 5
+        assert info2.certificate["test_episodes"] == 5
+        if limit == "loose":  # the same state with the meta-policy instead: split
+            _, info3 = dual_step(pol, data, cons, cfg, info.state)
+            assert info3.certificate["fit_on_previous_batch"] is False
+
+
+def test_the_new_batch_does_not_move_the_candidate():
+    """Fitting on the previous batch: the candidate (its proposal) is a function of the earlier
+    episodes only, so the test episodes — every episode of the new batch — choose nothing."""
+    fam, pol, prev, data = _two_batches(e_prev=8, e_now=6, seed=5)
+    cons = ConstraintSpec.make(np.asarray(fam.thresholds, dtype=np.float64) + 2.0)
+    cfg = DualConfig()
+    state = DualState(1, (prev,), flat_params(pol).detach().clone())
+    _, a = dual_step(pol, data, cons, cfg, state)
+    src = data.source
+    altered = dataclasses.replace(src, costs=2.0 * src.costs + 1.0, rewards=-src.rewards)
+    _, b = dual_step(pol, estimate(altered), cons, cfg, state)
+    assert a.certificate["fit_on_previous_batch"] and b.certificate["fit_on_previous_batch"]
+    assert a.certificate["proposal_norm"] == b.certificate["proposal_norm"] > 0
+    # ... while the test (and the bound on J_c) sees them
+    assert not np.allclose(a.certificate["cost_bound"], b.certificate["cost_bound"])
