@@ -52,7 +52,9 @@ def test_second_step_fits_on_the_previous_batch_and_bounds_jc_on_the_new_one():
     assert info.state.steps == 2
 
 
-@pytest.mark.parametrize("why", ["option off", "policy changed", "no parameters", "no batch"])
+@pytest.mark.parametrize(
+    "why", ["option off", "policy changed", "no parameters", "no batch", "other costs"]
+)
 def test_the_batch_is_split_unless_the_state_is_this_policys(why):
     fam, pol, prev, data = _two_batches()
     cons = ConstraintSpec.make(np.asarray(fam.thresholds, dtype=np.float64))
@@ -60,6 +62,8 @@ def test_the_batch_is_split_unless_the_state_is_this_policys(why):
     cfg = DualConfig(fit_on_previous_batch=why != "option off")
     if why == "policy changed":
         params = params + 1e-6
+    if why == "other costs":  # a batch of another family (two cost signals)
+        prev = dataclasses.replace(prev, costs=torch.cat([prev.costs, prev.costs], dim=-1))
     state = DualState(
         1, () if why == "no batch" else (prev,), None if why == "no parameters" else params
     )
