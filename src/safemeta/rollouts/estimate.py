@@ -193,7 +193,8 @@ def held_out_td_errors(
     """TD residuals δ_t of every sample of ``data`` (reward in column 0, costs after it, the
     layout of ``AdaptationBatch.td_errors``) from a fresh critic fitted on the first
     ``fit_episodes`` episodes only — plus, if given, every episode of the ``extra`` batches
-    (earlier batches of the same task, e.g. of π_{k−1}: independent of this batch).
+    (earlier batches of the same task, e.g. of π_{k−1}: independent of this batch; batches
+    of another horizon or number of costs are left out).
 
     A test on the other episodes then sees advantages whose baseline V does not depend on them:
     per held-out episode the advantage terms are functions of that episode alone (given the
@@ -215,7 +216,11 @@ def held_out_td_errors(
         return sig, b.obs[:, sl], b.mask[:, sl], to_go[:, sl]
 
     signals, obs, mask, to_go = parts(batch, n)
-    extra = tuple(b for b in extra if b is not None and b.horizon == batch.horizon)
+    extra = tuple(
+        b
+        for b in extra
+        if b is not None and b.horizon == batch.horizon and b.num_costs == batch.num_costs
+    )
     if extra:
         more = [parts(b)[1:] for b in extra]
         obs = torch.cat([obs, *(m[0] for m in more)], dim=1)
