@@ -153,3 +153,19 @@ def test_estimate_on_sampled_batches(make_family, toy_tasks, critic):
         assert est.cost_advantages.shape == (100, 2) and est.episode_costs.shape == (4, 2)
         assert torch.isfinite(est.advantages).all() and torch.isfinite(est.cost_advantages).all()
         assert est.gamma == fam.gamma
+
+
+def test_after_puts_the_earlier_episodes_first_and_refuses_other_shapes():
+    first, second = hand_batch(E=2, seed=1), hand_batch(E=3, seed=2)
+    joined = second.after(first)
+    assert joined.num_episodes == 5 and joined.task_id == second.task_id
+    for f in ("obs", "actions", "log_probs", "rewards", "costs", "mask"):
+        torch.testing.assert_close(getattr(joined, f)[:, :2], getattr(first, f))
+        torch.testing.assert_close(getattr(joined, f)[:, 2:], getattr(second, f))
+    torch.testing.assert_close(
+        joined.episode_costs(), torch.cat([first.episode_costs(), second.episode_costs()])
+    )
+    with pytest.raises(ValueError, match="horizon"):
+        second.after(hand_batch(T=4, E=2))
+    with pytest.raises(ValueError, match="number of costs"):
+        second.after(hand_batch(E=2, p=1))

@@ -33,7 +33,6 @@ The advantages are centred under the base measure (E_ν Â = E_ν Â_c = 0), so 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import time
 
@@ -63,6 +62,7 @@ from safemeta.adaptation.certificate import (
     safety_test,
     spent_alpha,
     student_t_upper,
+    t_quantile,
 )
 from safemeta.adaptation.dual_math import (
     DualProblem,
@@ -893,12 +893,9 @@ def _objective_from(ratio, kl, data: AdaptationData, kl_coef: float, nu: np.ndar
     return float(nu @ ((ratio - 1.0) * adv) - kl_coef * (nu @ kl)), float(nu @ kl)
 
 
-@functools.lru_cache(maxsize=4096)
 def _t_quantile(alpha: float, df: int) -> float:
-    """The (1 − α) quantile of Student's t with ``df`` degrees of freedom (cached)."""
-    from scipy.stats import t as student_t
-
-    return float(student_t.ppf(1.0 - alpha, max(int(df), 1))) if alpha > 0 else np.inf
+    """The (1 − α) quantile of Student's t with ``df`` ≥ 1 degrees of freedom (+∞ at α = 0)."""
+    return t_quantile(1.0 - alpha, max(int(df), 1)) if alpha > 0 else np.inf
 
 
 def _episode_spread(terms: np.ndarray, per_sample_std: np.ndarray, samples: float) -> np.ndarray:
@@ -1002,36 +999,9 @@ def _join_batches(earlier, data: AdaptationData) -> AdaptationData:
 
     from safemeta.rollouts.estimate import estimate
 
-    src = data.source
-    joined = dataclasses.replace(
-        src,
-        obs=torch.cat([earlier.obs, src.obs], dim=1),
-        actions=torch.cat([earlier.actions, src.actions], dim=1),
-        log_probs=torch.cat([earlier.log_probs, src.log_probs], dim=1),
-        rewards=torch.cat([earlier.rewards, src.rewards], dim=1),
-        costs=torch.cat([earlier.costs, src.costs], dim=1),
-        mask=torch.cat([earlier.mask, src.mask], dim=1),
-    )
     spec = data.critic_spec
-    critic = spec if isinstance(spec, str) or spec is None else copy.deepcopy(spec)
-    return estimate(joined, data.gamma, data.lam, critic if critic is not None else "linear")
-
-
-def _current_source(data: AdaptationData, earlier):
-    """The episodes of this step's own batch (the joined batch's later part)."""
-    src = data.source
-    if earlier is None:
-        return src
-    n = earlier.num_episodes
-    return dataclasses.replace(
-        src,
-        obs=src.obs[:, n:],
-        actions=src.actions[:, n:],
-        log_probs=src.log_probs[:, n:],
-        rewards=src.rewards[:, n:],
-        costs=src.costs[:, n:],
-        mask=src.mask[:, n:],
-    )
+    critic = "linear" if spec is None else spec if isinstance(spec, str) else copy.deepcopy(spec)
+    return estimate(data.source.after(earlier), data.gamma, data.lam, critic)
 
 
 def high_confidence_step(
@@ -1091,6 +1061,7 @@ def high_confidence_gen(
     a_cost = alpha * cfg.cost_bound_share / p
     a_change = alpha * (1.0 - cfg.cost_bound_share) / p
     E = data.num_episodes
+    own_source = data.source  # this step's episodes: the next step's earlier batch
     if earlier is not None and E >= 2:
         # fit on the earlier batch, test on every episode of this one (order: earlier episodes
         # first); the critic sees the earlier batch only. The earlier episodes are π_{k−1}'s
@@ -1151,8 +1122,7 @@ def high_confidence_gen(
     nu_fit = visitation_weights(fit, cfg.visitation)
     # rows of the fitting and held-out episodes in ``data`` (fit ⊕ test scattered back gives
     # every per-sample array of the whole batch without another forward pass over it)
-    fit_rows = torch.as_tensor(np.flatnonzero(ids < n_fit), dtype=torch.int64)
-    test_rows = torch.as_tensor(np.flatnonzero(ids >= n_fit), dtype=torch.int64)
+    fit_rows, test_rows = np.flatnonzero(ids < n_fit), np.flatnonzero(ids >= n_fit)
     with torch.no_grad():
         old_fit = policy(fit.obs)
         old_test = policy(test.obs)
@@ -1221,8 +1191,8 @@ def high_confidence_gen(
         out = []
         for f, t in zip(on_fit, tested[beta]):
             a = np.empty(data.obs.shape[0], dtype=np.float64)
-            a[fit_rows.numpy()] = f
-            a[test_rows.numpy()] = t
+            a[fit_rows] = f
+            a[test_rows] = t
             out.append(a)
         return tuple(out)
 
@@ -1273,7 +1243,7 @@ def high_confidence_gen(
         },
         state=DualState(
             k,
-            (_current_source(data, earlier),) if data.source is not None else (),
+            (own_source,) if own_source is not None else (),
             flat_params(cand).detach().clone(),
         ),
         certificate={

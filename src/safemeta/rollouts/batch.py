@@ -41,6 +41,17 @@ class EpisodeBatch:
     gamma: float
     task: Any = dataclasses.field(default=None, repr=False)
 
+    # --- combining ------------------------------------------------------------------------
+    def after(self, earlier: EpisodeBatch) -> EpisodeBatch:
+        """``earlier``'s episodes followed by this batch's (same horizon and costs; the task
+        fields are this batch's)."""
+        if earlier.horizon != self.horizon or earlier.num_costs != self.num_costs:
+            raise ValueError("batches to join need the same horizon and number of costs")
+        fields = ("obs", "actions", "log_probs", "rewards", "costs", "mask")
+        return dataclasses.replace(
+            self, **{f: torch.cat([getattr(earlier, f), getattr(self, f)], dim=1) for f in fields}
+        )
+
     # --- sizes ----------------------------------------------------------------------------
     @property
     def horizon(self) -> int:
