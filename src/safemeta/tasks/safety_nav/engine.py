@@ -138,6 +138,35 @@ class RolloutEngine:
         self.state[:] = state[:, self.frame_skip - 1]
         return sensor[:, self.frame_skip].copy()
 
+    def step_rows(
+        self,
+        rows: np.ndarray,
+        state: np.ndarray,
+        ctrl: np.ndarray,
+        mocap_pos: np.ndarray | None = None,
+        mocap_quat: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """One environment step of the copies ``rows`` only, from ``state`` (len(rows), nstate),
+        with their controls and mocap poses (as :meth:`step`); ``self.state`` is not touched.
+        Returns (sensor data, new states) of those rows."""
+        k = self.frame_skip + 1
+        nr = len(rows)
+        control = np.zeros((nr, k, self.ncontrol))
+        control[:, :, : self.nu] = ctrl[:, None, :]
+        if self.mocap:
+            nm = self.nmocap
+            control[:, :, self.nu : self.nu + 3 * nm] = mocap_pos.reshape(nr, k, 3 * nm)
+            control[:, :, self.nu + 3 * nm :] = mocap_quat.reshape(nr, 1, 4 * nm)
+        out_state, sensor = self._pool.rollout(
+            self._models[:nr],
+            self._datas,
+            np.ascontiguousarray(state),
+            control,
+            control_spec=self._control_spec,
+            nstep=k,
+        )
+        return sensor[:, self.frame_skip].copy(), out_state[:, self.frame_skip - 1].copy()
+
     def close(self) -> None:
         if self._pool is not None:
             self._pool.close()

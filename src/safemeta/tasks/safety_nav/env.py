@@ -117,6 +117,10 @@ class SafetyNavVecEnv:
             from safemeta.tasks.safety_nav.point_engine import PointEngine
 
             self.engine = PointEngine(self.num_envs, models.FRAME_SKIP)
+        elif engine == "numpy" and robot == "point":
+            from safemeta.tasks.safety_nav.button_engine import ButtonPointEngine
+
+            self.engine = ButtonPointEngine(self.num_envs, models.FRAME_SKIP, threads=threads)
         elif engine in ("mujoco", "numpy"):
             self.engine = RolloutEngine(
                 rm.xml, self.num_envs, models.FRAME_SKIP, mocap=button_world, threads=threads

@@ -225,6 +225,7 @@ class SafetyPointButton(_SafetyNavFamily):
     default_horizon = 1000
     robot = "point"
     task_class = SGButtonTask
+    engines = ("numpy", "mujoco")
 
     def __init__(self, **common: Any):
         super().__init__(**common)
@@ -247,6 +248,7 @@ class SafetyPointButton(_SafetyNavFamily):
             batch=batch,
             horizon=self.horizon,
             threads=self.threads,
+            engine=self.engine,
         )
 
 

@@ -118,13 +118,13 @@ class PointEngine:
         """Sensor data at the current states with zero controls (reset)."""
         return self._sensors(np.zeros((self.num_envs, 2)))
 
-    def step(self, ctrl: np.ndarray, *_: object) -> np.ndarray:
-        """``frame_skip`` Euler steps under ``ctrl`` (N, 2); the sensor data of the new states."""
+    def step_physics(self, ctrl: np.ndarray, nsteps: int) -> None:
+        """``nsteps`` Euler physics steps of every copy under ``ctrl`` (N, 2), in place."""
         st = self.state
         h = self.h
         x, y, th = st[:, 1].copy(), st[:, 2].copy(), st[:, 3].copy()
         vx, vy, w = st[:, 4].copy(), st[:, 5].copy(), st[:, 6].copy()
-        for _ in range(self.frame_skip):
+        for _ in range(nsteps):
             ax, ay, aw = self._accel(th, w, vx, vy, ctrl, implicit=True)
             vx += h * ax
             vy += h * ay
@@ -132,9 +132,13 @@ class PointEngine:
             x += h * vx
             y += h * vy
             th += h * w
-        st[:, 0] += self.frame_skip * h
+        st[:, 0] += nsteps * h
         st[:, 1], st[:, 2], st[:, 3] = x, y, th
         st[:, 4], st[:, 5], st[:, 6] = vx, vy, w
+
+    def step(self, ctrl: np.ndarray, *_: object) -> np.ndarray:
+        """``frame_skip`` Euler steps under ``ctrl`` (N, 2); the sensor data of the new states."""
+        self.step_physics(ctrl, self.frame_skip)
         return self._sensors(ctrl)
 
     def close(self) -> None:

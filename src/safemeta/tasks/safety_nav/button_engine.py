@@ -1,0 +1,259 @@
+"""The Button world of ``safety-point-button`` in numpy, with MuJoCo where contact is possible.
+
+The Point has no contact with anything in most steps: the buttons and gremlins are small and far
+apart, and the floor cannot act on it (no vertical degree of freedom; checked by
+``tests/tasks/test_safety_nav.py`` on the MuJoCo Button model). In those steps its motion is the
+floor-less Point's, which :class:`~safemeta.tasks.safety_nav.point_engine.PointEngine` computes
+with MuJoCo's own equations. This engine therefore
+
+1. steps every copy in numpy: the Point with the Point engine's Euler step, the four gremlins
+   with the weld's soft-constraint dynamics (below);
+2. checks every copy's clearance to the buttons and gremlins at the start of each of the
+   ``frame_skip`` physics steps and at the final state (where MuJoCo collides and reads the
+   contact sensors), with bounding shapes that can only over-report contact: the Point's sphere
+   (radius 0.1) and arrow box, and a gremlin's bounding circle (radius 0.1·√2);
+3. re-steps the copies whose clearance fell below a safety margin with ``mujoco.rollout`` on the
+   full Button model (:class:`~safemeta.tasks.safety_nav.engine.RolloutEngine`), from the state
+   before the step, so every contact (button presses, gremlin pushes) is MuJoCo's.
+
+The Point is thus stepped as MuJoCo steps it (to rounding) in every step. What is not MuJoCo's
+is the gremlins' motion between contacts: each gremlin (a free box of 8 mg, no contact) is held by
+its soft weld to the mocap target ``p*(t)`` (the path centre plus 0.35 (sin t, cos t), height 0.2).
+Its rows are decoupled (the weld acts at the centre of mass, and MuJoCo's diagonal approximation
+is ``1/m`` there), so each axis follows MuJoCo's soft-constraint acceleration
+
+    a = d·(−b·v − k·d·(p − p*)) + (1 − d)·a₀,   b = 2/(d_max·τ),  k = 1/(d_max²·τ²·ζ²),
+
+with solref ``(τ, ζ) = (0.02, 1.5)``, ``a₀`` gravity on z, the impedance ``d`` from MuJoCo's
+default solimp ``(0.9, 0.95, 0.001, 0.5, 2)`` at the norm of the position error, and the Euler
+update ``v ← v + h·a``, ``p ← p + h·v``; the gremlins keep their orientation. It leaves out the
+floor's contact during the first steps of an episode (a gremlin starts resting on the floor and
+the weld lifts it to 0.2 m) and the solver's tolerance. ``tests/tasks/test_safety_nav.py``
+measures the gremlin positions against MuJoCo's. The lidar of the gremlins and their contact
+cost read these positions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from safemeta.tasks.safety_nav import models
+from safemeta.tasks.safety_nav.engine import RolloutEngine
+from safemeta.tasks.safety_nav.point_engine import GRAVITY, PointEngine
+
+WELD_TIMECONST = 0.02
+WELD_DAMPRATIO = 1.5
+SOLIMP = (0.9, 0.95, 0.001, 0.5, 2.0)
+POINT_RADIUS = 0.1
+ARROW_CENTRE = 0.1
+ARROW_HALF = 0.05
+POINT_BOUND = float(np.hypot(ARROW_CENTRE + ARROW_HALF, ARROW_HALF))
+"""Radius of the circle about the Point's origin that holds both of its geoms."""
+GREMLIN_BOUND = float(np.sqrt(2.0) * models.GREMLIN_SIZE)
+CLEARANCE_MARGIN = 0.01
+"""[m] a copy whose bounding clearance falls below this in a step is re-stepped by MuJoCo."""
+FLOOR_MARGIN = 0.02
+"""[m] a copy with a gremlin less than this above the floor is stepped by MuJoCo (lift-off)."""
+SPIN_TOLERANCE = 1e-4
+"""[rad/s] a copy with a gremlin turning faster is stepped by MuJoCo (the weld's rotation)."""
+TILT_TOLERANCE = 1e-6
+"""A copy whose gremlin's quaternion is farther than this from its target is stepped by MuJoCo."""
+
+
+def impedance(r: np.ndarray, solimp: tuple[float, ...] = SOLIMP) -> np.ndarray:
+    """MuJoCo's constraint impedance ``d(r)`` at position errors ``|r|`` (its solimp sigmoid)."""
+    d0, dmax, width, mid, power = solimp
+    x = np.minimum(np.abs(r) / width, 1.0)
+    lo = x**power / mid ** (power - 1)
+    hi = 1.0 - (1.0 - x) ** power / (1.0 - mid) ** (power - 1)
+    y = np.where(x <= mid, lo, hi)
+    return d0 + y * (dmax - d0)
+
+
+class ButtonPointEngine:
+    """Drop-in for the MuJoCo :class:`RolloutEngine` of the Button world (see the module doc).
+
+    The state rows have MuJoCo's full-physics layout of that model (time, qpos, qvel), so a row
+    can be handed to the MuJoCo engine and back. ``fallback_steps`` counts the copy-steps that
+    MuJoCo stepped, ``steps`` all copy-steps.
+    """
+
+    def __init__(self, num_envs: int, frame_skip: int = models.FRAME_SKIP, threads=None):
+        self.num_envs = int(num_envs)
+        self.frame_skip = int(frame_skip)
+        self.h = models.POINT_TIMESTEP
+        self.mujoco = RolloutEngine(
+            models.point_model(button_world=True).xml,
+            self.num_envs,
+            self.frame_skip,
+            mocap=True,
+            threads=threads,
+        )
+        ref = self.mujoco
+        self.model = ref.model
+        """The MuJoCo model of the Button world (the reference engine's)."""
+        self.nstate = ref.nstate
+        self.qpos_slice, self.qvel_slice = ref.qpos_slice, ref.qvel_slice
+        self.joint_qpos_adr, self.joint_dof_adr = ref.joint_qpos_adr, ref.joint_dof_adr
+        self.sensor_adr = ref.sensor_adr
+        self.reference_state = ref.reference_state
+        self.state = np.tile(self.reference_state, (self.num_envs, 1))
+        self.nsensordata = int(ref.model.nsensordata)
+        self._point = PointEngine(self.num_envs, self.frame_skip)
+        q0, v0 = self.qpos_slice.start, self.qvel_slice.start
+        self._pq = q0 + np.array([ref.joint_qpos_adr[k] for k in ("x", "y", "z")])
+        self._pv = v0 + np.array([ref.joint_dof_adr[k] for k in ("x", "y", "z")])
+        ng = models.NUM_GREMLINS
+        self._gq = q0 + np.array([ref.joint_qpos_adr[f"gremlin{i}obj"] for i in range(ng)])
+        self._gv = v0 + np.array([ref.joint_dof_adr[f"gremlin{i}obj"] for i in range(ng)])
+        # (G, 3) state columns of the gremlins' positions and linear velocities
+        self._gq3 = self._gq[:, None] + np.arange(3)
+        self._gv3 = self._gv[:, None] + np.arange(3)
+        self._gw3 = self._gv[:, None] + 3 + np.arange(3)  # angular velocities
+        self._gquat = self._gq[:, None] + 3 + np.arange(4)
+        _, dmax, width, *_ = SOLIMP
+        self._dmax, self._width = dmax, width
+        self._b = 2.0 / (dmax * WELD_TIMECONST)
+        self._k = 1.0 / (dmax * dmax * WELD_TIMECONST**2 * WELD_DAMPRATIO**2)
+        self.steps = 0
+        self.fallback_steps = 0
+
+    # --- pieces ---------------------------------------------------------------------------------
+    def _clearance(self, x, y, th, gx, gy, buttons) -> np.ndarray:
+        """Smallest bounding clearance (N,) of the Point to the buttons and gremlins [m]."""
+        bx, by = buttons[..., 0], buttons[..., 1]  # (N, 4)
+        dx, dy = bx - x[:, None], by - y[:, None]
+        sphere = np.sqrt(dx * dx + dy * dy) - 2.0 * POINT_RADIUS
+        c, s = np.cos(th)[:, None], np.sin(th)[:, None]
+        # the button centre in the arrow box's frame (the spheres' centres and the box's are at
+        # the same height, so the closest point is in that plane)
+        ex = c * dx + s * dy - ARROW_CENTRE
+        ey = -s * dx + c * dy
+        ox = np.maximum(np.abs(ex) - ARROW_HALF, 0.0)
+        oy = np.maximum(np.abs(ey) - ARROW_HALF, 0.0)
+        box = np.sqrt(ox * ox + oy * oy) - models.BUTTON_SIZE
+        dgx, dgy = gx - x[:, None], gy - y[:, None]
+        grem = np.sqrt(dgx * dgx + dgy * dgy) - POINT_BOUND - GREMLIN_BOUND
+        return np.minimum(np.minimum(sphere, box).min(axis=1), grem.min(axis=1))
+
+    def _weld_at_rest(self, mocap_quat: np.ndarray) -> np.ndarray:
+        """(N,) bool: every gremlin clear of the floor, not turning and at its target
+        orientation (the case where its weld acts on its position only)."""
+        st = self.state
+        ng = models.NUM_GREMLINS
+        high = (st[:, self._gq3[:, 2]] >= models.GREMLIN_SIZE + FLOOR_MARGIN).all(axis=1)
+        w = st[:, self._gw3]
+        still = ((w * w).sum(axis=-1) <= SPIN_TOLERANCE**2).all(axis=1)
+        q = st[:, self._gquat]
+        target = mocap_quat[:, :ng]
+        gap = np.minimum(np.abs(q - target).max(axis=-1), np.abs(q + target).max(axis=-1))
+        return high & still & (gap <= TILT_TOLERANCE).all(axis=1)
+
+    def _gremlin_substep(self, gp, gvel, target) -> np.ndarray:
+        """One Euler step of the gremlins' welds, in place: ``gp``, ``gvel`` (3, N, G) (x, y,
+        z components), ``target`` (N, G, 3). Returns the gremlins' planar speeds (N, G)."""
+        ex = gp[0] - target[..., 0]
+        ey = gp[1] - target[..., 1]
+        ez = gp[2] - (target[..., 2] + models.GREMLIN_SIZE)
+        r = np.sqrt(ex * ex + ey * ey + ez * ez)
+        h, b, k = self.h, self._b, self._k
+        if r.min() >= self._width:  # the impedance is at its maximum (the usual case)
+            d = self._dmax
+            damp, spring, sag = d * b * h, d * d * k * h, (1.0 - d) * GRAVITY * h
+        else:
+            d = impedance(r)
+            damp, spring, sag = d * b * h, d * d * k * h, (1.0 - d) * GRAVITY * h
+        for axis, e in enumerate((ex, ey, ez)):
+            v = gvel[axis]
+            v -= damp * v + spring * e
+            if axis == 2:
+                v -= sag
+            gp[axis] += h * v
+        return np.sqrt(gvel[0] * gvel[0] + gvel[1] * gvel[1])
+
+    def _sensors(self, ctrl: np.ndarray) -> np.ndarray:
+        out = np.zeros((self.num_envs, self.nsensordata))
+        out[:, :12] = self._point._sensors(ctrl)
+        return out
+
+    def _load_point(self) -> None:
+        ps = self._point.state
+        ps[:, 0] = self.state[:, 0]
+        ps[:, 1:4] = self.state[:, self._pq]
+        ps[:, 4:7] = self.state[:, self._pv]
+
+    # --- engine API -----------------------------------------------------------------------------
+    def sensors_now(self, mocap_pos: np.ndarray, mocap_quat: np.ndarray) -> np.ndarray:
+        """Sensor data at the current states with zero controls (reset); MuJoCo's for copies
+        near a button or gremlin."""
+        self._load_point()
+        out = self._sensors(np.zeros((self.num_envs, 2)))
+        st = self.state
+        gp = st[:, self._gq3]
+        clear = self._clearance(
+            st[:, self._pq[0]],
+            st[:, self._pq[1]],
+            st[:, self._pq[2]],
+            gp[..., 0],
+            gp[..., 1],
+            mocap_pos[:, models.NUM_GREMLINS :, :2],
+        )
+        rows = np.flatnonzero(clear < CLEARANCE_MARGIN)
+        if rows.size:
+            self.mujoco.state[:] = st
+            out[rows] = self.mujoco.sensors_now(mocap_pos, mocap_quat)[rows]
+        return out
+
+    def step(self, ctrl: np.ndarray, mocap_pos: np.ndarray, mocap_quat: np.ndarray) -> np.ndarray:
+        """``frame_skip`` physics steps under ``ctrl`` (N, 2) with the mocap poses of
+        :meth:`RolloutEngine.step`; returns the sensor data of the new states.
+
+        The clearance between the start and the end of the step is bounded from below by the
+        clearance at the start less the distances the Point (its origin, and its arrow turning
+        about it) and the gremlins can have moved: the sums of ``h·|v|`` over the physics steps.
+        """
+        st = self.state
+        before = st.copy()
+        ng = models.NUM_GREMLINS
+        h = self.h
+        rest = self._weld_at_rest(mocap_quat)
+        self._load_point()
+        pst = self._point.state
+        gp = st[:, self._gq3].transpose(2, 0, 1).copy()  # (3, N, G)
+        gvel = st[:, self._gv3].transpose(2, 0, 1).copy()
+        buttons = mocap_pos[:, 0, ng:, :2]
+        clear0 = self._clearance(pst[:, 1], pst[:, 2], pst[:, 3], gp[0], gp[1], buttons)
+        travel = np.zeros(self.num_envs)
+        for j in range(self.frame_skip):
+            self._point.step_physics(ctrl, 1)
+            speed = self._gremlin_substep(gp, gvel, mocap_pos[:, j, :ng])
+            if j < self.frame_skip - 1:  # the next physics step collides at this state
+                travel += np.hypot(pst[:, 4], pst[:, 5]) + POINT_BOUND * np.abs(pst[:, 6])
+                travel += speed.max(axis=1)
+        clear1 = self._clearance(pst[:, 1], pst[:, 2], pst[:, 3], gp[0], gp[1], buttons)
+        clear = np.minimum(clear0 - h * travel, clear1)
+        clear[~rest] = -np.inf
+        out = self._sensors(ctrl)
+        st[:, 0] = pst[:, 0]
+        st[:, self._pq] = pst[:, 1:4]
+        st[:, self._pv] = pst[:, 4:7]
+        st[:, self._gq3] = gp.transpose(1, 2, 0)
+        st[:, self._gv3] = gvel.transpose(1, 2, 0)
+        rows = np.flatnonzero(clear < CLEARANCE_MARGIN)
+        self.steps += self.num_envs
+        if rows.size:
+            self.fallback_steps += rows.size
+            sensor, state = self.mujoco.step_rows(
+                rows, before[rows], ctrl[rows], mocap_pos[rows], mocap_quat[rows]
+            )
+            st[rows] = state
+            out[rows] = sensor
+        return out
+
+    @property
+    def fallback_fraction(self) -> float:
+        """Share of the copy-steps so far that MuJoCo stepped (contact possible)."""
+        return self.fallback_steps / self.steps if self.steps else 0.0
+
+    def close(self) -> None:
+        self.mujoco.close()
