@@ -266,6 +266,115 @@ def test_numpy_point_engine_is_mujocos_step():
     ref.close()
 
 
+def _button_envs(engine_a, engine_b, n_tasks=4, copies=8, horizon=300):
+    fams = [T.make("safety-point-button", engine=e, horizon=horizon) for e in (engine_a, engine_b)]
+    tasks = fams[0].sample_train(n_tasks, seed=3)
+    return [f.make_batch_env(tasks, copies, seed=2) for f in fams]
+
+
+def test_numpy_button_engine_is_mujocos_step_from_the_same_states():
+    """The numpy Button engine (default of safety-point-button) against ``mujoco.rollout`` on
+    the Button model: one environment step from the same states, with a third of the Points
+    put next to a button (those the engine must hand to MuJoCo), after the gremlins' lift-off."""
+    from safemeta.tasks.safety_nav import models
+    from safemeta.tasks.safety_nav.engine import RolloutEngine
+
+    env, _ = _button_envs("numpy", "numpy", copies=50)
+    env.reset(0)
+    zero = np.zeros((env.num_envs, 2))
+    for _ in range(60):
+        env.step(zero)
+    fast, n = env.engine, env.num_envs
+    rng = np.random.default_rng(1)
+    st = fast.state.copy()
+    st[:, 1:3] = rng.uniform(-1.5, 1.5, (n, 2))
+    near = rng.random(n) < 0.3
+    button = env.button_xy[np.arange(n), rng.integers(4, size=n)]
+    st[near, 1:3] = button[near] + rng.uniform(-0.25, 0.25, (int(near.sum()), 2))
+    st[:, 3] = rng.uniform(0, 2 * np.pi, n)
+    v = slice(fast.qvel_slice.start, fast.qvel_slice.start + 3)
+    st[:, v] = np.c_[rng.uniform(-1, 1, (n, 2)), rng.uniform(-3, 3, n)]
+    ref = RolloutEngine(models.point_model(button_world=True).xml, n, models.FRAME_SKIP, mocap=True)
+    fast.state[:] = st
+    ref.state[:] = st
+    env._gremlin_mocap(st[:, 0].copy())
+    handed = fast.fallback_steps
+    a = rng.uniform(-1.5, 1.5, (n, 2))
+    got = fast.step(a, env._mocap_pos, env._mocap_quat)
+    want = ref.step(a, env._mocap_pos, env._mocap_quat)
+    touching = (want[:, 12:] > 0).any(axis=1)
+    assert touching.sum() >= 10  # contacts happened, and were MuJoCo's
+    assert fast.fallback_steps - handed >= touching.sum()
+    assert fast.fallback_steps - handed < n  # ... and most copies stayed in numpy
+    np.testing.assert_allclose(got, want, atol=1e-8)
+    pos = [fast.qpos_slice.start + i for i in range(3)] + [
+        fast.qvel_slice.start + i for i in range(3)
+    ]
+    pos += [
+        fast.qpos_slice.start + fast.joint_qpos_adr[f"gremlin{i}obj"] + j
+        for i in range(4)
+        for j in range(3)
+    ]
+    np.testing.assert_allclose(fast.state[:, pos], ref.state[:, pos], atol=1e-8)
+    # the rest (gremlin orientations and spins): the held residual spin (< 1e-4 rad/s)
+    np.testing.assert_allclose(fast.state, ref.state, atol=1e-5)
+    ref.close()
+    env.close()
+
+
+def test_numpy_button_engine_follows_mujoco_step_by_step_along_an_episode():
+    """Along a MuJoCo episode (random forward pushes and turns: button presses, gremlin pushes,
+    the lift-off at the start), the numpy engine's step from MuJoCo's state at every step agrees
+    with MuJoCo's: the Point to 1e-8 m, the gremlins to 1e-4 m (their held residual spin), the
+    rewards and costs of the two environments' steps exactly."""
+    mj, fast_env = _button_envs("mujoco", "numpy")
+    mj.reset(5)
+    fast_env.reset(5)
+    fast = fast_env.engine
+    rng = np.random.default_rng(0)
+    agent = [fast.qpos_slice.start + i for i in range(3)]
+    agent += [fast.qvel_slice.start + i for i in range(3)]
+    gap_agent = gap_all = 0.0
+    costs = 0.0
+    for _ in range(200):
+        a = rng.uniform(-1, 1, (mj.num_envs, 2))
+        a[:, 0] = np.abs(a[:, 0])
+        fast.state[:] = mj.engine.state
+        for k in ("goal", "timer", "last_dist"):
+            setattr(fast_env, k, getattr(mj, k).copy())
+        _, r_fast, c_fast, *_ = fast_env.step(a)
+        _, r_mj, c_mj, *_ = mj.step(a)
+        gap_agent = max(gap_agent, np.abs(fast.state[:, agent] - mj.engine.state[:, agent]).max())
+        gap_all = max(gap_all, np.abs(fast.state - mj.engine.state).max())
+        np.testing.assert_allclose(r_fast, r_mj, atol=1e-8)
+        assert np.array_equal(c_fast, c_mj)
+        costs += c_mj.sum()
+    assert costs > 0
+    assert gap_agent < 1e-8, gap_agent
+    assert gap_all < 1e-4, gap_all
+    assert 0.0 < fast.fallback_fraction < 0.5
+    mj.close()
+    fast_env.close()
+
+
+def test_numpy_button_engine_gremlins_track_mujocos_from_a_reset():
+    """Free-running from the same reset with the Points still, the gremlins' positions (lidar
+    and contacts read them) stay within 1e-6 m of MuJoCo's over a 300-step episode."""
+    mj, fast_env = _button_envs("mujoco", "numpy")
+    mj.reset(1)
+    fast_env.reset(1)
+    zero = np.zeros((mj.num_envs, 2))
+    gap = 0.0
+    for _ in range(300):
+        o_mj, *_ = mj.step(zero)
+        o_fast, *_ = fast_env.step(zero)
+        gap = max(gap, np.abs(mj.gremlin_positions() - fast_env.gremlin_positions()).max())
+    assert gap < 1e-6, gap
+    np.testing.assert_allclose(o_fast, o_mj, atol=1e-6)
+    mj.close()
+    fast_env.close()
+
+
 def test_batch_env_equals_concatenation_of_single_task_envs():
     from safemeta.tasks.base import ConcatVecEnv, TaskFamily
 

@@ -35,13 +35,14 @@ KNOWN_MISSES = {
         "diverge after ~70 steps, MuJoCo 4.0 vs 2.3.3)"
     ),
     ("safety-point-button", "lidar", 0): (
-        "cost 31 vs 82 (reward 22.17 vs 21.36 is within 5 %): at step 346 the closed-loop "
-        "follower passes a hazard 3 cm apart (chaotic turn servo), 0.6 cm outside it here and "
-        "3.6 cm inside it in Safety-Gymnasium, for 36 steps"
+        "cost 31 vs 82 (reward 22.17 vs 21.36 is within 5 %; both engines): at step 346 the "
+        "closed-loop follower passes a hazard 3 cm apart (chaotic turn servo), 0.6 cm outside it "
+        "here and 3.6 cm inside it in Safety-Gymnasium, for 36 steps"
     ),
     ("safety-point-button", "circling", 0): (
         "the arc runs along a button and a hazard: after contact with the button (step ~50) the "
-        "trajectories separate (2 m), reward -0.76 vs -1.85, cost 27 vs 57"
+        "trajectories separate (2 m); reward -2.40 (numpy engine) / -0.57 (mujoco) vs -1.85, "
+        "cost 39 / 45 vs 57"
     ),
 }
 RESET_CONTACT_AMBIGUOUS = {
@@ -87,14 +88,40 @@ def test_deterministic_controllers_match_reward_and_cost_sums(case, replays):
     assert _within(co, cs), f"cost sum {co:.0f} vs Safety-Gymnasium {cs:.0f}"
 
 
+TWO_ENGINES = ("safety-point-circle", "safety-point-button")
+"""The families with a numpy engine (their default) and ``engine="mujoco"``."""
+
+
 @pytest.mark.parametrize(
-    "case", [c for c in DETERMINISTIC if c["family"] == "safety-point-circle"], ids=_id
+    "case",
+    [
+        pytest.param(
+            c,
+            id=_id(c),
+            marks=[pytest.mark.xfail(strict=True, reason=KNOWN_MISSES[k])]
+            if (k := (c["family"], c["controller"], c["episode"])) in KNOWN_MISSES
+            else [],
+        )
+        for c in DETERMINISTIC
+        if c["family"] in TWO_ENGINES
+    ],
 )
-def test_point_circle_on_the_mujoco_engine_matches_too(case):
-    """The default numpy Point engine and ``engine="mujoco"`` both meet the 5 % target."""
+def test_the_mujoco_engine_matches_too(case):
+    """The default numpy engines and ``engine="mujoco"`` meet the 5 % target on the same cases."""
     r = fidelity.replay(DATA, META, case, engine="mujoco")
     assert _within(r["ours/reward"].sum(), r["sg/reward"].sum())
     assert _within(r["ours/cost_sum"].sum(), r["sg/cost_sum"].sum())
+
+
+@pytest.mark.parametrize("family", TWO_ENGINES)
+def test_random_controller_on_the_mujoco_engine_too(family):
+    cases = [c for c in CASES if c["family"] == family and c["controller"] == "random"]
+    reps = [fidelity.replay(DATA, META, c, engine="mujoco") for c in cases]
+    for field in ("reward", "cost_sum"):
+        sg = np.concatenate([r[f"sg/{field}"] for r in reps])
+        ours = np.concatenate([r[f"ours/{field}"] for r in reps])
+        se = np.sqrt(sg.var(ddof=1) / sg.size + ours.var(ddof=1) / ours.size)
+        assert abs(sg.mean() - ours.mean()) <= 3.0 * se + 1e-12
 
 
 @pytest.mark.parametrize("family", sorted({c["family"] for c in CASES}))

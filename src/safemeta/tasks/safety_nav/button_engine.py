@@ -8,29 +8,35 @@ with MuJoCo's own equations. This engine therefore
 
 1. steps every copy in numpy: the Point with the Point engine's Euler step, the four gremlins
    with the weld's soft-constraint dynamics (below);
-2. checks every copy's clearance to the buttons and gremlins at the start of each of the
-   ``frame_skip`` physics steps and at the final state (where MuJoCo collides and reads the
-   contact sensors), with bounding shapes that can only over-report contact: the Point's sphere
-   (radius 0.1) and arrow box, and a gremlin's bounding circle (radius 0.1·√2);
-3. re-steps the copies whose clearance fell below a safety margin with ``mujoco.rollout`` on the
-   full Button model (:class:`~safemeta.tasks.safety_nav.engine.RolloutEngine`), from the state
-   before the step, so every contact (button presses, gremlin pushes) is MuJoCo's.
+2. bounds every copy's clearance to the buttons and gremlins over the step (where MuJoCo
+   collides: at the start of each of the ``frame_skip`` physics steps, and at the final state,
+   where it reads the contact sensors) from below: the clearance at the start, less the path
+   lengths ``Σ h·|v|`` of the Point's origin, of its arrow turning about it and of the fastest
+   gremlin, and the clearance at the end; with shapes that can only over-report contact (the
+   Point's sphere and arrow box exactly, a gremlin's bounding circle of radius 0.1·√2);
+3. re-steps with ``mujoco.rollout`` on the full Button model
+   (:class:`~safemeta.tasks.safety_nav.engine.RolloutEngine`), from the state before the step,
+   every copy whose clearance fell below 1 cm, or whose gremlins are not all "at rest" in the
+   weld's rotation (one closer than 2 cm to the floor: the lift-off at the start of an episode,
+   when a gremlin rests on the floor; turning faster than 1e-4 rad/s; a quaternion more than
+   1e-6 from its target: after a push), so every contact is MuJoCo's.
 
-The Point is thus stepped as MuJoCo steps it (to rounding) in every step. What is not MuJoCo's
-is the gremlins' motion between contacts: each gremlin (a free box of 8 mg, no contact) is held by
-its soft weld to the mocap target ``p*(t)`` (the path centre plus 0.35 (sin t, cos t), height 0.2).
-Its rows are decoupled (the weld acts at the centre of mass, and MuJoCo's diagonal approximation
-is ``1/m`` there), so each axis follows MuJoCo's soft-constraint acceleration
+Where the numpy step is kept, no contact is possible, and the Point moves as MuJoCo moves it.
+The gremlins' positions follow their welds; a weld at rest acts on the position only, and its
+rows are decoupled there (the weld acts at the centre of mass of a cube, and MuJoCo's diagonal
+approximation is exact for it: ``1/m``), so each axis follows MuJoCo's soft-constraint
+acceleration
 
     a = d·(−b·v − k·d·(p − p*)) + (1 − d)·a₀,   b = 2/(d_max·τ),  k = 1/(d_max²·τ²·ζ²),
 
-with solref ``(τ, ζ) = (0.02, 1.5)``, ``a₀`` gravity on z, the impedance ``d`` from MuJoCo's
-default solimp ``(0.9, 0.95, 0.001, 0.5, 2)`` at the norm of the position error, and the Euler
-update ``v ← v + h·a``, ``p ← p + h·v``; the gremlins keep their orientation. It leaves out the
-floor's contact during the first steps of an episode (a gremlin starts resting on the floor and
-the weld lifts it to 0.2 m) and the solver's tolerance. ``tests/tasks/test_safety_nav.py``
-measures the gremlin positions against MuJoCo's. The lidar of the gremlins and their contact
-cost read these positions.
+towards the mocap target ``p*`` (path centre plus 0.35 (sin t, cos t), height 0.2), with solref
+``(τ, ζ) = (0.02, 1.5)``, ``a₀`` gravity on z, the impedance ``d`` from MuJoCo's default solimp
+``(0.9, 0.95, 0.001, 0.5, 2)`` at the norm of the position error, and the Euler update
+``v ← v + h·a``, ``p ← p + h·v``. The orientation (within 1e-6 of the target) and a residual spin
+(below 1e-4 rad/s) are held, not integrated: the one departure from MuJoCo besides rounding.
+``tests/tasks/test_safety_nav.py`` checks the engine step for step against ``mujoco.rollout``
+from the same states (the Point to 1e-8, the gremlins' positions to 1e-8 after the lift-off).
+``fallback_fraction`` reports the share of copy-steps MuJoCo stepped.
 """
 
 from __future__ import annotations

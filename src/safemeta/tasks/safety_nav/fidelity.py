@@ -18,6 +18,8 @@ import numpy as np
 from safemeta.tasks.safety_gymnasium import SGButtonTask, SGCircleTask
 from safemeta.tasks.safety_nav import reference
 
+ENGINE_FAMILIES = ("safety-point-circle", "safety-point-button")
+"""The families with an ``engine`` option (numpy by default, or ``"mujoco"``)."""
 DEFAULT_FIXTURE = Path(__file__).resolve().parents[4] / "tests" / "fixtures" / "sg_reference.npz"
 
 
@@ -95,8 +97,8 @@ def table(path: str | Path = DEFAULT_FIXTURE, **family_options: Any) -> list[dic
     data, meta = load(path)
     rows = []
     for case in meta["cases"]:
-        if family_options and case["family"] != "safety-point-circle":
-            continue  # the options (engine=...) are the Point Circle's
+        if family_options and case["family"] not in ENGINE_FAMILIES:
+            continue  # the options (engine=...) are those of the families with two engines
         r = replay(data, meta, case, **family_options)
         rows.append(
             {
