@@ -1,7 +1,8 @@
 """Environment throughput: agent-steps per second of a registered task family's vectorised env.
 
 ``safemeta bench`` reports these numbers (issue 3's target: ≥ 1 M agent-steps/s with 1,024
-copies for ``point-circle``; issue 11's: ≥ 100k for ``safety-point-circle``; Safety-Gymnasium's
+copies for ``point-circle``; issue 11's: ≥ 100k for ``safety-point-circle``; issue 22's: ≥ 100k for
+``safety-car-circle-hazard`` and ``safety-point-button``; Safety-Gymnasium's
 PointCircle1 runs ≈ 300 steps/s). :func:`measure_sg_throughput` measures the real
 Safety-Gymnasium (``sg-*`` families, Python 3.10 environment) the same way, one env at a time::
 
@@ -81,9 +82,12 @@ def measure_env_throughput(
                 env.reset()
         elapsed = time.perf_counter() - start
         rates.append(steps * env.num_envs / elapsed)
+    fallback = getattr(getattr(env, "engine", None), "fallback_fraction", None)
     env.close()
     rate = float(statistics.median(rates))
+    extra = {} if fallback is None else {"mujoco_fallback_fraction": float(fallback)}
     return {
+        **extra,
         "family": family_name,
         "num_envs": int(env.num_envs),
         "num_tasks": int(num_tasks),
@@ -103,25 +107,76 @@ FAITHFUL_FAMILIES = ("safety-point-circle", "safety-car-circle-hazard", "safety-
 kinematic ones."""
 
 
+FAITHFUL_ENGINES = {
+    "safety-point-circle": ("numpy", "mujoco"),
+    "safety-car-circle-hazard": ("mujoco",),
+    "safety-point-button": ("numpy", "mujoco"),
+}
+"""The engines of each ``safety-*`` family, its default first."""
+
+
 def bench_faithful(quick: bool = False) -> dict[str, Any]:
-    """Throughput of the ``safety-*`` families with 1,024 copies (8 tasks), or the reason they
-    were skipped (no ``mujoco``); the target key is issue 11's (≥ 100k for safety-point-circle)."""
+    """Throughput of the ``safety-*`` families with 1,024 copies (8 tasks) on each of their
+    engines, measured side by side: the repeats of a family's engines alternate, so that the
+    load of other processes falls on both alike; ``numpy_over_mujoco`` is the ratio of the
+    medians. Or the reason they were skipped (no ``mujoco``). The targets are issue 11's
+    (≥ 100k for safety-point-circle) and issue 22's (≥ 100k for the car and the button).
+
+    The numpy engines run a whole episode per repeat (the Button engine hands the first steps of
+    an episode, the gremlins' lift-off, to MuJoCo, and reports that share as
+    ``mujoco_fallback_fraction``); the MuJoCo engines run a few steps per repeat (their rate does
+    not change along an episode)."""
     out: dict[str, Any] = {}
     try:
         import mujoco  # noqa: F401
     except ImportError as exc:
         return {"skipped": f"the mujoco extra is not installed ({exc})"}
-    for name in FAITHFUL_FAMILIES:
-        fast = name == "safety-point-circle"  # the MuJoCo-contact families run ≈ 2k agent-steps/s
-        steps = (50 if quick else 200) if fast else (5 if quick else 20)
-        out[name] = measure_env_throughput(
-            name, num_envs=1024, steps=steps, repeats=2 if quick else 3
-        )
-    out["safety-point-circle_mujoco_engine"] = measure_env_throughput(
-        "safety-point-circle", num_envs=1024, steps=10 if quick else 40, repeats=2, engine="mujoco"
-    )
-    rate = out["safety-point-circle"]["agent_steps_per_s"]
-    out["targets"] = {"safety-point-circle_agent_steps_per_second>=1e5": bool(rate >= 1e5)}
+    from safemeta.tasks import make
+
+    repeats = 2 if quick else 3
+    for name, engines in FAITHFUL_ENGINES.items():
+        horizon = make(name).horizon
+        steps = {
+            "numpy": horizon // 5 if quick else horizon,
+            "mujoco": (50 if quick else 200)
+            if name == "safety-point-circle"
+            else (5 if quick else 20),
+        }
+        runs: dict[str, list] = {e: [] for e in engines}
+        for rep in range(repeats):
+            for engine in engines:
+                runs[engine].append(
+                    measure_env_throughput(
+                        name, num_envs=1024, steps=steps[engine], repeats=1, seed=rep, engine=engine
+                    )
+                )
+        for engine in engines:
+            rates = [r["agent_steps_per_s"] for r in runs[engine]]
+            res = dict(runs[engine][0])
+            res.update(
+                engine=engine,
+                repeats=repeats,
+                agent_steps_per_s=float(statistics.median(rates)),
+                agent_steps_per_s_all=rates,
+            )
+            res["step_us"] = res["num_envs"] / res["agent_steps_per_s"] * 1e6
+            fb = [
+                r["mujoco_fallback_fraction"]
+                for r in runs[engine]
+                if "mujoco_fallback_fraction" in r
+            ]
+            if fb:
+                res["mujoco_fallback_fraction"] = float(np.mean(fb))
+            key = name if engine == engines[0] else f"{name}_{engine}_engine"
+            out[key] = res
+        if "numpy" in engines:
+            out[name]["numpy_over_mujoco"] = (
+                out[name]["agent_steps_per_s"] / out[f"{name}_mujoco_engine"]["agent_steps_per_s"]
+            )
+    out["targets"] = {
+        f"{name}_agent_steps_per_second>=1e5": bool(out[name]["agent_steps_per_s"] >= 1e5)
+        for name in FAITHFUL_ENGINES
+    }
     return out
 
 

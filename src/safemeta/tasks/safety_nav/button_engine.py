@@ -16,26 +16,28 @@ with MuJoCo's own equations. This engine therefore
    Point's sphere and arrow box exactly, a gremlin's bounding circle of radius 0.1·√2);
 3. re-steps with ``mujoco.rollout`` on the full Button model
    (:class:`~safemeta.tasks.safety_nav.engine.RolloutEngine`), from the state before the step,
-   every copy whose clearance fell below 1 cm, or whose gremlins are not all "at rest" in the
-   weld's rotation (one closer than 2 cm to the floor: the lift-off at the start of an episode,
-   when a gremlin rests on the floor; turning faster than 1e-4 rad/s; a quaternion more than
-   1e-6 from its target: after a push), so every contact is MuJoCo's.
+   every copy whose clearance bound fell below 2 mm, with a gremlin closer than 2 cm to the
+   floor (the lift-off at the start of an episode: a gremlin starts resting on the floor), or
+   with a gremlin tilted more than 1e-3 (quaternion distance) from its target orientation
+   (after a push), so every contact is MuJoCo's.
 
 Where the numpy step is kept, no contact is possible, and the Point moves as MuJoCo moves it.
-The gremlins' positions follow their welds; a weld at rest acts on the position only, and its
-rows are decoupled there (the weld acts at the centre of mass of a cube, and MuJoCo's diagonal
-approximation is exact for it: ``1/m``), so each axis follows MuJoCo's soft-constraint
-acceleration
+The gremlins follow their welds. The weld acts at the centre of mass of a cube, and MuJoCo's
+diagonal approximation of its position rows is exact there (``1/m``), so the rows are decoupled
+and each axis follows MuJoCo's soft-constraint acceleration
 
     a = d·(−b·v − k·d·(p − p*)) + (1 − d)·a₀,   b = 2/(d_max·τ),  k = 1/(d_max²·τ²·ζ²),
 
 towards the mocap target ``p*`` (path centre plus 0.35 (sin t, cos t), height 0.2), with solref
 ``(τ, ζ) = (0.02, 1.5)``, ``a₀`` gravity on z, the impedance ``d`` from MuJoCo's default solimp
 ``(0.9, 0.95, 0.001, 0.5, 2)`` at the norm of the position error, and the Euler update
-``v ← v + h·a``, ``p ← p + h·v``. The orientation (within 1e-6 of the target) and a residual spin
-(below 1e-4 rad/s) are held, not integrated: the one departure from MuJoCo besides rounding.
-``tests/tasks/test_safety_nav.py`` checks the engine step for step against ``mujoco.rollout``
-from the same states (the Point to 1e-8, the gremlins' positions to 1e-8 after the lift-off).
+``v ← v + h·a``, ``p ← p + h·v``. A gremlin turning faster than 1e-4 rad/s or tilted more than
+1e-6 also has its rotation stepped (see :meth:`ButtonPointEngine._rotation_substep`: the
+Jacobian taken at the target orientation, hence the 1e-3 limit); below those tolerances the
+orientation and a residual spin are held. These tolerances are the engine's only departures
+from MuJoCo besides rounding. ``tests/tasks/test_safety_nav.py`` checks it step for step
+against ``mujoco.rollout`` from the same states (the Point to 1e-8 m, the gremlins' positions
+to 1e-8 m, their spins to 1e-5 rad/s) and free-running over an episode (gremlins within 1e-6 m).
 ``fallback_fraction`` reports the share of copy-steps MuJoCo stepped.
 """
 
@@ -56,14 +58,19 @@ ARROW_HALF = 0.05
 POINT_BOUND = float(np.hypot(ARROW_CENTRE + ARROW_HALF, ARROW_HALF))
 """Radius of the circle about the Point's origin that holds both of its geoms."""
 GREMLIN_BOUND = float(np.sqrt(2.0) * models.GREMLIN_SIZE)
-CLEARANCE_MARGIN = 0.01
-"""[m] a copy whose bounding clearance falls below this in a step is re-stepped by MuJoCo."""
+CLEARANCE_MARGIN = 0.002
+"""[m] a copy whose bounding clearance (a lower bound) falls below this in a step is re-stepped
+by MuJoCo (MuJoCo makes a contact at a distance below 0)."""
 FLOOR_MARGIN = 0.02
 """[m] a copy with a gremlin less than this above the floor is stepped by MuJoCo (lift-off)."""
 SPIN_TOLERANCE = 1e-4
-"""[rad/s] a copy with a gremlin turning faster is stepped by MuJoCo (the weld's rotation)."""
+"""[rad/s] see ``TILT_TOLERANCE``."""
 TILT_TOLERANCE = 1e-6
-"""A copy whose gremlin's quaternion is farther than this from its target is stepped by MuJoCo."""
+"""Gremlins turning faster than ``SPIN_TOLERANCE`` or with a quaternion farther than this from
+their target have their rotation stepped too (else it is held)."""
+TILT_LIMIT = 1e-3
+"""A copy whose gremlin's quaternion is farther than this from its target is stepped by MuJoCo
+(the numpy rotation takes the weld's Jacobian at the target)."""
 
 
 def impedance(r: np.ndarray, solimp: tuple[float, ...] = SOLIMP) -> np.ndarray:
@@ -142,22 +149,52 @@ class ButtonPointEngine:
         grem = np.sqrt(dgx * dgx + dgy * dgy) - POINT_BOUND - GREMLIN_BOUND
         return np.minimum(np.minimum(sphere, box).min(axis=1), grem.min(axis=1))
 
-    def _weld_at_rest(self, mocap_quat: np.ndarray) -> np.ndarray:
-        """(N,) bool: every gremlin clear of the floor, not turning and at its target
-        orientation (the case where its weld acts on its position only)."""
+    def _floor_clear(self) -> np.ndarray:
+        """(N,) bool: every gremlin at least ``FLOOR_MARGIN`` above the floor."""
+        z = self.state[:, self._gq3[:, 2]]
+        return (z >= models.GREMLIN_SIZE + FLOOR_MARGIN).all(axis=1)
+
+    def _tilt(self, mocap_quat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N,) bools: a gremlin turning faster than ``SPIN_TOLERANCE`` or farther than
+        ``TILT_TOLERANCE`` from its target orientation; one farther than ``TILT_LIMIT``."""
         st = self.state
-        ng = models.NUM_GREMLINS
-        high = (st[:, self._gq3[:, 2]] >= models.GREMLIN_SIZE + FLOOR_MARGIN).all(axis=1)
         w = st[:, self._gw3]
-        still = ((w * w).sum(axis=-1) <= SPIN_TOLERANCE**2).all(axis=1)
+        spin = ((w * w).sum(axis=-1) > SPIN_TOLERANCE**2).any(axis=1)
         q = st[:, self._gquat]
-        target = mocap_quat[:, :ng]
+        target = mocap_quat[:, : models.NUM_GREMLINS]
         gap = np.minimum(np.abs(q - target).max(axis=-1), np.abs(q + target).max(axis=-1))
-        return high & still & (gap <= TILT_TOLERANCE).all(axis=1)
+        gap = gap.max(axis=1)
+        return spin | (gap > TILT_TOLERANCE), gap > TILT_LIMIT
+
+    def _rotation_substep(self, q, w, target, d) -> None:
+        """One Euler step of the welds' rotation rows, in place: quaternions ``q`` (R, G, 4) and
+        local angular velocities ``w`` (R, G, 3) towards the ``target`` quaternions; ``d`` the
+        impedance (scalar or (R, G)). The error is MuJoCo's ``Im(conj(target) ⊗ q)`` and the
+        rows' Jacobian is taken as ``I/2`` (exact at the target; the copies tilted more than
+        ``TILT_LIMIT`` go to MuJoCo). MuJoCo's diagonal approximation of the rows is ``1/I``,
+        four times the true ``1/(4 I)`` (the cube's inertia is isotropic), so a row's
+        acceleration is ``λ·a_ref`` with ``λ = d/(d + 4 (1 − d))``; ``q ← q ⊗ exp(h w / 2)``."""
+        h, b, k = self.h, self._b, self._k
+        d = np.asarray(d, dtype=np.float64)[..., None] if np.ndim(d) else float(d)
+        lam = 0.25 * d / (0.25 * d + (1.0 - d))
+        tw, tv = target[..., :1], target[..., 1:]
+        qw, qv = q[..., :1], q[..., 1:]
+        err = tw * qv - qw * tv - np.cross(tv, qv)  # Im(conj(target) ⊗ q)
+        w += h * lam * (-b * w - 2.0 * k * d * err)
+        speed = np.sqrt((w * w).sum(axis=-1, keepdims=True))
+        half = 0.5 * h * speed
+        axis = np.divide(w, speed, out=np.zeros_like(w), where=speed > 0)
+        rw, rv = np.cos(half), axis * np.sin(half)
+        new_w = qw * rw - (qv * rv).sum(axis=-1, keepdims=True)
+        new_v = qw * rv + rw * qv + np.cross(qv, rv)
+        q[..., :1] = new_w
+        q[..., 1:] = new_v
+        q /= np.sqrt((q * q).sum(axis=-1, keepdims=True))
 
     def _gremlin_substep(self, gp, gvel, target) -> np.ndarray:
-        """One Euler step of the gremlins' welds, in place: ``gp``, ``gvel`` (3, N, G) (x, y,
-        z components), ``target`` (N, G, 3). Returns the gremlins' planar speeds (N, G)."""
+        """One Euler step of the gremlins' welds' position rows, in place: ``gp``, ``gvel``
+        (3, N, G) (x, y, z components), ``target`` (N, G, 3). Returns the gremlins' planar
+        speeds (N, G) and the impedance (a scalar, or (N, G))."""
         ex = gp[0] - target[..., 0]
         ey = gp[1] - target[..., 1]
         ez = gp[2] - (target[..., 2] + models.GREMLIN_SIZE)
@@ -175,7 +212,7 @@ class ButtonPointEngine:
             if axis == 2:
                 v -= sag
             gp[axis] += h * v
-        return np.sqrt(gvel[0] * gvel[0] + gvel[1] * gvel[1])
+        return np.sqrt(gvel[0] * gvel[0] + gvel[1] * gvel[1]), d
 
     def _sensors(self, ctrl: np.ndarray) -> np.ndarray:
         out = np.zeros((self.num_envs, self.nsensordata))
@@ -222,7 +259,13 @@ class ButtonPointEngine:
         before = st.copy()
         ng = models.NUM_GREMLINS
         h = self.h
-        rest = self._weld_at_rest(mocap_quat)
+        turning, tilted = self._tilt(mocap_quat)
+        floor_clear = self._floor_clear() & ~tilted
+        turning = np.flatnonzero(turning & floor_clear)
+        if turning.size:
+            gq = st[turning][:, self._gquat]
+            gw = st[turning][:, self._gw3]
+            gtarget = mocap_quat[turning, :ng]
         self._load_point()
         pst = self._point.state
         gp = st[:, self._gq3].transpose(2, 0, 1).copy()  # (3, N, G)
@@ -232,19 +275,25 @@ class ButtonPointEngine:
         travel = np.zeros(self.num_envs)
         for j in range(self.frame_skip):
             self._point.step_physics(ctrl, 1)
-            speed = self._gremlin_substep(gp, gvel, mocap_pos[:, j, :ng])
+            speed, d = self._gremlin_substep(gp, gvel, mocap_pos[:, j, :ng])
+            if turning.size:
+                self._rotation_substep(gq, gw, gtarget, d if np.ndim(d) == 0 else d[turning])
             if j < self.frame_skip - 1:  # the next physics step collides at this state
                 travel += np.hypot(pst[:, 4], pst[:, 5]) + POINT_BOUND * np.abs(pst[:, 6])
                 travel += speed.max(axis=1)
         clear1 = self._clearance(pst[:, 1], pst[:, 2], pst[:, 3], gp[0], gp[1], buttons)
         clear = np.minimum(clear0 - h * travel, clear1)
-        clear[~rest] = -np.inf
+        clear[~floor_clear] = -np.inf
         out = self._sensors(ctrl)
         st[:, 0] = pst[:, 0]
         st[:, self._pq] = pst[:, 1:4]
         st[:, self._pv] = pst[:, 4:7]
         st[:, self._gq3] = gp.transpose(1, 2, 0)
         st[:, self._gv3] = gvel.transpose(1, 2, 0)
+        if turning.size:
+            for i in range(ng):
+                st[turning[:, None], self._gquat[i]] = gq[:, i]
+                st[turning[:, None], self._gw3[i]] = gw[:, i]
         rows = np.flatnonzero(clear < CLEARANCE_MARGIN)
         self.steps += self.num_envs
         if rows.size:

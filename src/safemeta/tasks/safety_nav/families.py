@@ -40,9 +40,12 @@ class _SafetyNavFamily(TaskFamily):
         thresholds: cost thresholds d on ``Σ_{t<H} γ^t c_t``, one per constraint.
         threads: threads of the MuJoCo rollout pool (None: 2 for 64 copies or more, else 0,
             the calling thread).
-        engine: ``"mujoco"`` (``mujoco.rollout``) or, for ``safety-point-circle`` only,
-            ``"numpy"`` (its default): MuJoCo's equations of the floor-less Point stepped in
-            numpy (:mod:`safemeta.tasks.safety_nav.point_engine`, checked against MuJoCo).
+        engine: ``"mujoco"`` (``mujoco.rollout``) or, for ``safety-point-circle`` and
+            ``safety-point-button``, ``"numpy"`` (their default): MuJoCo's equations of the
+            Point stepped in numpy (:mod:`safemeta.tasks.safety_nav.point_engine`; for Button
+            with the gremlins' welds in numpy and the steps where a contact is possible handed
+            to ``mujoco.rollout``, :mod:`safemeta.tasks.safety_nav.button_engine`; both checked
+            against MuJoCo). ``safety-car-circle-hazard`` has the MuJoCo engine only.
     """
 
     splits = ("train", "test", "out-of-range")
@@ -211,6 +214,9 @@ class SafetyPointButton(_SafetyNavFamily):
     - **Observation** (76, float64): the Point's 4 sensors, then lidars (16 bins, range 3) of
       the buttons (zero for 10 steps after a press), the goal, the hazards and the gremlins.
     - **Start**: the task's start position, heading uniform; horizon 1,000 (Safety-Gymnasium's).
+    - **Engine**: ``engine="numpy"`` (default: the Point's MuJoCo equations and the gremlins'
+      welds in numpy, and ``mujoco.rollout`` for the copies where a contact is possible or a
+      gremlin is not at rest; ≈ 10–40 times faster) or ``"mujoco"`` (``mujoco.rollout``).
     - **Varies per task**: the layout drawn as Safety-Gymnasium draws its own (arena
       [−1.5, 1.5]², keepouts agent 0.4, buttons 0.2, hazards 0.18, gremlins 0.4): the start,
       4 buttons, 4–6 hazards (out-of-range 10–12) and 4 gremlin path centres; per episode the
