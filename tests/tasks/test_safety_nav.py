@@ -492,3 +492,18 @@ def test_registration_works_when_gymnasium_is_imported_after_safemeta():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert "safemeta/SafetyPointButton-v0" in out.stdout, out.stdout + out.stderr
+
+
+def test_throughput_reports_the_button_engines_mujoco_share():
+    from safemeta.experiments.bench_envs import measure_env_throughput
+
+    fast = measure_env_throughput(
+        "safety-point-button", num_envs=16, steps=5, repeats=1, num_tasks=2, engine="numpy"
+    )
+    ref = measure_env_throughput(
+        "safety-point-button", num_envs=16, steps=5, repeats=1, num_tasks=2, engine="mujoco"
+    )
+    # the first steps of an episode are the gremlins' lift-off, which MuJoCo steps
+    assert 0.0 < fast["mujoco_fallback_fraction"] <= 1.0
+    assert "mujoco_fallback_fraction" not in ref
+    assert fast["agent_steps_per_s"] > 0 and ref["agent_steps_per_s"] > 0
