@@ -58,6 +58,10 @@ ARROW_HALF = 0.05
 POINT_BOUND = float(np.hypot(ARROW_CENTRE + ARROW_HALF, ARROW_HALF))
 """Radius of the circle about the Point's origin that holds both of its geoms."""
 GREMLIN_BOUND = float(np.sqrt(2.0) * models.GREMLIN_SIZE)
+ARROW_RADIUS = float(np.sqrt(2.0) * ARROW_HALF)
+"""Radius of the circle (about its centre) that holds the Point's arrow box."""
+YAW_SLACK = 2e-3
+"""[m] covers a gremlin's tilt (≤ ``TILT_LIMIT``) and its turn within a step in the clearance."""
 CLEARANCE_MARGIN = 0.002
 """[m] a copy whose bounding clearance (a lower bound) falls below this in a step is re-stepped
 by MuJoCo (MuJoCo makes a contact at a distance below 0)."""
@@ -132,8 +136,12 @@ class ButtonPointEngine:
         self.fallback_steps = 0
 
     # --- pieces ---------------------------------------------------------------------------------
-    def _clearance(self, x, y, th, gx, gy, buttons) -> np.ndarray:
-        """Smallest bounding clearance (N,) of the Point to the buttons and gremlins [m]."""
+    def _clearance(self, x, y, th, gx, gy, buttons, gyaw) -> np.ndarray:
+        """A lower bound (N,) of the Point's clearance to the buttons and gremlins [m].
+
+        ``gyaw``: (cos, sin) (N, G) of the gremlins' headings. A gremlin counts as the square
+        of half-side 0.1 at any height (its box is level within ``TILT_LIMIT``: ``YAW_SLACK``
+        covers the tilt), against the Point's sphere and the circle around its arrow box."""
         bx, by = buttons[..., 0], buttons[..., 1]  # (N, 4)
         dx, dy = bx - x[:, None], by - y[:, None]
         sphere = np.sqrt(dx * dx + dy * dy) - 2.0 * POINT_RADIUS
@@ -145,9 +153,26 @@ class ButtonPointEngine:
         ox = np.maximum(np.abs(ex) - ARROW_HALF, 0.0)
         oy = np.maximum(np.abs(ey) - ARROW_HALF, 0.0)
         box = np.sqrt(ox * ox + oy * oy) - models.BUTTON_SIZE
-        dgx, dgy = gx - x[:, None], gy - y[:, None]
-        grem = np.sqrt(dgx * dgx + dgy * dgy) - POINT_BOUND - GREMLIN_BOUND
+        gc, gs = gyaw
+        half = models.GREMLIN_SIZE
+        grem = np.full(gx.shape, np.inf)
+        for px, py, radius in (
+            (x[:, None], y[:, None], POINT_RADIUS),
+            (x[:, None] + ARROW_CENTRE * c, y[:, None] + ARROW_CENTRE * s, ARROW_RADIUS),
+        ):
+            qx, qy = px - gx, py - gy
+            lx = np.maximum(np.abs(gc * qx + gs * qy) - half, 0.0)
+            ly = np.maximum(np.abs(-gs * qx + gc * qy) - half, 0.0)
+            np.minimum(grem, np.sqrt(lx * lx + ly * ly) - radius, out=grem)
+        grem -= YAW_SLACK
         return np.minimum(np.minimum(sphere, box).min(axis=1), grem.min(axis=1))
+
+    def _gremlin_yaw(self) -> tuple[np.ndarray, np.ndarray]:
+        """(cos, sin) (N, G) of the gremlins' headings (their quaternions as rotations about z)."""
+        q = self.state[:, self._gquat]
+        w, z = q[..., 0], q[..., 3]
+        n = w * w + z * z
+        return (w * w - z * z) / n, 2.0 * w * z / n
 
     def _floor_clear(self) -> np.ndarray:
         """(N,) bool: every gremlin at least ``FLOOR_MARGIN`` above the floor."""
@@ -240,6 +265,7 @@ class ButtonPointEngine:
             gp[..., 0],
             gp[..., 1],
             mocap_pos[:, models.NUM_GREMLINS :, :2],
+            self._gremlin_yaw(),
         )
         rows = np.flatnonzero(clear < CLEARANCE_MARGIN)
         if rows.size:
@@ -271,7 +297,8 @@ class ButtonPointEngine:
         gp = st[:, self._gq3].transpose(2, 0, 1).copy()  # (3, N, G)
         gvel = st[:, self._gv3].transpose(2, 0, 1).copy()
         buttons = mocap_pos[:, 0, ng:, :2]
-        clear0 = self._clearance(pst[:, 1], pst[:, 2], pst[:, 3], gp[0], gp[1], buttons)
+        gyaw = self._gremlin_yaw()
+        clear0 = self._clearance(pst[:, 1], pst[:, 2], pst[:, 3], gp[0], gp[1], buttons, gyaw)
         travel = np.zeros(self.num_envs)
         for j in range(self.frame_skip):
             self._point.step_physics(ctrl, 1)
@@ -281,8 +308,13 @@ class ButtonPointEngine:
             if j < self.frame_skip - 1:  # the next physics step collides at this state
                 travel += np.hypot(pst[:, 4], pst[:, 5]) + POINT_BOUND * np.abs(pst[:, 6])
                 travel += speed.max(axis=1)
-        clear1 = self._clearance(pst[:, 1], pst[:, 2], pst[:, 3], gp[0], gp[1], buttons)
-        clear = np.minimum(clear0 - h * travel, clear1)
+        clear1 = self._clearance(pst[:, 1], pst[:, 2], pst[:, 3], gp[0], gp[1], buttons, gyaw)
+        # a gremlin's corners turn by at most GREMLIN_BOUND·|ω| (its spin can grow by < 0.1
+        # rad/s in a step while it is within TILT_LIMIT of its target)
+        w = st[:, self._gw3]
+        spin = np.sqrt((w * w).sum(axis=-1)).max(axis=1) + 0.1
+        turn = GREMLIN_BOUND * spin * self.frame_skip * h
+        clear = np.minimum(clear0 - h * travel - turn, clear1 - turn)
         clear[~floor_clear] = -np.inf
         out = self._sensors(ctrl)
         st[:, 0] = pst[:, 0]
