@@ -12,8 +12,10 @@ with MuJoCo's own equations. This engine therefore
    collides: at the start of each of the ``frame_skip`` physics steps, and at the final state,
    where it reads the contact sensors) from below: the clearance at the start, less the path
    lengths ``Σ h·|v|`` of the Point's origin, of its arrow turning about it and of the fastest
-   gremlin, and the clearance at the end; with shapes that can only over-report contact (the
-   Point's sphere and arrow box exactly, a gremlin's bounding circle of radius 0.1·√2);
+   gremlin and the turn of a gremlin's corners, and the clearance at the end; with shapes that
+   can only over-report contact (against a button the Point's sphere and arrow box exactly;
+   against a gremlin, its square of half-side 0.1 at any height with ``YAW_SLACK`` for its
+   tilt, the Point's sphere and the circle around its arrow box);
 3. re-steps with ``mujoco.rollout`` on the full Button model
    (:class:`~safemeta.tasks.safety_nav.engine.RolloutEngine`), from the state before the step,
    every copy whose clearance bound fell below 2 mm, with a gremlin closer than 2 cm to the
