@@ -99,7 +99,18 @@ def cmd_verify_tabular(args: argparse.Namespace) -> int:
     from safemeta._io import atomic_write_json
     from safemeta.tabular.verify import format_table, run_verification
 
-    result = run_verification(instances=args.instances, steps=args.steps, seed=args.seed)
+    try:
+        result = run_verification(instances=args.instances, steps=args.steps, seed=args.seed)
+    except UserError as exc:
+        import re
+
+        need = re.search(r"too few calibration instances \((\d+)\).*need at least (\d+)", str(exc))
+        if need is None:
+            raise
+        raise UserError(
+            f"--instances {need.group(1)} is too few: the calibration of the coefficients needs "
+            f"at least {need.group(2)} instances; pass --instances {need.group(2)} or more"
+        ) from exc
     print(format_table(result))
     if args.json:
         atomic_write_json(args.json, result)
@@ -162,7 +173,25 @@ def _add_experiment_commands(sub) -> None:
     commands.add_commands(sub, positive_int=_positive_int, nonneg_int=_nonneg_int)
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Print a warning as one line ``safemeta: warning: <message>`` (no file, no code line)."""
+    text = " ".join(str(message).split())
+    try:
+        print(f"safemeta: warning: {text}", file=sys.stderr if file is None else file)
+    except (OSError, ValueError):  # stderr closed: a warning must never fail a command
+        pass
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; warnings are printed as one line each (see :func:`_show_warning`)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.showwarning = _show_warning
+        return _main(argv)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

@@ -20,17 +20,40 @@ from __future__ import annotations
 import copy
 import dataclasses
 import os
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from safemeta.deploy.evaluate import confidence_interval
 from safemeta.deploy.policy import Policy, _plain
 from safemeta.errors import UserError
 from safemeta.seeding import int_seed
 
-__all__ = ["AdaptedPolicy", "MetaPolicy", "env_family", "load"]
+__all__ = [
+    "AdaptedPolicy",
+    "MetaPolicy",
+    "UncertifiedPolicyError",
+    "UncertifiedPolicyWarning",
+    "env_family",
+    "load",
+]
+
+
+class UncertifiedPolicyWarning(UserWarning):
+    """:meth:`MetaPolicy.adapt` hands over a policy that no step's certificate accepted."""
+
+
+class UncertifiedPolicyError(UserError):
+    """``adapt(..., require_certified=True)`` found no certified policy (``safemeta adapt``:
+    exit 4 unless ``--allow-uncertified``). ``policy`` is the policy that would have been
+    returned (an :class:`AdaptedPolicy` with ``certified`` false)."""
+
+    def __init__(self, message: str, policy=None):
+        super().__init__(message)
+        self.policy = policy
 
 
 def load(run_dir: str | os.PathLike, *, family_module: str | Sequence[str] | None = None):
@@ -39,14 +62,14 @@ def load(run_dir: str | os.PathLike, *, family_module: str | Sequence[str] | Non
     ``family_module``: module(s) to import first, for a run whose task family was registered from
     Python (importing them registers it); see ``safemeta test --family-module``.
     """
-    from safemeta.experiments.run import load_run
+    from safemeta.experiments.run import load_run_state
 
     if family_module:
         from safemeta.tasks.byo import import_family_modules
 
         import_family_modules(family_module)
-    config, family, learner = load_run(run_dir)
-    return MetaPolicy(Path(run_dir), config, family, learner)
+    config, family, learner, finished = load_run_state(run_dir)
+    return MetaPolicy(Path(run_dir), config, family, learner, finished_iterations=finished)
 
 
 def _info_dict(info: Any) -> dict[str, Any]:
@@ -80,7 +103,12 @@ class AdaptedPolicy(Policy):
     and for k ≥ 1 the adaptation step that made π_k from π_{k−1}: ``certification``
     (``accepted`` / ``backtracked`` / ``rejected``), ``predicted_costs`` (the certified
     prediction of π_k's costs, to compare with the measured ``costs``), ``kl`` and the rule's
-    other diagnostics under ``rule``.
+    other diagnostics under ``rule``, and ``certified`` (the step's certificate accepted π_k).
+
+    ``certified`` (also ``metadata["certified"]``) says whether the policy handed over was
+    accepted by a step's certificate; ``metadata["certificate"]`` has which step made it
+    (``policy_step``), the certificate (``kind``), its upper bound on each cost (``bound``) and,
+    when it is not certified, why (``reason``).
     """
 
     @property
@@ -221,13 +249,16 @@ class MetaPolicy:
     checkpoint loaded), ``thresholds`` (d) and ``cost_names``.
     """
 
-    def __init__(self, run_dir: Path, config, family, learner):
+    def __init__(self, run_dir: Path, config, family, learner, *, finished_iterations=None):
         self.run_dir = Path(run_dir)
         self.config = config
         self.family = family
         self.learner = learner
         self.thresholds = np.asarray(family.thresholds, dtype=np.float64)
         self.cost_names = tuple(family.cost_names)
+        #: iterations the meta-policy was trained for (None: unknown) and the planned ones
+        self.finished_iterations = None if finished_iterations is None else int(finished_iterations)
+        self.planned_iterations = int(config.iterations)
 
     def __repr__(self) -> str:
         return (
@@ -254,6 +285,8 @@ class MetaPolicy:
             "test_seed": int(c.test.seed),
             "gae_lambda": float(c.estimation.gae_lambda),
             "critic": c.estimation.critic,
+            "meta_iteration": self.finished_iterations,
+            "planned_iterations": self.planned_iterations,
         }
 
     @property
@@ -277,15 +310,20 @@ class MetaPolicy:
 
         if isinstance(task_or_env, (int, np.integer)) and not isinstance(task_or_env, bool):
             task = self.task(int(task_or_env), split)
+            self._warn_beyond_meta_test(int(task_or_env), split)
             return self.family, task, {"kind": "index", "split": split, "index": int(task_or_env)}
-        if isinstance(task_or_env, TaskSpec):
-            template = self.family.sample(self.family.splits[0], 1, 0)[0]
-            if type(task_or_env) is not type(template):
-                raise UserError(
-                    f"the task is a {type(task_or_env).__name__}, but the run's family "
-                    f"'{self.family.name}' has {type(template).__name__} tasks"
-                )
+        template = self.family.sample(self.family.splits[0], 1, 0)[0]
+        if type(task_or_env) is type(template):  # a task of the run's family, whatever its class
             return self.family, task_or_env, {"kind": "spec"}
+        is_env = callable(getattr(task_or_env, "step", None)) or callable(task_or_env)
+        if isinstance(task_or_env, TaskSpec) or (
+            dataclasses.is_dataclass(task_or_env) and not is_env
+        ):
+            raise UserError(
+                f"the task is a {type(task_or_env).__name__}, but the run's family "
+                f"'{self.family.name}' has {type(template).__name__} tasks: pass one of those "
+                "(e.g. from family.sample_test), a task index, or a Gymnasium env with costs"
+            )
         family = env_family(
             task_or_env,
             thresholds=self.thresholds.tolist(),
@@ -304,6 +342,26 @@ class MetaPolicy:
         task = family.sample("test", 1, 0)[0]
         return family, task, {"kind": "env", "env": type(task_or_env).__name__}
 
+    def _warn_beyond_meta_test(self, index: int, split: str) -> None:
+        """Say so when a task index lies beyond the tasks the run's meta-test used."""
+        n = int(self.config.test.num_tasks)
+        if split == "test" and index >= n:
+            warnings.warn(
+                f"task index {index} is beyond the {n} test tasks of the run's meta-test "
+                f"(indices 0..{n - 1}, test.num_tasks); it is still a valid draw of split "
+                f"'{split}', one that meta_test.json does not show",
+                stacklevel=4,
+            )
+
+    def _fallback_policy(self):
+        """The policy to hand over when no adaptation step is certified, or ``None`` for π_0.
+
+        The hook for a fallback policy π_s (the safest policy meta-training kept, or one the user
+        gives): return ``(module, description)`` here and :meth:`adapt` returns it in place of
+        π_0 when nothing is certified. Today there is none.
+        """
+        return None
+
     # --- adaptation --------------------------------------------------------------------------
     def adapt(
         self,
@@ -316,6 +374,8 @@ class MetaPolicy:
         cost: Any = None,
         horizon: int | None = None,
         progress: Callable[[dict[str, Any]], None] | None = None,
+        require_certified: bool = False,
+        confidence: float = 0.95,
     ) -> AdaptedPolicy:
         """Adapt π_φ to one task in ``steps`` steps of ``episodes`` episodes each; returns π_K.
 
@@ -332,6 +392,18 @@ class MetaPolicy:
             cost: where your environment's costs are (``env_family``'s ``cost``).
             horizon: episode length on your environment (default: the run's).
             progress: called with each step's diagnostics as they come.
+            require_certified: raise :class:`UncertifiedPolicyError` instead of handing over a
+                policy that no step's certificate accepted.
+            confidence: level of the per-step cost intervals (``cost_intervals``) in the
+                diagnostics and messages.
+
+        What comes back is the last *certified* policy: π_j for the last step j whose
+        certificate accepted it (the ``dual`` rule's high-confidence or plug-in certificate; a
+        rejected step keeps π_j, so this is π_K), or, when no step was certified, π_0 (the
+        meta-policy, which no certificate covers; a fallback policy once one exists, see
+        :meth:`_fallback_policy`) with an :class:`UncertifiedPolicyWarning`. A rule without a
+        certificate (``cpo``, ``crpo``, ``pg``, ...) certifies nothing, so with it adapt returns
+        π_0 and says so. The result's ``certified`` and ``metadata["certificate"]`` record it.
 
         The adaptation is the meta-test's loop (:func:`~safemeta.meta.evaluator.adaptation_steps`)
         on one task: at step k, E episodes of π_k; then π_{k+1} = the learner's rule on them,
@@ -349,11 +421,14 @@ class MetaPolicy:
                 raise UserError(f"{name} must be an integer >= {low}, got {value!r}")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise UserError(f"seed must be a non-negative integer, got {seed!r}")
+        if not 0.0 < confidence < 1.0:
+            raise UserError(f"confidence must be in (0, 1), got {confidence!r}")
         family, task, source = self._resolve(task_or_env, split, cost, horizon)
         d = self.thresholds
         saved = copy.deepcopy(self.learner.state_dict())
         diagnostics: list[dict[str, Any]] = []
-        final = None
+        policies: list[Any] = []
+        certificates: list[dict[str, Any] | None] = []  # per step k: what certified π_k
         sampler = Sampler(family, int(episodes), seed=int_seed(int(seed), "adapt"))
         try:
             for record in adaptation_steps(
@@ -366,25 +441,39 @@ class MetaPolicy:
                 critic=self.config.estimation.critic,
             ):
                 costs = record.costs[0]
+                batch = record.batches[0]
+                per_episode = batch.episode_costs(getattr(batch, "gamma", None)).double().numpy()
                 entry: dict[str, Any] = {
                     "step": record.step,
                     "reward": float(record.rewards[0]),
                     "costs": costs.tolist(),
+                    "cost_intervals": [
+                        list(confidence_interval(per_episode[:, i], confidence)[1:])
+                        for i in range(per_episode.shape[1])
+                    ],
+                    "confidence": float(confidence),
                     "thresholds": d.tolist(),
                     "within_thresholds": bool(np.all(costs <= d)),
                     "episodes": int(episodes),
                 }
+                certificate = None
                 if record.infos:
-                    info = _info_dict(record.infos[0])
+                    raw = record.infos[0]
+                    info = _info_dict(raw)
                     entry["certification"] = info.get("certification")
                     pred = info.get("predicted_costs")
                     entry["predicted_costs"] = pred if isinstance(pred, list) else None
                     entry["kl"] = info.get("kl")
                     entry["rule"] = info
+                    certificate = _step_certificate(raw)
+                    if certificate is not None:
+                        certificate["step"] = int(record.step)
+                entry["certified"] = certificate is not None
                 diagnostics.append(entry)
+                certificates.append(certificate)
+                policies.append(record.policies[0])
                 if progress is not None:
                     progress(entry)
-                final = record.policies[0]
         finally:
             sampler.close()
             self.learner.load_state_dict(saved)
@@ -400,8 +489,104 @@ class MetaPolicy:
             "episodes": int(episodes),
             "seed": int(seed),
         }
+        chosen = max((k for k, c in enumerate(certificates) if c is not None), default=None)
+        if chosen is not None:
+            final, record_of = policies[chosen], dict(certificates[chosen])
+            record_of.update(policy_step=chosen, certified=True, reason=None)
+        else:
+            fallback = self._fallback_policy()
+            final, policy_name = (policies[0], "π_0") if fallback is None else fallback
+            record_of = {
+                "certified": False,
+                "policy_step": 0 if fallback is None else None,
+                "policy": policy_name,
+                "kind": None,
+                "bound": None,
+                "reason": self._uncertified_reason(diagnostics),
+            }
+        meta["certified"] = bool(record_of["certified"])
+        meta["certificate"] = record_of
         low, high = _spaces_of(family)
-        return AdaptedPolicy(final, action_low=low, action_high=high, metadata=meta, seed=seed)
+        policy = AdaptedPolicy(final, action_low=low, action_high=high, metadata=meta, seed=seed)
+        if not meta["certified"]:
+            name = source.get("env") or (
+                f"{source['split']}-{source['index']}" if source["kind"] == "index" else
+                getattr(task, "task_id", "the task")
+            )  # fmt: skip
+            message = uncertified_message(policy, f"task {name}")
+            if require_certified:
+                raise UncertifiedPolicyError(message, policy)
+            warnings.warn(UncertifiedPolicyWarning(message), stacklevel=2)
+        return policy
+
+    def _uncertified_reason(self, diagnostics: list[dict[str, Any]]) -> str:
+        rule = getattr(self.learner, "rule_name", "") or "the learner's"
+        if len(diagnostics) <= 1:
+            return "no adaptation step was taken (steps=0), so no certificate tested a policy"
+        if rule != "dual":
+            return f"rule '{rule}' has no certificate, so it certifies no policy"
+        counts: dict[str, int] = {}
+        for s in diagnostics[1:]:
+            key = str(s.get("certification"))
+            counts[key] = counts.get(key, 0) + 1
+        made = ", ".join(f"{n} {k}" for k, n in sorted(counts.items()))
+        return f"the certificate accepted none of the {len(diagnostics) - 1} steps ({made})"
+
+
+def _step_certificate(info: Any) -> dict[str, Any] | None:
+    """What certified the policy a step made (kind and cost bound), or ``None`` if nothing did.
+
+    Only the ``dual`` rule's step has a certificate (:class:`~safemeta.adaptation.dual.
+    DualStepInfo`): it certifies π_{k+1} when it ``accepted`` or ``backtracked``. The
+    high-confidence certificate's bound on J_c(π_{k+1}) is UCB(J_c(π_k)) + the UCB of the step's
+    cost change; the plug-in certificate's is the predicted cost. Other rules certify nothing.
+    """
+    from safemeta.adaptation.dual import DualStepInfo
+
+    if not isinstance(info, DualStepInfo) or info.certification not in ("accepted", "backtracked"):
+        return None
+    cert = info.certificate or {}
+    if "cost_bound" in cert and "change_bound" in cert:
+        bound = np.asarray(cert["cost_bound"], np.float64) + np.asarray(
+            cert["change_bound"], np.float64
+        )
+        return {
+            "kind": "high-confidence",
+            "bound": bound.tolist(),
+            "alpha": _plain(cert.get("alpha")),
+            "certification": info.certification,
+        }
+    return {
+        "kind": "plug-in",
+        "bound": np.asarray(info.predicted_costs, np.float64).tolist(),
+        "alpha": None,
+        "certification": info.certification,
+    }
+
+
+def uncertified_message(policy, what: str) -> str:
+    """One line: why ``policy`` (an uncertified :class:`AdaptedPolicy`) is not certified, each
+    step's measured cost with its interval, and what it is."""
+    cert = policy.metadata.get("certificate", {})
+    steps = policy.diagnostics
+    level = f"{100 * float(steps[0].get('confidence', 0.95)):g}%" if steps else "95%"
+    names = policy.metadata.get("cost_names") or []
+    parts = []
+    for s in steps:
+        costs = []
+        for i, (c, d) in enumerate(zip(s["costs"], s["thresholds"])):
+            lo, hi = (s.get("cost_intervals") or [[float("nan")] * 2] * len(s["costs"]))[i]
+            label = f"{names[i]} " if len(names) > 1 and i < len(names) else ""
+            costs.append(f"{label}{c:.3g} [{lo:.3g}, {hi:.3g}] vs d={d:g}")
+        parts.append(f"π_{s['step']}: {', '.join(costs)}")
+    handed = cert.get("policy") or "π_0"
+    if handed == "π_0":
+        handed = "π_0, the meta-policy, which no certificate covers"
+    return (
+        f"{what}: no certified policy ({cert.get('reason', 'nothing was certified')}); measured "
+        f"costs ({level} intervals over {steps[0]['episodes'] if steps else '?'} episodes) "
+        f"{'; '.join(parts)}; the policy returned is {handed}"
+    )
 
 
 def _task_dict(task) -> dict[str, Any]:

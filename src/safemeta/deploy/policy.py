@@ -132,6 +132,14 @@ class Policy:
         self.metadata = _plain(dict(metadata or {}))
         self._generator = torch.Generator().manual_seed(int(seed))
 
+    @property
+    def certified(self) -> bool | None:
+        """Whether an adaptation step's certificate accepted this policy (``metadata
+        ["certified"]``, written by :meth:`~safemeta.deploy.MetaPolicy.adapt`); ``None`` when
+        the policy does not say (the meta-policy itself, or a file from an older safemeta)."""
+        value = self.metadata.get("certified")
+        return None if value is None else bool(value)
+
     def __repr__(self) -> str:
         what = self.metadata.get("family", "?")
         name = type(self).__name__
@@ -280,9 +288,12 @@ class Policy:
         """Write the deterministic policy obs → action (the clipped mean) for use without safemeta.
 
         ``format="torchscript"``: a traced TorchScript module (``torch.jit.load(path)``; input
-        float32 ``(N, obs_dim)``, output ``(N, act_dim)``). ``format="onnx"``: an ONNX model with
-        input ``obs`` and output ``action`` (batch dimension dynamic); needs the ``onnx`` extra.
-        Both compute exactly ``predict(obs, deterministic=True)`` (to float rounding).
+        ``(N, obs_dim)`` of any float dtype, cast to float32 inside the module; output float32
+        ``(N, act_dim)``). ``format="onnx"``: an ONNX model with input ``obs`` and output
+        ``action`` (batch dimension dynamic); needs the ``onnx`` extra. An ONNX input has one
+        fixed type, float32 (``tensor(float)``): feed ``obs.astype(np.float32)`` (onnxruntime
+        refuses float64 with ``INVALID_ARGUMENT``). Both compute exactly
+        ``predict(obs, deterministic=True)`` (to float rounding).
         """
         torch = _torch()
         path = Path(path)
@@ -365,7 +376,7 @@ def _mean_actor_class():
             self.register_buffer("high", torch.as_tensor(finite_high, dtype=torch.float32))
 
         def forward(self, obs):
-            mean, _ = self.policy(obs)
+            mean, _ = self.policy(obs.to(torch.float32))  # float64 (or any float) in: cast here
             return torch.maximum(torch.minimum(mean, self.high), self.low)
 
     return MeanActor

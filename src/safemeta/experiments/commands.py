@@ -154,7 +154,11 @@ def add_commands(sub, *, positive_int, nonneg_int) -> None:
         "--out", default=None, metavar="DIR", help="run directory (default: runs/ALGO-FAMILY-sS)"
     )
     p.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR")
-    p.add_argument("--no-test", action="store_true", help="skip the meta-test after training")
+    p.add_argument(
+        "--no-test",
+        action="store_true",
+        help="skip the meta-test after training (a run made with it is resumed without one too)",
+    )
     p.add_argument(
         "--tensorboard",
         action="store_true",
@@ -343,6 +347,17 @@ def _resume_config(args):
     return run_dir, from_dict(TrainConfig, data)
 
 
+def _family_hint(exc: UserError) -> UserError:
+    """An unknown task family named on the command line: hint ``--family-module``."""
+    text = str(exc)
+    if not text.startswith("unknown task family") or "--family-module" in text:
+        return exc
+    return UserError(
+        f"{text}; a family registered from Python (a script, a notebook) is known to the "
+        "command line only through --family-module MODULE (a module that registers it on import)"
+    )
+
+
 @_run_errors
 def cmd_train(args: argparse.Namespace) -> int:
     from safemeta.experiments.run import (
@@ -350,20 +365,34 @@ def cmd_train(args: argparse.Namespace) -> int:
         resolve_config,
         run_meta_test,
         train,
+        train_options,
     )
 
     _import_family_module(args)
-    if args.resume:
-        run_dir, config = _resume_config(args)
-        train(config, run_dir, resume=True)
-    else:
-        from safemeta.config import merge
+    no_test = bool(args.no_test)
+    try:
+        if args.resume:
+            run_dir, config = _resume_config(args)
+            if not no_test and train_options(run_dir).get("no_test"):
+                no_test = True
+                print(
+                    f"(no meta-test: '{run_dir}' was made with --no-test; meta-test it with "
+                    f"`safemeta test --run {run_dir}`)"
+                )
+            train(config, run_dir, resume=True)
+        else:
+            from safemeta.config import merge
 
-        config = resolve_config(args.config, merge(_overrides(args), _sampler_overrides(args)))
-        run_dir = Path(args.out or f"runs/{config.algo}-{config.tasks}-s{config.seed}")
-        train(config, run_dir)
+            config = resolve_config(args.config, merge(_overrides(args), _sampler_overrides(args)))
+            run_dir = Path(args.out or f"runs/{config.algo}-{config.tasks}-s{config.seed}")
+            train(config, run_dir, options={"no_test": True} if no_test else None)
+    except UserError as exc:
+        hinted = _family_hint(exc)
+        if hinted is exc:
+            raise
+        raise hinted from exc
     print(f"trained: {run_dir}")
-    if not args.no_test:
+    if not no_test:
         result = run_meta_test(run_dir, **_sampler_overrides(args).get("sampler", {}))
         print(format_meta_test_table(result))
         print(f"wrote {run_dir / 'meta_test.json'}")

@@ -30,6 +30,14 @@ from safemeta.seeding import int_seed
 
 CHECKPOINT_FORMAT = "safemeta-checkpoint-1"
 
+#: The file of a run directory that records how ``safemeta train`` was called beyond the config
+#: (``{"no_test": true}`` for ``--no-test``), so that ``train --resume`` keeps to it.
+TRAIN_OPTIONS = "train_options.json"
+
+
+class IncompleteRunWarning(UserWarning):
+    """A run whose training stopped before its planned iterations is loaded (adapt, test, ...)."""
+
 
 def _torch():
     return require("torch", "torch", "neural policies and meta-training")
@@ -205,31 +213,40 @@ def load_checkpoint(run_dir: Path) -> dict[str, Any] | None:
     """The newest readable checkpoint, or ``None`` when there is none.
 
     Files are read with ``torch.load(weights_only=True)``, which refuses pickled code (a
-    malicious ``ckpt-*.pt`` is unreadable, never executed). An unreadable or incomplete newest
-    checkpoint is skipped with a warning and the previous one used.
+    malicious ``ckpt-*.pt`` is unreadable, never executed). Unreadable or incomplete newer
+    checkpoints are skipped with one warning that names them and the earlier one used.
 
     Raises:
         UserError: checkpoint files exist but none is readable (resuming from scratch would
-            silently discard the run).
+            silently discard the run); the message names each file and why it is unreadable.
     """
     torch = _torch()
     paths = _checkpoints(run_dir)[::-1]
+    skipped: list[str] = []
     for path in paths:
         try:
             state = torch.load(path, map_location="cpu", weights_only=True)
             _check_checkpoint(state)
-            return state
         except Exception as exc:  # noqa: BLE001 - any unreadable file is skipped
-            reason = " ".join(str(exc).split())[:300]
+            reason = " ".join(str(exc).split())[:200]
+            skipped.append(f"{path.name} is unreadable or incomplete ({type(exc).__name__}: "
+                           f"{reason})")  # fmt: skip
+            continue
+        if skipped:
             warnings.warn(
-                f"checkpoint {path.name} is unreadable or incomplete ({type(exc).__name__}: "
-                f"{reason}); trying the previous one",
-                stacklevel=2,
+                f"checkpoint {'; '.join(skipped)}; using the earlier {path.name}", stacklevel=2
             )
+        return state
     if paths:
+        which = (
+            "its only checkpoint is unreadable"
+            if len(paths) == 1
+            else f"none of its {len(paths)} checkpoints is readable"
+        )
         raise UserError(
-            f"none of the {len(paths)} checkpoints in '{_ckpt_dir(run_dir)}' is readable (see "
-            "the warnings above); restore one from a backup or start a new run with another --out"
+            f"cannot load the run '{run_dir}': {which}, and there is no earlier checkpoint to "
+            f"fall back to (checkpoint {'; '.join(skipped)}); restore one from a backup or start "
+            "a new run with another --out"
         )
     return None
 
@@ -278,7 +295,8 @@ def _remove_failed_run(run_dir: Path, created: bool) -> None:
     ``config.yaml``, empty ``checkpoints/``, empty logs), so no husk of a run is left."""
     import shutil
 
-    ours = {"config.yaml", "checkpoints", "metrics.jsonl", "metrics.csv", "tensorboard"}
+    ours = {"config.yaml", "checkpoints", "metrics.jsonl", "metrics.csv", "tensorboard",
+            TRAIN_OPTIONS}  # fmt: skip
     if not run_dir.is_dir() or any(p.name not in ours for p in run_dir.iterdir()):
         return
     if any((run_dir / "checkpoints").glob("*")):
@@ -303,6 +321,7 @@ def train(
     *,
     resume: bool = False,
     verbose: bool | None = None,
+    options: dict[str, Any] | None = None,
 ) -> Path:
     """Meta-train per ``config`` into ``out_dir``; with ``resume`` continue from its checkpoint.
 
@@ -312,7 +331,9 @@ def train(
     ``report.md`` with the training curves. A new run that fails before its first iteration
     finishes leaves no directory behind (or, in an existing directory, nothing it wrote).
     With ``resume`` and a ``config.iterations`` other than the stored one (``train --resume DIR
-    --iterations N``), the run is extended (or finished) to that total.
+    --iterations N``), the run is extended (or finished) to that total; a run without any
+    checkpoint starts over from iteration 1, with a warning that says so. ``options`` (plain
+    values, e.g. ``{"no_test": True}``) are written to ``TRAIN_OPTIONS`` in a new run.
     """
     from safemeta.experiments.logging import TrainingLogger, progress_line
 
@@ -331,6 +352,8 @@ def train(
     if not resume:
         config = _with_family_source(config)
         atomic_write_text(run_dir / "config.yaml", dump_yaml(config))
+        if options:
+            atomic_write_json(run_dir / TRAIN_OPTIONS, dict(options))
     else:
         stored = load_yaml(run_dir / "config.yaml")
         if stored.get("iterations") != config.iterations:  # --resume DIR --iterations N
@@ -339,6 +362,12 @@ def train(
             stored["iterations"] = config.iterations
             atomic_write_text(run_dir / "config.yaml", yaml.safe_dump(stored, sort_keys=False))
     state = load_checkpoint(run_dir) if resume else None
+    if resume and state is None:
+        warnings.warn(
+            f"'{run_dir}' has no checkpoint (its training stopped before the first one was "
+            "written): training it over from iteration 1",
+            stacklevel=2,
+        )
     try:
         family, learner, sampler = build(config)
     except BaseException:
@@ -406,8 +435,9 @@ def train(
             _remove_failed_run(run_dir, created)  # nothing finished: leave no husk behind
         if isinstance(exc, KeyboardInterrupt):
             if finished:
+                done = last_done["iteration"] + 1  # counted from 1, as the progress lines count
                 print(
-                    f"interrupted: saved a checkpoint after iteration {last_done['iteration']} "
+                    f"interrupted: saved a checkpoint after iteration {done}/{config.iterations} "
                     f"in {run_dir}; resume with --resume {run_dir}",
                     file=sys.stderr,
                 )
@@ -491,11 +521,38 @@ def _truncate_metrics(path: Path, keep_iterations: int) -> None:
     atomic_write_text(path, "".join(kept))
 
 
+def train_options(run_dir: str | os.PathLike) -> dict[str, Any]:
+    """What :data:`TRAIN_OPTIONS` of ``run_dir`` records (``{}`` when absent or unreadable)."""
+    try:
+        data = json.loads((Path(run_dir) / TRAIN_OPTIONS).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def _run_dir_error(run_dir: Path) -> UserError:
+    """The error for a path that is not a run directory, saying what to pass instead."""
+    if run_dir.is_file() or run_dir.parent.name == "checkpoints":
+        where = run_dir.parent.parent if run_dir.parent.name == "checkpoints" else run_dir.parent
+        return UserError(
+            f"'{run_dir}' is a file, not a run directory: pass the run directory (the folder "
+            f"holding config.yaml and checkpoints/), e.g. '{where}'"
+        )
+    return UserError(f"'{run_dir}' is not a run directory (no config.yaml); train one first")
+
+
 def load_run(run_dir: str | os.PathLike):
     """(config, family, learner) of a run directory, with the newest checkpoint loaded."""
+    return load_run_state(run_dir)[:3]
+
+
+def load_run_state(run_dir: str | os.PathLike):
+    """(config, family, learner, finished): :func:`load_run` and the number of iterations its
+    checkpoint has finished. A run whose training stopped before ``config.iterations`` gives an
+    :class:`IncompleteRunWarning` (one line, saying how far it got)."""
     run_dir = Path(run_dir)
     if not (run_dir / "config.yaml").is_file():
-        raise UserError(f"'{run_dir}' is not a run directory (no config.yaml); train one first")
+        raise _run_dir_error(run_dir)
     config = from_dict(TrainConfig, load_yaml(run_dir / "config.yaml"))
     state = load_checkpoint(run_dir)
     if state is None:
@@ -514,7 +571,23 @@ def load_run(run_dir: str | os.PathLike):
         ) from exc
     sampler.close()
     learner.load_state_dict(state["learner"])
-    return config, family, learner
+    finished = int(state["iteration"]) + 1
+    warn_if_incomplete(run_dir, finished, config.iterations)
+    return config, family, learner, finished
+
+
+def warn_if_incomplete(run: Any, finished: int | None, planned: int | None) -> None:
+    """Warn (:class:`IncompleteRunWarning`) when ``finished`` < ``planned`` iterations."""
+    if finished is None or planned is None or finished >= planned:
+        return
+    warnings.warn(
+        IncompleteRunWarning(
+            f"the meta-policy of run '{run}' was trained for {finished} of its {planned} planned "
+            f"iterations (training stopped early); continue it with `safemeta train --resume "
+            f"{run}`"
+        ),
+        stacklevel=3,
+    )
 
 
 def run_meta_test(
