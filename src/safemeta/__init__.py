@@ -15,11 +15,23 @@ Layers (imports point down this list only):
 
 __version__ = "0.1.0"
 
-__all__ = ["AdaptedPolicy", "MetaPolicy", "Policy", "__version__", "evaluate", "load"]
+__all__ = [
+    "AdaptedPolicy",
+    "MetaPolicy",
+    "Policy",
+    "__version__",
+    "evaluate",
+    "load",
+    "test",
+    "train",
+]
 
-# Deployment (``safemeta.load(run_dir)``, ``safemeta.Policy.load(path)``): imported on first use,
-# so that ``import safemeta`` stays cheap and works without torch.
+# Deployment (``safemeta.load(run_dir)``, ``safemeta.Policy.load(path)``) and the Python face of
+# training (``safemeta.train(config, out=...)`` -> MetaPolicy, ``safemeta.test(run)`` -> dict):
+# imported on first use, so that ``import safemeta`` stays cheap and works without torch.
 _LAZY = {
+    "train": "safemeta.deploy.api",
+    "test": "safemeta.deploy.api",
     "load": "safemeta.deploy",
     "Policy": "safemeta.deploy",
     "MetaPolicy": "safemeta.deploy",

@@ -80,8 +80,14 @@ def _tuples(value: Any) -> Any:
 def task_of(family, fields: Mapping[str, Any], *, class_name: str | None = None):
     """A task of ``family`` from a mapping of its fields (lists become tuples).
 
+    For a bring-your-own family (tasks ``ByoTask(task_id, params)``) the parameters may be given
+    flat (``{cx: 0.5, radius: 0.3}``) or as ``{params: {...}}``; they must have the keys (or
+    fields) of the family's own tasks' ``params``, with values of the same kinds. A numeric
+    value outside the range the family draws (over 64 draws of each split) is warned about.
+
     Raises:
-        UserError: a field the family's tasks do not have, or a different task class.
+        UserError: a field the family's tasks do not have, a missing or mistyped parameter, or a
+            different task class.
     """
     template = family.sample(family.splits[0], 1, 0)[0]
     cls = type(template)
@@ -91,6 +97,14 @@ def task_of(family, fields: Mapping[str, Any], *, class_name: str | None = None)
         )
     if not dataclasses.is_dataclass(template):
         raise UserError(f"family '{family.name}' has tasks that cannot be written as fields")
+    from safemeta.tasks.byo import ByoTask
+
+    byo = isinstance(template, ByoTask)
+    if byo and not set(fields) <= {"task_id", "params"}:  # flat parameters
+        fields = {
+            "task_id": fields.get("task_id", "custom"),
+            "params": {k: v for k, v in fields.items() if k != "task_id"},
+        }
     names = [f.name for f in dataclasses.fields(template)]
     unknown = sorted(set(fields) - set(names))
     if unknown:
@@ -99,11 +113,106 @@ def task_of(family, fields: Mapping[str, Any], *, class_name: str | None = None)
             f"{', '.join(names)}"
         )
     values = {k: _tuples(v) for k, v in fields.items()}
+    if byo and "params" in fields:
+        values["params"] = _params_like(family, template.params, fields["params"])
     values.setdefault("task_id", "custom")
     try:
-        return dataclasses.replace(template, **values)
+        task = dataclasses.replace(template, **values)
     except (TypeError, ValueError) as exc:
         raise UserError(f"the task fields {dict(fields)} are invalid: {exc}") from exc
+    _warn_outside_draws(family, task, byo)
+    return task
+
+
+def _kind(value: Any) -> str:
+    if isinstance(value, bool):
+        return "a boolean"
+    if isinstance(value, (int, float, np.integer, np.floating)):
+        return "a number"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return "a list"
+    if isinstance(value, Mapping):
+        return "a mapping"
+    return type(value).__name__
+
+
+def _params_like(family, template: Any, given: Any) -> Any:
+    """``given`` (a task file's parameters) checked against a drawn task's ``params``."""
+    where = f"the tasks of family '{family.name}'"
+    if dataclasses.is_dataclass(template) and isinstance(given, Mapping):
+        have = {f.name: getattr(template, f.name) for f in dataclasses.fields(template)}
+    elif isinstance(template, Mapping) and isinstance(given, Mapping):
+        have = dict(template)
+    else:
+        if _kind(template) != _kind(given):
+            raise UserError(
+                f"task parameters {given!r}: {where} have parameters of the form {template!r}"
+            )
+        return _tuples(given) if isinstance(given, list) else given
+    unknown = sorted(set(given) - set(have))
+    missing = sorted(set(have) - set(given))
+    if unknown or missing:
+        parts = [f"unknown {unknown}"] if unknown else []
+        parts += [f"missing {missing}"] if missing else []
+        raise UserError(
+            f"task parameter(s) {'; '.join(parts)}: {where} have parameters "
+            f"{', '.join(sorted(have))} (give them flat, e.g. {sorted(have)[0]}: ..., or under "
+            "params:)"
+        )
+    for key, value in given.items():
+        if _kind(value) != _kind(have[key]):
+            raise UserError(
+                f"task parameter {key} = {value!r} is {_kind(value)}; in {where} it is "
+                f"{_kind(have[key])} (e.g. {have[key]!r})"
+            )
+    values = {k: _tuples(v) for k, v in given.items()}
+    if dataclasses.is_dataclass(template):
+        return dataclasses.replace(template, **values)
+    return values
+
+
+def _numbers(task: Any, byo: bool) -> dict[str, float]:
+    """The scalar numeric fields of a task (of its ``params`` for a bring-your-own task)."""
+    obj = task.params if byo else task
+    if dataclasses.is_dataclass(obj):
+        items = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
+    elif isinstance(obj, Mapping):
+        items = dict(obj)
+    else:
+        return {}
+    return {
+        str(k): float(v)
+        for k, v in items.items()
+        if k != "task_id" and _kind(v) == "a number" and np.isfinite(float(v))
+    }
+
+
+def _warn_outside_draws(family, task: Any, byo: bool, draws: int = 64) -> None:
+    """Warn (one line) about each numeric field of ``task`` outside what ``family`` draws."""
+    import warnings
+
+    given = _numbers(task, byo)
+    if not given:
+        return
+    seen: dict[str, list[float]] = {}
+    for split in family.splits:
+        for drawn in family.sample(split, draws, 0):
+            for key, value in _numbers(drawn, byo).items():
+                seen.setdefault(key, []).append(value)
+    outside = []
+    for key, value in given.items():
+        values = seen.get(key)
+        if values and not min(values) <= value <= max(values):
+            outside.append(f"{key} = {value:g} (drawn: {min(values):g} to {max(values):g})")
+    if outside:
+        warnings.warn(
+            f"task {', '.join(outside)} lies outside what family '{family.name}' draws "
+            f"({draws} draws of each split {', '.join(family.splits)}); check the task file "
+            "(the policy is used on it as given)",
+            stacklevel=3,
+        )
 
 
 def _resolve(policy, family, test_seed, task_or_env, split, cost):
@@ -122,8 +231,15 @@ def _resolve(policy, family, test_seed, task_or_env, split, cost):
         if task_or_env < 0:
             raise UserError(f"a task index must be >= 0, got {task_or_env}")
         return family, family.sample(split, int(task_or_env) + 1, test_seed)[int(task_or_env)]
-    if isinstance(task_or_env, TaskSpec):
+    template = family.sample(family.splits[0], 1, 0)[0]
+    if type(task_or_env) is type(template):  # a task of the family, whatever its class
         return family, task_or_env
+    is_env = callable(getattr(task_or_env, "step", None)) or callable(task_or_env)
+    if isinstance(task_or_env, TaskSpec) or (dataclasses.is_dataclass(task_or_env) and not is_env):
+        raise UserError(
+            f"the task is a {type(task_or_env).__name__}, but family '{family.name}' has "
+            f"{type(template).__name__} tasks"
+        )
     from safemeta.deploy.meta import env_family
 
     meta = policy.metadata

@@ -1,9 +1,12 @@
 """``safemeta adapt`` and ``safemeta evaluate``: from a trained run to a deployed policy.
 
 - ``safemeta adapt --run DIR (--task-index I [--split test] | --task-file FILE) [--steps K]
-  [--episodes E] [--seed S] [--out FILE]``: adapts the run's meta-policy to one task
-  (:meth:`safemeta.deploy.MetaPolicy.adapt`), writes the adapted policy to ``FILE`` (default
-  ``DIR/adapted/<split>-<I>.pt``) and the per-step metrics to ``FILE`` with the suffix ``.json``.
+  [--episodes E] [--seed S] [--out FILE] [--allow-uncertified]``: adapts the run's meta-policy to
+  one task (:meth:`safemeta.deploy.MetaPolicy.adapt`), writes the adapted policy to ``FILE``
+  (default ``DIR/adapted/<split>-<I>.pt``) and the per-step metrics to ``FILE`` with the suffix
+  ``.json``. When no step's certificate accepted a policy it writes nothing and exits 4 with one
+  line (the task, each step's measured cost with its interval), unless ``--allow-uncertified``
+  (then it writes π_0, the last certified policy there is, marked ``certified: false``).
 - ``safemeta evaluate --policy FILE (--run DIR --task-index I | --task-file FILE) [--episodes N]
   [--deterministic] [--video FILE.mp4] [--picture FILE.png] [--json FILE]``: prints the reward
   and every cost with confidence intervals against the thresholds
@@ -15,7 +18,11 @@ A task file is YAML (or JSON): either the fields of a task of the run's family (
 families, a run's ``meta_test.json`` its tasks), or your own environment:
 ``{env_factory: "my_pkg.my_mod:make_env", cost: info}`` (``cost``: ``info`` for
 ``info["cost"]``, ``step`` for a 6-tuple ``step``, a list of ``info`` keys, or ``cost_fn:
-"pkg.mod:function"``; optional ``horizon``, ``kwargs`` for the factory).
+"pkg.mod:function"``; optional ``horizon``, ``kwargs`` for the factory). For a bring-your-own
+family (tasks ``ByoTask(task_id, params)``) the task's parameters may be given flat
+(``{cx: 0.5, radius: 0.3}``) or under ``params:``; either way they are checked against the
+family's own tasks (same keys, same kinds of values) and a value outside the range the family
+draws is warned about.
 """
 
 from __future__ import annotations
@@ -70,6 +77,12 @@ def add_commands(sub, *, positive_int, nonneg_int) -> None:
         default=None,
         metavar="FILE",
         help="adapted policy file (default: DIR/adapted/<task>.pt); metrics go to FILE.json",
+    )
+    p.add_argument(
+        "--allow-uncertified",
+        action="store_true",
+        help="write the policy even when no adaptation step's certificate accepted one (it is "
+        "then π_0, marked certified: false); without it such an adapt exits 4 and writes nothing",
     )
     _family_module_arg(p)
     p.set_defaults(func=cmd_adapt)
@@ -182,10 +195,14 @@ def _run_errors(func):
     return wrap(func)
 
 
+EXIT_UNCERTIFIED = 4
+
+
 @_run_errors
 def cmd_adapt(args: argparse.Namespace) -> int:
     import safemeta
     from safemeta._io import atomic_write_json
+    from safemeta.deploy.meta import UncertifiedPolicyError
 
     _import_family_module(args)
     meta = safemeta.load(args.run)
@@ -200,19 +217,28 @@ def cmd_adapt(args: argparse.Namespace) -> int:
         print(
             f"step {entry['step']}: reward {entry['reward']:.3f}  costs "
             f"{[round(c, 3) for c in entry['costs']]}  {entry.get('certification', '')}",
-            file=sys.stderr,
             flush=True,
         )
 
-    policy = meta.adapt(
-        target,
-        steps=args.steps,
-        episodes=args.episodes,
-        seed=args.seed,
-        split=args.split,
-        progress=progress,
-        **extra,
-    )
+    try:
+        policy = meta.adapt(
+            target,
+            steps=args.steps,
+            episodes=args.episodes,
+            seed=args.seed,
+            split=args.split,
+            progress=progress,
+            require_certified=not args.allow_uncertified,
+            **extra,
+        )
+    except UncertifiedPolicyError as exc:
+        text = " ".join(str(exc).split())
+        print(
+            f"safemeta: uncertified: {text}; nothing written: pass --allow-uncertified to write "
+            "it anyway",
+            file=sys.stderr,
+        )
+        return EXIT_UNCERTIFIED
     out = Path(args.out) if args.out else Path(args.run) / "adapted" / f"{name}.pt"
     policy.save(out)
     metrics = out.with_suffix(".json")
@@ -224,6 +250,10 @@ def cmd_adapt(args: argparse.Namespace) -> int:
             "policy": str(out),
             "thresholds": meta.thresholds.tolist(),
             "cost_names": list(meta.cost_names),
+            "certified": policy.certified,
+            "certificate": policy.metadata.get("certificate"),
+            "meta_iteration": policy.metadata.get("meta_iteration"),
+            "planned_iterations": policy.metadata.get("planned_iterations"),
             "steps": policy.diagnostics,
         },
     )
@@ -242,6 +272,11 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if not 0.0 < args.confidence < 1.0:
         raise UserError(f"--confidence must be in (0, 1), got {args.confidence}")
     policy = Policy.load(args.policy)
+    from safemeta.experiments.run import warn_if_incomplete
+
+    meta = policy.metadata
+    warn_if_incomplete(meta.get("run_dir", args.policy), meta.get("meta_iteration"),
+                       meta.get("planned_iterations"))  # fmt: skip
     family, _ = family_of(policy, args.run)
     extra: dict[str, Any] = {}
     if args.task_file is not None:
@@ -249,6 +284,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         extra.pop("horizon", None)
     else:
         target = args.task_index
+        saved = policy.metadata.get("task")
+        if target is None and not (isinstance(saved, Mapping) and "fields" in saved):
+            raise UserError(
+                f"name the task to evaluate '{args.policy}' on: --task-index I (task I of "
+                "--split) or --task-file FILE (a task of the family, or your environment); "
+                "this policy records no task of its family (e.g. it was adapted to an environment)"
+            )
     result = evaluate(
         policy,
         target,

@@ -228,7 +228,7 @@ def load_checkpoint(run_dir: Path) -> dict[str, Any] | None:
             state = torch.load(path, map_location="cpu", weights_only=True)
             _check_checkpoint(state)
         except Exception as exc:  # noqa: BLE001 - any unreadable file is skipped
-            reason = " ".join(str(exc).split())[:200]
+            reason = " ".join(str(exc).split()).split(". ")[0][:160]  # its first sentence
             skipped.append(f"{path.name} is unreadable or incomplete ({type(exc).__name__}: "
                            f"{reason})")  # fmt: skip
             continue
