@@ -10,12 +10,12 @@ import json
 import os
 import subprocess
 import sys
-import tomllib
 from pathlib import Path
 
 import gymnasium
 import numpy as np
 import pytest
+import tomllib
 import torch
 
 import safemeta
