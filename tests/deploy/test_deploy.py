@@ -295,8 +295,9 @@ def test_video_of_a_mujoco_episode(tmp_path):
 
 def test_cli_adapt_then_evaluate(run, tmp_path, capsys):
     out = tmp_path / "a.pt"
+    # the tiny run's steps need not be certified: --allow-uncertified (exit 4 without it)
     assert main(["adapt", "--run", str(run), "--task-index", "1", "--steps", "1", "--episodes",
-                 "4", "--out", str(out)]) == 0  # fmt: skip
+                 "4", "--out", str(out), "--allow-uncertified"]) == 0  # fmt: skip
     metrics = json.loads(out.with_suffix(".json").read_text())
     assert [s["step"] for s in metrics["steps"]] == [0, 1] and metrics["thresholds"] == [10.0]
     assert "certification" in capsys.readouterr().out
@@ -309,7 +310,10 @@ def test_cli_adapt_then_evaluate(run, tmp_path, capsys):
     task = tmp_path / "task.yaml"
     task.write_text("radius: 1.3\nwall_offset: 0.9\n")
     assert main(["adapt", "--run", str(run), "--task-file", str(task), "--steps", "0",
-                 "--out", str(tmp_path / "b.pt")]) == 0  # fmt: skip
+                 "--out", str(tmp_path / "b.pt")]) == 4  # fmt: skip
+    assert "no certified policy" in capsys.readouterr().err and not (tmp_path / "b.pt").exists()
+    assert main(["adapt", "--run", str(run), "--task-file", str(task), "--steps", "0",
+                 "--out", str(tmp_path / "b.pt"), "--allow-uncertified"]) == 0  # fmt: skip
     assert main(["evaluate", "--policy", str(tmp_path / "b.pt"), "--episodes", "3"]) == 0
     task.write_text("radius: 1.3\nbogus: 1\n")
     assert main(["adapt", "--run", str(run), "--task-file", str(task)]) == 2
@@ -332,7 +336,7 @@ def test_cli_adapt_to_an_env_factory_in_a_task_file(run, tmp_path, monkeypatch, 
     task.write_text("env_factory: 'my_arena_mod:make'\nkwargs: {radius: 1.2}\ncost: info\n")
     out = tmp_path / "e.pt"
     assert main(["adapt", "--run", str(run), "--task-file", str(task), "--steps", "1",
-                 "--episodes", "3", "--out", str(out)]) == 0  # fmt: skip
+                 "--episodes", "3", "--out", str(out), "--allow-uncertified"]) == 0  # fmt: skip
     assert main(["evaluate", "--policy", str(out), "--task-file", str(task), "--episodes",
                  "3"]) == 0  # fmt: skip
     assert "your-env" in capsys.readouterr().out

@@ -147,7 +147,7 @@ def test_resume_truncates_metrics_written_after_the_last_checkpoint(tmp_path, ti
 
 
 # --- checkpoints ------------------------------------------------------------------------------
-def test_corrupted_latest_checkpoint_is_skipped_with_a_warning(tmp_path, tiny):
+def test_corrupted_latest_checkpoint_is_skipped_with_a_warning(tmp_path, tiny, capsys):
     cfg, reference, _ = tiny
     run = tmp_path / "run"
     assert main(["train", "--config", str(cfg), "--out", str(run), "--no-test"]) == 0
@@ -155,11 +155,12 @@ def test_corrupted_latest_checkpoint_is_skipped_with_a_warning(tmp_path, tiny):
     data = bytearray(latest.read_bytes())
     data[len(data) // 2 : len(data) // 2 + 64] = os.urandom(64)  # flipped bytes mid-file
     latest.write_bytes(bytes(data[: len(data) - 100]))  # and a truncated tail
-    with pytest.warns(UserWarning, match=r"ckpt-000005\.pt is unreadable"):
+    with pytest.warns(UserWarning, match=r"ckpt-000005\.pt is unreadable.*earlier ckpt-000003"):
         state = load_checkpoint(run)
     assert state["iteration"] == 3
-    with pytest.warns(UserWarning, match=r"ckpt-000005\.pt"):
-        assert main(["train", "--resume", str(run), "--no-test"]) == 0
+    assert main(["train", "--resume", str(run), "--no-test"]) == 0
+    said = [x for x in capsys.readouterr().err.splitlines() if "ckpt-000005.pt" in x]
+    assert len(said) == 1 and said[0].startswith("safemeta: warning: checkpoint ckpt-000005.pt")
     assert strip(run) == reference  # iterations 4 and 5 ran again, identically
 
 
@@ -195,8 +196,8 @@ def test_malicious_checkpoint_is_refused_never_executed(tmp_path, tiny):
     assert state["iteration"] == 5
     messages = " ".join(str(w.message) for w in record)
     assert "ckpt-000009.pt" in messages and "ckpt-000008.pt" in messages
-    with pytest.warns(UserWarning):
-        assert main(["train", "--resume", str(run), "--no-test"]) == 0
+    assert len(record) == 1  # one warning names both skipped files and the one used
+    assert main(["train", "--resume", str(run), "--no-test"]) == 0
     assert not pwned.exists()
     assert strip(run) == reference
 
@@ -208,12 +209,11 @@ def test_no_readable_checkpoint_refuses_to_restart_silently(tmp_path, tiny, caps
     (run / "config.yaml").write_bytes((full / "config.yaml").read_bytes())
     (run / "metrics.jsonl").write_bytes((full / "metrics.jsonl").read_bytes())
     (run / "checkpoints" / "ckpt-000005.pt").write_bytes(b"not a checkpoint")
-    with pytest.warns(UserWarning):
-        with pytest.raises(UserError, match="none of the 1 checkpoints"):
-            load_checkpoint(run)
-    with pytest.warns(UserWarning):
-        assert main(["train", "--resume", str(run), "--no-test"]) == 2
-    assert "none of the 1 checkpoints" in capsys.readouterr().err
+    with pytest.raises(UserError, match="its only checkpoint is unreadable.*no earlier"):
+        load_checkpoint(run)
+    assert main(["train", "--resume", str(run), "--no-test"]) == 2
+    err = capsys.readouterr().err
+    assert "its only checkpoint is unreadable" in err and len(err.strip().splitlines()) == 1
     assert (run / "metrics.jsonl").read_bytes() == (full / "metrics.jsonl").read_bytes()
 
 

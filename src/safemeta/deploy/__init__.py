@@ -10,7 +10,11 @@ Typical use (see the tutorial "Deploy a meta-policy on your task")::
     policy = safemeta.Policy.load("adapted.pt")                    # anywhere, no config needed
     action = policy.predict(obs, deterministic=True)
 
-- :func:`load` → :class:`MetaPolicy`; :meth:`MetaPolicy.adapt` → :class:`AdaptedPolicy`;
+- :func:`train` (meta-train as ``safemeta train`` does) → :class:`MetaPolicy`; :func:`test`
+  (meta-test as ``safemeta test`` does) → the ``meta_test.json`` dict;
+- :func:`load` → :class:`MetaPolicy`; :meth:`MetaPolicy.adapt` → :class:`AdaptedPolicy`, the
+  last policy a step's certificate accepted (π_0 with an :class:`UncertifiedPolicyWarning` when
+  none was; :class:`UncertifiedPolicyError` with ``require_certified=True``);
 - :class:`Policy`: ``predict``, ``save`` / ``load`` (self-describing, ``weights_only``),
   ``export`` (TorchScript or ONNX);
 - :func:`evaluate`: reward and every cost with confidence intervals against the thresholds,
@@ -20,8 +24,16 @@ Typical use (see the tutorial "Deploy a meta-policy on your task")::
 Needs the ``torch`` extra.
 """
 
+from safemeta.deploy.api import test, train
 from safemeta.deploy.evaluate import evaluate, format_evaluation
-from safemeta.deploy.meta import AdaptedPolicy, MetaPolicy, env_family, load
+from safemeta.deploy.meta import (
+    AdaptedPolicy,
+    MetaPolicy,
+    UncertifiedPolicyError,
+    UncertifiedPolicyWarning,
+    env_family,
+    load,
+)
 from safemeta.deploy.policy import POLICY_FORMAT, Policy
 
 __all__ = [
@@ -29,8 +41,12 @@ __all__ = [
     "AdaptedPolicy",
     "MetaPolicy",
     "Policy",
+    "UncertifiedPolicyError",
+    "UncertifiedPolicyWarning",
     "env_family",
     "evaluate",
     "format_evaluation",
     "load",
+    "test",
+    "train",
 ]

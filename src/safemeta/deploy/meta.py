@@ -126,6 +126,16 @@ class AdaptedPolicy(Policy):
                 f"{s['step']:>4}  {s['reward']:>9.3f}  {ratio:>24}  "
                 f"{s.get('certification', '-')}{pred_s}"
             )
+        cert = self.metadata.get("certificate")
+        if isinstance(cert, dict) and cert.get("certified"):
+            bound = ", ".join(f"{b:.3g}" for b in cert.get("bound") or [])
+            lines.append(
+                f"policy: π_{cert.get('policy_step')}, certified by the {cert.get('kind')} "
+                f"certificate (cost bound {bound})"
+            )
+        elif isinstance(cert, dict):
+            handed = cert.get("policy") or "π_0"
+            lines.append(f"policy: {handed}, NOT certified: {cert.get('reason')}")
         return "\n".join(lines)
 
 
@@ -323,6 +333,13 @@ class MetaPolicy:
                 f"the task is a {type(task_or_env).__name__}, but the run's family "
                 f"'{self.family.name}' has {type(template).__name__} tasks: pass one of those "
                 "(e.g. from family.sample_test), a task index, or a Gymnasium env with costs"
+            )
+        if not is_env:
+            raise UserError(
+                f"adapt() takes a task of the run's family '{self.family.name}' (a "
+                f"{type(template).__name__}, e.g. meta.task(0) or family.sample_test(1, seed)[0]), "
+                f"a task index, or a Gymnasium env / env factory with costs; got "
+                f"{type(task_or_env).__name__}"
             )
         family = env_family(
             task_or_env,
