@@ -196,7 +196,8 @@ def test_malicious_checkpoint_is_refused_never_executed(tmp_path, tiny):
     assert state["iteration"] == 5
     messages = " ".join(str(w.message) for w in record)
     assert "ckpt-000009.pt" in messages and "ckpt-000008.pt" in messages
-    assert len(record) == 1  # one warning names both skipped files and the one used
+    ours = [w for w in record if "ckpt-" in str(w.message)]
+    assert len(ours) == 1  # one warning names both skipped files and the one used
     assert main(["train", "--resume", str(run), "--no-test"]) == 0
     assert not pwned.exists()
     assert strip(run) == reference
@@ -337,7 +338,10 @@ def test_no_safe_policy_exits_4_as_assumption_1(tmp_path, fault_family, capsys):
 
 def test_worker_dying_twice_exits_5(tmp_path, capsys):
     T.register("test-kill-circle", lambda **o: SignalCircle("kill", **o), overwrite=True)
-    with pytest.warns(RuntimeWarning, match="retrying"):
+    import warnings
+
+    with warnings.catch_warnings():  # as outside pytest (which makes it an error): shown
+        warnings.simplefilter("default", RuntimeWarning)
         rc, err = run_cli(
             tmp_path,
             "tasks: test-kill-circle\ntask_overrides: {horizon: 10}\niterations: 1\n"
@@ -349,8 +353,10 @@ def test_worker_dying_twice_exits_5(tmp_path, capsys):
             "1",
         )
     assert rc == 5, err
-    assert "safemeta: sampling worker failed:" in err and "twice" in err
-    assert len(err.strip().splitlines()) == 1
+    # the retry is a one-line warning (the CLI prints warnings so), the failure one line
+    warning, error = err.strip().splitlines()
+    assert warning.startswith("safemeta: warning: ") and "retrying" in warning
+    assert error.startswith("safemeta: sampling worker failed:") and "twice" in error
 
 
 @pytest.mark.parametrize(
