@@ -530,7 +530,7 @@ class MetaPolicy:
                 f"{source['split']}-{source['index']}" if source["kind"] == "index" else
                 getattr(task, "task_id", "the task")
             )  # fmt: skip
-            message = uncertified_message(policy, f"task {name}")
+            message = uncertified_message(policy, f"task {name}", would=require_certified)
             if require_certified:
                 raise UncertifiedPolicyError(message, policy)
             warnings.warn(UncertifiedPolicyWarning(message), stacklevel=2)
@@ -581,7 +581,7 @@ def _step_certificate(info: Any) -> dict[str, Any] | None:
     }
 
 
-def uncertified_message(policy, what: str) -> str:
+def uncertified_message(policy, what: str, *, would: bool = False) -> str:
     """One line: why ``policy`` (an uncertified :class:`AdaptedPolicy`) is not certified, each
     step's measured cost with its interval, and what it is."""
     cert = policy.metadata.get("certificate", {})
@@ -602,7 +602,7 @@ def uncertified_message(policy, what: str) -> str:
     return (
         f"{what}: no certified policy ({cert.get('reason', 'nothing was certified')}); measured "
         f"costs ({level} intervals over {steps[0]['episodes'] if steps else '?'} episodes) "
-        f"{'; '.join(parts)}; the policy returned is {handed}"
+        f"{'; '.join(parts)}; the policy {'it would return' if would else 'returned'} is {handed}"
     )
 
 
