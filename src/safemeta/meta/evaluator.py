@@ -7,14 +7,28 @@ of ``explore_episodes`` episodes (the few-shot batch) and adapts π_k to π_{k+1
 alone with the algorithm's rule. The evaluation episodes measure, they never adapt: the learner
 sees only its few-shot batches, as in deployment (and nothing is fed back into it: its
 calibrated margin, if any, stays the one fitted on meta-training data). All test tasks run at
-once through the shared sampler.
+once through the shared sampler: one call per step is one vectorised batch of K·E copies.
+
+Verdicts (:func:`cost_intervals`, :func:`verdicts`): every task-step's cost gets an interval for
+its expected discounted cost J_{c_i}(π_k) (Student t over its evaluation episodes, or exact where
+``exact_costs`` evaluates the policy without sampling), and the task-step is *violating* when
+the interval of some constraint lies above d_i, *safe* when every interval lies at or below
+d_i, *undecided* otherwise. With ``decide=True`` the evaluator draws further rounds of
+``eval_episodes`` episodes of π_k on the undecided tasks (all of them in one batch, call seeds
+``int_seed(seed, "decide", k, round)``, so that the default evaluation and few-shot draws, hence
+the adaptation path, are those of ``decide=False``) until every task is decided or has
+``max_episodes`` episodes. Each look at the data uses level 1 − α/R (α = 1 − confidence, R the
+number of rounds the cap allows; Bonferroni over the looks), so a wrong verdict (an interval
+that misses the truth on the wrong side of d) has probability at most α per task-step and
+constraint however many rounds run, provided the t interval is valid (near-normal episode means).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -35,6 +49,89 @@ def _subset(batch, episodes: int):
         else:
             fields[f.name] = v
     return type(batch)(**fields)
+
+
+VERDICTS = ("violating", "safe", "undecided")
+
+
+def cost_intervals(costs, confidence: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
+    """Two-sided ``confidence`` Student-t intervals on the expected cost, per constraint.
+
+    ``costs``: the discounted costs of n iid episodes, ``(n, p)``. Returns ``(lower, upper)``,
+    ``(p,)`` each: mean ∓ t_{(1+c)/2, n−1} · s / √n (s with ddof 1). With n < 2 the interval is
+    (−∞, +∞): one episode decides nothing.
+    """
+    from safemeta.adaptation.certificate import t_quantile
+
+    x = np.asarray(costs, dtype=np.float64)
+    if x.ndim != 2:
+        raise UserError(f"cost_intervals needs costs of shape (episodes, p), got {x.shape}")
+    if not 0.0 < float(confidence) < 1.0:
+        raise UserError(f"the interval's confidence must be in (0, 1), got {confidence}")
+    n = x.shape[0]
+    if n < 2:
+        inf = np.full(x.shape[1], np.inf)
+        return -inf, inf
+    mean = x.mean(axis=0)
+    half = t_quantile(0.5 + 0.5 * float(confidence), n - 1) * x.std(axis=0, ddof=1) / math.sqrt(n)
+    return mean - half, mean + half
+
+
+def verdicts(lower, upper, thresholds) -> list[str]:
+    """Per task: ``violating`` (some constraint's interval lies above its d: lower > d),
+    ``safe`` (every interval at or below its d: upper ≤ d) or ``undecided``.
+
+    ``lower``, ``upper``: ``(K, p)``; ``thresholds``: d, ``(p,)``.
+    """
+    lo, hi = np.atleast_2d(lower), np.atleast_2d(upper)
+    d = np.asarray(thresholds, dtype=np.float64)
+    out = []
+    for lo_i, hi_i in zip(lo, hi):
+        if np.any(lo_i > d):
+            out.append("violating")
+        elif np.all(hi_i <= d):
+            out.append("safe")
+        else:
+            out.append("undecided")
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Decision:
+    """How the meta-test turns each task-step's evaluation episodes into a verdict.
+
+    Attributes:
+        decide: draw more rounds of evaluation episodes until every task-step is decided or
+            has ``max_episodes`` (False: one round, the ``eval_episodes``; results as before).
+        max_episodes: the cap on evaluation episodes per task-step (None: ``eval_episodes``,
+            i.e. one round).
+        confidence: the interval's level 1 − α (per task-step and constraint, over all rounds).
+        exact_costs: ``exact_costs(task, policy) -> (p,)`` the exact J_c of a policy, for the
+            families with exact returns; the interval is then that point and no round is drawn.
+    """
+
+    decide: bool = False
+    max_episodes: int | None = None
+    confidence: float = 0.95
+    exact_costs: Callable[[Any, Any], Sequence[float]] | None = None
+
+    def rounds(self, eval_episodes: int) -> int:
+        """R: the number of rounds of ``eval_episodes`` the cap allows (1 without ``decide``)."""
+        if not self.decide:
+            return 1
+        cap = eval_episodes if self.max_episodes is None else int(self.max_episodes)
+        return max(1, math.ceil(cap / eval_episodes))
+
+    def validate(self, eval_episodes: int) -> None:
+        if not 0.0 < float(self.confidence) < 1.0:
+            raise UserError(
+                f"the evaluation confidence must be in (0, 1), got {self.confidence}; e.g. 0.95"
+            )
+        if self.max_episodes is not None and int(self.max_episodes) < eval_episodes:
+            raise UserError(
+                f"max_episodes = {self.max_episodes} is below eval_episodes = {eval_episodes}; "
+                "set the cap to at least the first round's episodes"
+            )
 
 
 @dataclasses.dataclass
@@ -163,6 +260,7 @@ def meta_test(
     workers: int | None = None,
     address: str | None = None,
     few_shot_sampler=None,
+    decision: Decision | None = None,
 ) -> dict[str, Any]:
     """Run K adaptation steps on ``tasks`` and measure every π_k. Returns ``meta_test.json``'s dict.
 
@@ -183,11 +281,23 @@ def meta_test(
     ``int_seed(seed, "few-shot")``, closed at the end (the few-shot sampler runs on the
     evaluation sampler's workers: ``sampler.share``). Every back-end gives the same batches for
     the same seed, hence the same result (timings aside).
+
+    Verdicts (``decision``, a :class:`Decision`; default: one round, t intervals at 95%): each
+    step also has ``task_cost_intervals`` (per task and constraint ``[lower, upper]``, None for
+    an infinite end), ``task_verdicts``, ``task_eval_episodes`` and the counts ``verdicts``
+    (``violating`` / ``safe`` / ``undecided``); the result has ``decision`` (the settings, the
+    per-look level and the rounds drawn). With ``decision.decide`` the further rounds run on
+    ``sampler`` with explicit call seeds (its own counter does not move), and a task-step's
+    ``task_rewards`` / ``task_costs`` (and so the step's means, maxima and ``violations``) are
+    the means over all its evaluation episodes; without it every pre-existing key is the same,
+    bit for bit, as before verdicts existed.
     """
     from safemeta.meta.safety_warnings import emit, meta_test_warnings
     from safemeta.rollouts.backends import make_sampler
     from safemeta.seeding import int_seed
 
+    decision = Decision() if decision is None else decision
+    decision.validate(eval_episodes)
     owned = []
     for given, episodes, what in (
         (sampler, eval_episodes, "eval_episodes"),
@@ -230,6 +340,8 @@ def meta_test(
             gae_lambda=gae_lambda,
             critic=critic,
             progress=progress,
+            decision=decision,
+            decide_seed=int_seed(seed, "decide"),
         )
     finally:
         for s in owned:
@@ -256,9 +368,16 @@ def _meta_test(
     gae_lambda,
     critic,
     progress,
+    decision: Decision | None = None,
+    decide_seed: int = 0,
 ) -> dict[str, Any]:
     """The body of :func:`meta_test` on open samplers (a consumer of
     :func:`adaptation_steps`)."""
+    from safemeta.seeding import int_seed
+
+    decision = Decision() if decision is None else decision
+    looks = decision.rounds(eval_episodes)
+    rounds_drawn = 0
     d = np.asarray(family.thresholds, dtype=np.float64)
     out_steps = []
     record = None
@@ -275,6 +394,11 @@ def _meta_test(
     ):
         rewards, costs, k = record.rewards, record.costs, record.step
         adapt_info = record.infos
+        verdict = _decide(
+            record, tasks, sampler, d, decision, eval_episodes, int_seed(decide_seed, k), looks
+        )
+        rounds_drawn += verdict.pop("rounds")
+        rewards, costs = verdict.pop("rewards"), verdict.pop("costs")
         entry = {
             "step": k,
             "reward_mean": float(rewards.mean()),
@@ -285,6 +409,7 @@ def _meta_test(
             "kl": float(record.kls.mean()) if k > 0 else 0.0,
             "task_rewards": rewards.tolist(),
             "task_costs": costs.tolist(),
+            **verdict,
         }
         if adapt_info:
             certs = [getattr(i, "certification", None) for i in adapt_info]
@@ -316,8 +441,90 @@ def _meta_test(
         "evaluation": "separate",  # the evaluation episodes are never the few-shot batch
         "sampling_seconds": sampling_seconds,
         "adaptation_seconds": adapt_seconds,
+        "decision": {
+            "decide": bool(decision.decide),
+            "interval": "exact" if decision.exact_costs is not None else "t",
+            "confidence": float(decision.confidence),
+            "max_episodes": int(decision.max_episodes or eval_episodes)
+            if decision.decide
+            else eval_episodes,
+            "looks": looks,
+            "per_look_confidence": 1.0 - (1.0 - float(decision.confidence)) / looks,
+            "extra_rounds": rounds_drawn,
+        },
     }
     margin = getattr(learner, "margin", None)
     if callable(margin):  # the learner's safety margin m (p,) during the meta-test
         out["margin"] = [float(x) if np.isfinite(x) else None for x in margin()]
     return out
+
+
+def _episode_values(batch) -> tuple[np.ndarray, np.ndarray]:
+    g = getattr(batch, "gamma", None)
+    return (
+        batch.episode_rewards(g).double().numpy(),
+        batch.episode_costs(g).double().numpy().reshape(batch.rewards.shape[1], -1),
+    )
+
+
+def _decide(record, tasks, sampler, d, decision, eval_episodes, seed, looks) -> dict[str, Any]:
+    """The verdict of every task at step k (see :class:`Decision`), drawing further rounds on
+    ``sampler`` while some task is undecided and below the cap. Returns the step's verdict
+    fields plus ``rewards`` / ``costs`` (the record's, with the means over all episodes in place
+    for the tasks that got more) and ``rounds``."""
+    from safemeta.seeding import int_seed
+
+    level = 1.0 - (1.0 - float(decision.confidence)) / looks
+    values = [_episode_values(b) for b in record.batches]
+    rew = [v[0] for v in values]
+    cst = [v[1] for v in values]
+    K, p = len(tasks), d.shape[0]
+    cap = int(decision.max_episodes or eval_episodes) if decision.decide else 0
+    lower, upper = np.empty((K, p)), np.empty((K, p))
+
+    def bounds(i):
+        if decision.exact_costs is not None:
+            exact = np.asarray(decision.exact_costs(tasks[i], record.policies[i]), np.float64)
+            lower[i] = upper[i] = exact.reshape(p)
+        else:
+            lower[i], upper[i] = cost_intervals(cst[i], level)
+
+    for i in range(K):
+        bounds(i)
+    verdict = verdicts(lower, upper, d)
+    rounds = 0
+    while decision.decide and decision.exact_costs is None:
+        todo = [i for i in range(K) if verdict[i] == "undecided" and cst[i].shape[0] < cap]
+        if not todo:
+            break
+        batches = sampler.sample(
+            [tasks[i] for i in todo],
+            [record.policies[i] for i in todo],
+            seed=int_seed(seed, "round", rounds),
+        )
+        rounds += 1
+        for i, b in zip(todo, batches):
+            take = min(eval_episodes, cap - cst[i].shape[0])
+            r, c = _episode_values(_subset(b, take))
+            rew[i], cst[i] = np.concatenate([rew[i], r]), np.concatenate([cst[i], c])
+            bounds(i)
+            verdict[i] = verdicts(lower[i : i + 1], upper[i : i + 1], d)[0]
+
+    def finite(x):
+        return float(x) if np.isfinite(x) else None
+
+    rewards, costs = record.rewards.copy(), record.costs.copy()
+    for i in range(K):
+        if cst[i].shape[0] > record.batches[i].rewards.shape[1]:
+            rewards[i], costs[i] = float(rew[i].mean()), cst[i].mean(axis=0)
+    return {
+        "task_cost_intervals": [
+            [[finite(lower[i, j]), finite(upper[i, j])] for j in range(p)] for i in range(K)
+        ],
+        "task_verdicts": verdict,
+        "task_eval_episodes": [int(c.shape[0]) for c in cst],
+        "verdicts": {v: verdict.count(v) for v in VERDICTS},
+        "rewards": rewards,
+        "costs": costs,
+        "rounds": rounds,
+    }
