@@ -81,8 +81,9 @@ def test_the_t_interval_is_the_textbook_one():
     assert np.allclose([lo[0], hi[0]], [7 / 3 - half, 7 / 3 + half])
     assert lo[1] == hi[1] == 10.0  # no spread: the point itself
     assert np.all(np.isinf(cost_intervals(x[:1], 0.95)[1]))  # one episode decides nothing
-    assert verdicts([[1.0, 0.0], [0.0, 0.0], [0.0, 0.0]], [[2.0, 0.5], [0.9, 0.5], [1.5, 0.5]],
-                    [0.9, 1.0]) == ["violating", "safe", "undecided"]  # fmt: skip
+    lower = [[1.0, 0.0], [0.0, 0.0], [0.0, 0.0]]
+    upper = [[2.0, 0.5], [0.9, 0.5], [1.5, 0.5]]
+    assert verdicts(lower, upper, [0.9, 1.0]) == ["violating", "safe", "undecided"]
     with pytest.raises(UserError, match="confidence"):
         cost_intervals(x, 1.0)
 
@@ -178,9 +179,8 @@ def test_the_cap_leaves_a_task_at_d_undecided():
 
 def test_an_exact_family_gets_the_exact_verdict_in_one_round():
     problem, fam, tasks = _setup(12)
-    result = _meta_test(
-        fam, tasks, Decision(decide=True, max_episodes=100, exact_costs=lambda t, p: problem.exact(t, p)[1])
-    )  # fmt: skip
+    exact = Decision(decide=True, max_episodes=100, exact_costs=lambda t, p: problem.exact(t, p)[1])
+    result = _meta_test(fam, tasks, exact)
     truth = _truth(problem, fam, tasks, 2)
     d = float(fam.thresholds[0])
     assert result["decision"]["interval"] == "exact" and result["decision"]["extra_rounds"] == 0

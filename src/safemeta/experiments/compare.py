@@ -502,7 +502,7 @@ def rule_meta_test(
     ``via_learner`` and ``options``.
     """
     from safemeta.experiments.run import load_run
-    from safemeta.meta.evaluator import meta_test
+    from safemeta.meta.evaluator import Decision, meta_test
     from safemeta.seeding import int_seed
 
     config, family, learner = load_run(run_dir)
@@ -538,6 +538,9 @@ def rule_meta_test(
         seed=int_seed(tc.seed, "meta-test-sampler"),
         gae_lambda=config.estimation.gae_lambda,
         critic=config.estimation.critic,
+        decision=Decision(
+            decide=tc.decide, max_episodes=tc.max_eval_episodes, confidence=tc.eval_confidence
+        ),
     )
     result["algo"] = rule
     result["via_learner"] = bool(through_learner)

@@ -43,6 +43,24 @@ class TestConfig:
     explore_episodes: int = option(10, "Episodes of π_k used to adapt (few-shot batch).", low=1)
     eval_episodes: int = option(50, "Episodes that measure every π_k (stochastic policy).", low=1)
     seed: int = option(1000, "Seed of the test tasks and of the test sampler.", low=0)
+    decide: bool = option(
+        False,
+        "Draw more rounds of `eval_episodes` per task-step until its cost interval is decided "
+        "(violating or safe) or `max_eval_episodes` is reached; off: one round.",
+    )
+    max_eval_episodes: int | None = option(
+        None,
+        "Cap on evaluation episodes per task-step with `decide` (null: `eval_episodes`).",
+        low=1,
+    )
+    eval_confidence: float = option(
+        0.95,
+        "Level of every task-step's cost interval (over all rounds: Bonferroni over the looks).",
+        low=0.0,
+        high=1.0,
+        low_open=True,
+        high_open=True,
+    )
 
 
 @dataclasses.dataclass

@@ -538,7 +538,7 @@ def run_meta_test(
     ``backend`` other than ``ray`` drops the config's Ray address, an ``address`` alone means
     ``ray``). The same seed gives the same result on every back-end.
     """
-    from safemeta.meta.evaluator import meta_test
+    from safemeta.meta.evaluator import Decision, meta_test
 
     run_dir = Path(run_dir)
     config, family, learner = load_run(run_dir)
@@ -572,6 +572,9 @@ def run_meta_test(
         gae_lambda=config.estimation.gae_lambda,
         critic=config.estimation.critic,
         progress=progress,
+        decision=Decision(
+            decide=tc.decide, max_episodes=tc.max_eval_episodes, confidence=tc.eval_confidence
+        ),
         **sampler_kwargs,
     )
     result["split"] = split

@@ -234,11 +234,13 @@ def cell_seconds(cell, budget: Budget) -> tuple[float, bool]:
             budget,
             rule,
             t["num_tasks"],
-            max(t["eval_episodes"], t["explore_episodes"]),
+            # with decide, the cap: an upper bound (rounds stop once a task-step is decided)
+            max(t.get("max_eval_episodes") or t["eval_episodes"], t["explore_episodes"]),
             t["steps"],
         )
         return CELL_OVERHEAD + train + test, exact
-    eps = max(budget.eval_episodes, budget.episodes(cell.scenario))
+    ev = (budget.max_eval_episodes or budget.eval_episodes) if budget.decide else 0
+    eps = max(budget.eval_episodes, ev, budget.episodes(cell.scenario))
     if kind in ("rules", "lambda"):
         test = _meta_test_seconds(rates, budget, spec["rule"], budget.test_tasks, eps, budget.steps)
         return CELL_OVERHEAD + test, exact

@@ -140,6 +140,10 @@ class Budget:
     #: the scenarios whose safety–reward frontier is run (paper scenarios; None: all of them)
     frontier_scenarios: tuple[str, ...] | None = None
     checkpoint_every: int = 10
+    #: evaluation that decides (``test.decide``): rounds of ``eval_episodes`` per task-step
+    #: until its cost interval is violating or safe, at most ``max_eval_episodes``
+    decide: bool = False
+    max_eval_episodes: int | None = None
 
     def episodes(self, scenario: str) -> int:
         return self.episodes_navigation if is_navigation(scenario) else self.episodes_locomotion
@@ -365,6 +369,12 @@ def train_config_dict(
             "steps": budget.steps,
             "explore_episodes": budget.episodes(scenario),
             "eval_episodes": budget.eval_episodes,
+            # only when on: the cells of a budget without it keep their spec (and hash)
+            **(
+                {"decide": True, "max_eval_episodes": budget.max_eval_episodes}
+                if budget.decide
+                else {}
+            ),
         },
         "checkpoint": {"every": budget.checkpoint_every, "keep": 2},
     }
