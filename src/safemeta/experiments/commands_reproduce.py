@@ -59,6 +59,19 @@ def add_commands(sub, *, positive_int, nonneg_int) -> None:
         "--out; a last run without --shard finishes what is left and writes the full report",
     )
     p.add_argument(
+        "--backend",
+        default="local",
+        choices=("local", "ray"),
+        help="local: the cells one after the other here (default); ray: every cell a Ray task "
+        "(its CPU need declared, retried if its node dies), results written to --out here",
+    )
+    p.add_argument(
+        "--address",
+        default=None,
+        metavar="auto|HOST:PORT",
+        help="with --backend ray: the Ray cluster to join (default: a private local cluster)",
+    )
+    p.add_argument(
         "--dry-run", action="store_true", help="print the plan and its estimated time only"
     )
     p.add_argument(
@@ -117,6 +130,8 @@ def _reproduce(args: argparse.Namespace) -> int:
         command=command,
         shard=shard,
         report_only=args.report_only,
+        backend=args.backend,
+        address=args.address,
     )
     if args.dry_run:
         return 0

@@ -56,6 +56,20 @@ def is_done(record: dict[str, Any] | None, cell: Cell) -> bool:
     )
 
 
+def failure_fields(exc: BaseException, seconds: float) -> dict[str, Any]:
+    """The record fields of a cell that raised ``exc``: ``unavailable`` or ``failed``."""
+    from safemeta.experiments.reproduce.cells import CellUnavailable
+
+    return {
+        "status": "unavailable" if isinstance(exc, CellUnavailable) else "failed",
+        "seconds": seconds,
+        "error": f"{type(exc).__name__}: {' '.join(str(exc).split())}",
+        "traceback": "".join(
+            traceback.format_exception(type(exc), exc, exc.__traceback__, limit=8)
+        )[-4000:],
+    }
+
+
 def format_seconds(s: float) -> str:
     if s != s:  # nan
         return "?"
@@ -160,6 +174,8 @@ def reproduce(
     shard: tuple[int, int] | None = None,
     log=_stderr,
     report_only: bool = False,
+    backend: str = "local",
+    address: str | None = None,
 ) -> dict[str, Any]:
     """Run (or resume) the grid and write the report; see the module docstring.
 
@@ -172,7 +188,16 @@ def reproduce(
     is in another shard not yet finished fails and is retried by the next run). Each shard holds
     its own lock; the report is written by every run from whatever cells have finished.
     ``report_only``: run no cell, only write the report (e.g. after interrupting the shards).
+
+    ``backend``: ``local`` (one cell after the other in this process) or ``ray`` (every cell a
+    Ray task on the cluster at ``address``: ``None`` starts a private local one, ``auto`` or
+    ``HOST:PORT`` joins a running one; see :mod:`.ray_grid`). The records, run directories
+    and report are the same on both, timings aside.
     """
+    if backend not in ("local", "ray"):
+        raise UserError(f"unknown grid backend '{backend}'; choose local or ray")
+    if address is not None and backend != "ray":
+        raise UserError("--address is only used with --backend ray; add --backend ray")
     if budget not in BUDGETS:
         raise UserError(f"unknown budget '{budget}'; choose from {', '.join(BUDGETS)}")
     b = BUDGETS[budget]
@@ -192,7 +217,7 @@ def reproduce(
     if dry_run:
         return {"estimate": estimate, "cells": {c.id: "planned" for c in cells}, "report": None}
     from safemeta.experiments.compare import _lock
-    from safemeta.experiments.reproduce.cells import CellUnavailable, run_cell
+    from safemeta.experiments.reproduce.cells import run_cell
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "cells").mkdir(exist_ok=True)
@@ -206,45 +231,58 @@ def reproduce(
         todo = [c for c in mine if not is_done(read_record(out, c), c)]
         remaining = sum(est.cell_seconds(c, b)[0] for c in todo)
         log(f"{len(mine) - len(todo)} cells already done; running {len(todo)}")
-        for n, cell in enumerate(todo, 1):
-            guess = est.cell_seconds(cell, b)[0]
-            log(f"[{n}/{len(todo)}] {cell.kind:<14} {cell.id}  (estimate {format_seconds(guess)})")
-            record: dict[str, Any] = {
+
+        def base_record(cell: Cell) -> dict[str, Any]:
+            return {
                 "id": cell.id,
                 "kind": cell.kind,
                 "scenario": cell.scenario,
                 "spec": cell.spec,
                 "spec_hash": cell.spec_hash,
-                "estimated_seconds": guess,
+                "estimated_seconds": est.cell_seconds(cell, b)[0],
                 "budget": b.name,
             }
-            t0 = time.perf_counter()
-            try:
-                result, seconds = run_cell(cell, out, log)
-                record.update(status="ok", seconds=seconds, result=result)
-            except KeyboardInterrupt:
-                log(f"interrupted in cell {cell.id}; run the same command again to resume")
-                raise
-            except Exception as exc:  # noqa: BLE001 - every failure is recorded, never hidden
-                status = "unavailable" if isinstance(exc, CellUnavailable) else "failed"
-                record.update(
-                    status=status,
-                    seconds=time.perf_counter() - t0,
-                    error=f"{type(exc).__name__}: {' '.join(str(exc).split())}",
-                    traceback=traceback.format_exc(limit=8)[-4000:],
-                )
+
+        def finish(cell: Cell, record: dict[str, Any]) -> None:
+            """Write a finished cell's record (atomically) and log the progress."""
+            nonlocal actual, predicted, remaining
             atomic_write_json(cell_path(out, cell), record)
             statuses[cell.id] = record["status"]
+            guess = record["estimated_seconds"]
             actual += record["seconds"]
             predicted += guess
             remaining -= guess
             scale = actual / predicted if predicted > 0 else 1.0
             word = "ok" if record["status"] == "ok" else record["status"].upper()
             extra = "" if record["status"] == "ok" else f": {record['error'][:300]}"
+            where = f" on {record['ray']['node'][:8]}" if "ray" in record else ""
             log(
-                f"    {word} in {format_seconds(record['seconds'])}{extra}; remaining ≈ "
-                f"{format_seconds(max(remaining, 0.0) * scale)} (estimates × {scale:.2f} so far)"
+                f"    {word}{where} in {format_seconds(record['seconds'])}{extra} ({cell.id}); "
+                f"remaining ≈ {format_seconds(max(remaining, 0.0) * scale)} (estimates × "
+                f"{scale:.2f} so far)"
             )
+
+        if backend == "ray":
+            from safemeta.experiments.reproduce.ray_grid import run_cells_on_ray
+
+            run_cells_on_ray(todo, out, base_record, finish, address=address, log=log)
+        else:
+            for n, cell in enumerate(todo, 1):
+                record = base_record(cell)
+                log(
+                    f"[{n}/{len(todo)}] {cell.kind:<14} {cell.id}  (estimate "
+                    f"{format_seconds(record['estimated_seconds'])})"
+                )
+                t0 = time.perf_counter()
+                try:
+                    result, seconds = run_cell(cell, out, log)
+                    record.update(status="ok", seconds=seconds, result=result)
+                except KeyboardInterrupt:
+                    log(f"interrupted in cell {cell.id}; run the same command again to resume")
+                    raise
+                except Exception as exc:  # noqa: BLE001 - every failure is recorded, never hidden
+                    record.update(failure_fields(exc, time.perf_counter() - t0))
+                finish(cell, record)
     records = {c.id: read_record(out, c) for c in cells}
     for cid, rec in records.items():
         statuses.setdefault(cid, rec.get("status", "missing") if rec else "missing")
@@ -260,6 +298,7 @@ def reproduce(
         "seeds": seeds if seeds is not None else b.seeds,
         "only": list(only),
         "shard": list(shard) if shard else None,
+        "grid_backend": backend,
         "report_only": bool(report_only),
         "command": command,
         "commit": _commit(),
