@@ -39,13 +39,15 @@ def _read_json(path: Path) -> Any:
 def summarise_meta_test(result: dict[str, Any], thresholds) -> dict[str, Any]:
     """Per step: reward (mean, std over tasks), max cost per constraint, violations, KL — with
     violations counted against ``thresholds`` (the nominal d), not the thresholds the run was
-    told. Keeps the per-task rewards and costs (the optimality gap needs them)."""
+    told. Keeps the per-task rewards and costs (the optimality gap needs them), and, where the
+    meta-test has cost intervals, the verdicts (violating / safe / undecided) against d."""
     d = np.asarray(thresholds, dtype=np.float64)
     steps = []
     for s in result["steps"]:
         costs = np.asarray(s["task_costs"], dtype=np.float64).reshape(len(s["task_rewards"]), -1)
         steps.append(
             {
+                **_verdicts_against(s, d),
                 "step": int(s["step"]),
                 "reward_mean": float(s["reward_mean"]),
                 "reward_std": float(s["reward_std"]),
@@ -65,6 +67,30 @@ def summarise_meta_test(result: dict[str, Any], thresholds) -> dict[str, Any]:
         "steps": steps,
         "adaptation_seconds": float(result.get("adaptation_seconds", float("nan"))),
         "sampling_seconds": float(result.get("sampling_seconds", float("nan"))),
+    }
+
+
+def _verdicts_against(step: dict[str, Any], d: np.ndarray) -> dict[str, Any]:
+    """The step's verdicts recomputed against ``d`` from its cost intervals (a run told
+    stricter thresholds is judged against the nominal d); ``{}`` for a meta-test without
+    intervals (before verdicts existed)."""
+    from safemeta.meta.evaluator import VERDICTS, verdicts
+
+    intervals = step.get("task_cost_intervals")
+    if intervals is None:
+        return {}
+    box = np.array(
+        [[[np.nan if x is None else x for x in pair] for pair in task] for task in intervals],
+        dtype=np.float64,
+    )  # (K, p, 2); None: an infinite end
+    lower = np.where(np.isnan(box[..., 0]), -np.inf, box[..., 0])
+    upper = np.where(np.isnan(box[..., 1]), np.inf, box[..., 1])
+    v = verdicts(lower, upper, d)
+    return {
+        "verdicts": {name: v.count(name) for name in VERDICTS},
+        "task_verdicts": v,
+        "task_cost_intervals": intervals,
+        "task_eval_episodes": step.get("task_eval_episodes"),
     }
 
 
