@@ -197,7 +197,7 @@ def test_default_off_keeps_every_key_as_before():
     evaluation episodes measures (the same as an explicit one-round Decision, and as before)."""
     problem, fam, tasks = _setup(6)
     plain = _meta_test(fam, tasks, None)
-    explicit = _meta_test(fam, tasks, Decision(decide=False, max_episodes=500))
+    explicit = _meta_test(fam, tasks, Decision(decide=False, confidence=0.95))
     capped = _meta_test(fam, tasks, Decision(decide=True, max_episodes=10))  # cap = one round
     new = {"task_cost_intervals", "task_verdicts", "task_eval_episodes", "verdicts"}
     for a, b, c in zip(plain["steps"], explicit["steps"], capped["steps"]):
@@ -216,5 +216,26 @@ def test_bad_decision_settings_are_one_line_errors():
     problem, fam, tasks = _setup(2)
     with pytest.raises(UserError, match="max_episodes = 5 is below eval_episodes = 10"):
         _meta_test(fam, tasks, Decision(decide=True, max_episodes=5))
+    with pytest.raises(UserError, match="decide is off, so it would do nothing"):
+        _meta_test(fam, tasks, Decision(decide=False, max_episodes=50))
     with pytest.raises(UserError, match="confidence must be in"):
         _meta_test(fam, tasks, Decision(confidence=1.5))
+
+
+def test_the_config_refuses_a_cap_that_would_do_nothing():
+    from safemeta.config import from_dict
+    from safemeta.errors import ConfigError
+    from safemeta.experiments.config import TrainConfig
+
+    with pytest.raises(ConfigError, match="only used with test.decide: true"):
+        from_dict(TrainConfig, {"test": {"max_eval_episodes": 100}})
+    with pytest.raises(ConfigError, match=r"below test.eval_episodes \(10\)"):
+        from_dict(
+            TrainConfig, {"test": {"decide": True, "eval_episodes": 10, "max_eval_episodes": 5}}
+        )
+    cfg = from_dict(TrainConfig, {"test": {"decide": True, "max_eval_episodes": 200}})
+    assert (cfg.test.decide, cfg.test.max_eval_episodes, cfg.test.eval_confidence) == (
+        True,
+        200,
+        0.95,
+    )

@@ -62,6 +62,18 @@ class TestConfig:
         high_open=True,
     )
 
+    def validate(self) -> None:
+        if self.max_eval_episodes is not None and not self.decide:
+            raise ConfigError(
+                f"config key 'test.max_eval_episodes' ({self.max_eval_episodes}) is only used "
+                "with test.decide: true; turn decide on or remove the cap"
+            )
+        if self.max_eval_episodes is not None and self.max_eval_episodes < self.eval_episodes:
+            raise ConfigError(
+                f"config key 'test.max_eval_episodes' ({self.max_eval_episodes}) is below "
+                f"test.eval_episodes ({self.eval_episodes}); raise the cap to at least one round"
+            )
+
 
 @dataclasses.dataclass
 class CheckpointConfig:

@@ -15,7 +15,7 @@ its expected discounted cost J_{c_i}(π_k) (Student t over its evaluation episod
 the interval of some constraint lies above d_i, *safe* when every interval lies at or below
 d_i, *undecided* otherwise. With ``decide=True`` the evaluator draws further rounds of
 ``eval_episodes`` episodes of π_k on the undecided tasks (all of them in one batch, call seeds
-``int_seed(seed, "decide", k, round)``, so that the default evaluation and few-shot draws, hence
+derived from (seed, "decide", k, round), so that the default evaluation and few-shot draws, hence
 the adaptation path, are those of ``decide=False``) until every task is decided or has
 ``max_episodes`` episodes. Each look at the data uses level 1 − α/R (α = 1 − confidence, R the
 number of rounds the cap allows; Bonferroni over the looks), so a wrong verdict (an interval
@@ -126,6 +126,11 @@ class Decision:
         if not 0.0 < float(self.confidence) < 1.0:
             raise UserError(
                 f"the evaluation confidence must be in (0, 1), got {self.confidence}; e.g. 0.95"
+            )
+        if self.max_episodes is not None and not self.decide:
+            raise UserError(
+                f"max_episodes = {self.max_episodes} is set but decide is off, so it would do "
+                "nothing; turn decide on (test.decide: true) or leave the cap out"
             )
         if self.max_episodes is not None and int(self.max_episodes) < eval_episodes:
             raise UserError(
@@ -377,7 +382,7 @@ def _meta_test(
 
     decision = Decision() if decision is None else decision
     looks = decision.rounds(eval_episodes)
-    rounds_drawn = 0
+    rounds_drawn, rounds_seconds = 0, 0.0
     d = np.asarray(family.thresholds, dtype=np.float64)
     out_steps = []
     record = None
@@ -398,6 +403,7 @@ def _meta_test(
             record, tasks, sampler, d, decision, eval_episodes, int_seed(decide_seed, k), looks
         )
         rounds_drawn += verdict.pop("rounds")
+        rounds_seconds += verdict.pop("seconds")
         rewards, costs = verdict.pop("rewards"), verdict.pop("costs")
         entry = {
             "step": k,
@@ -451,6 +457,7 @@ def _meta_test(
             "looks": looks,
             "per_look_confidence": 1.0 - (1.0 - float(decision.confidence)) / looks,
             "extra_rounds": rounds_drawn,
+            "extra_rounds_seconds": rounds_seconds,  # sampling, not in sampling_seconds
         },
     }
     margin = getattr(learner, "margin", None)
@@ -492,16 +499,18 @@ def _decide(record, tasks, sampler, d, decision, eval_episodes, seed, looks) -> 
     for i in range(K):
         bounds(i)
     verdict = verdicts(lower, upper, d)
-    rounds = 0
+    rounds, seconds = 0, 0.0
     while decision.decide and decision.exact_costs is None:
         todo = [i for i in range(K) if verdict[i] == "undecided" and cst[i].shape[0] < cap]
         if not todo:
             break
+        t0 = time.perf_counter()
         batches = sampler.sample(
             [tasks[i] for i in todo],
             [record.policies[i] for i in todo],
             seed=int_seed(seed, "round", rounds),
         )
+        seconds += time.perf_counter() - t0
         rounds += 1
         for i, b in zip(todo, batches):
             take = min(eval_episodes, cap - cst[i].shape[0])
@@ -527,4 +536,5 @@ def _decide(record, tasks, sampler, d, decision, eval_episodes, seed, looks) -> 
         "rewards": rewards,
         "costs": costs,
         "rounds": rounds,
+        "seconds": seconds,
     }
