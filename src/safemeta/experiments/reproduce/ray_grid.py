@@ -188,6 +188,7 @@ def run_cells_on_ray(
     with the local runner's message). ``base_record(cell)`` gives the record's common fields.
     """
     ray, owns = connect(address)
+    unfinished = {c.id for c in todo}
     try:
         task = ray.remote(run_remote)
         cpus = ray.cluster_resources().get("CPU", 0.0)
@@ -202,7 +203,6 @@ def run_cells_on_ray(
                     f"{cpus:g}; lower torch_threads or add nodes"
                 )
         waiting = list(todo)
-        unfinished = {c.id for c in todo}
         pending: dict[Any, tuple[Any, float]] = {}
         while waiting or pending:
             ready = [c for c in waiting if not (set(c.depends) & unfinished)]
@@ -238,6 +238,12 @@ def run_cells_on_ray(
                     record.update(payload)
                 unfinished.discard(cell.id)
                 finish(cell, record)
+    except KeyboardInterrupt:
+        log(
+            f"interrupted with {len(unfinished)} cells unfinished; run the same command again "
+            "to resume"
+        )
+        raise
     finally:
         if owns:
             ray.shutdown()
