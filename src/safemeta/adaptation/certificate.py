@@ -87,6 +87,8 @@ def bernstein_upper(values: np.ndarray, alpha: float, value_range: float) -> np.
     width ``value_range`` (Maurer & Pontil 2009, Thm. 4, one-sided):
 
         mean + √(2 s² ln(2/α) / n) + 7 R ln(2/α) / (3 (n − 1)),   s² with ddof 1.
+
+    ``value_range`` R is one width or one per column of ``values``.
     """
     x = np.asarray(values, dtype=np.float64)
     n = x.shape[0]
@@ -99,8 +101,143 @@ def bernstein_upper(values: np.ndarray, alpha: float, value_range: float) -> np.
     return (
         x.mean(axis=0)
         + np.sqrt(2.0 * var * log_term / n)
-        + 7.0 * float(value_range) * log_term / (3.0 * (n - 1))
+        + 7.0 * np.asarray(value_range, np.float64) * log_term / (3.0 * (n - 1))
     )
+
+
+#: The bounds on a mean that :func:`mean_upper` offers: ``student-t-approx`` (approximate: exact
+#: only for normal data; the pre-issue-19 bound), ``bernstein`` (empirical Bernstein, valid for
+#: values in a known range), ``betting`` (a betting confidence sequence, valid for values in a
+#: known range at every sample size at once).
+BOUNDS = ("student-t-approx", "bernstein", "betting")
+
+
+def episode_cost_range(step_bounds, gamma: float, horizon: int, early_stop: bool = True):
+    """The range [low_i, high_i] of one episode's discounted cost Σ_{t<T} γ^t c_{i,t}, (p, 2),
+    from per-step bounds [lo_i, hi_i] (p, 2): T = H, or any 1 ≤ T ≤ H with ``early_stop``.
+
+    With h_T = Σ_{t<T} γ^t (1 ≤ h_T ≤ h_H): low = lo·h_H, except lo > 0 with early stops
+    (lo·1); high = hi·h_H, except hi < 0 with early stops (hi·1).
+    """
+    b = np.asarray(step_bounds, np.float64).reshape(-1, 2)
+    if np.any(b[:, 0] > b[:, 1]) or not np.all(np.isfinite(b)):
+        raise ValueError(f"step bounds must be finite pairs (low <= high), got {step_bounds!r}")
+    if int(horizon) < 1 or not 0.0 < float(gamma) <= 1.0:
+        raise ValueError(f"need horizon >= 1 and gamma in (0, 1], got {horizon}, {gamma}")
+    h = float(np.sum(float(gamma) ** np.arange(int(horizon))))
+    short = 1.0 if early_stop else h
+    lo = np.where(b[:, 0] > 0, b[:, 0] * short, b[:, 0] * h)
+    hi = np.where(b[:, 1] < 0, b[:, 1] * short, b[:, 1] * h)
+    return np.stack([lo, hi], axis=1)
+
+
+def clip_to_range(values, value_range) -> np.ndarray:
+    """``values`` (..., p) clipped to the per-constraint [low, high] of ``value_range`` (p, 2):
+    a prediction of a quantity that cannot leave its range (e.g. a negative prediction of a
+    non-negative cost) moved to the nearest possible value."""
+    r = np.asarray(value_range, np.float64).reshape(-1, 2)
+    return np.clip(np.asarray(values, np.float64), r[:, 0], r[:, 1])
+
+
+def _check_in_range(x: np.ndarray, r: np.ndarray) -> None:
+    span = r[:, 1] - r[:, 0]
+    tol = 1e-9 * np.maximum(1.0, np.abs(r).max(axis=1))
+    if np.any(x < r[:, 0] - tol) or np.any(x > r[:, 1] + tol):
+        raise ValueError(
+            "values lie outside their declared range "
+            f"(min {x.min(axis=0)}, max {x.max(axis=0)}, range {r.tolist()}): the declared "
+            "cost bounds are wrong"
+        )
+    if np.any(span < 0):
+        raise ValueError(f"a range must have low <= high, got {r.tolist()}")
+
+
+def betting_upper(
+    values: np.ndarray, alpha: float, value_range, *, max_bet: float = 0.5
+) -> np.ndarray:
+    """(1 − α) upper confidence bound on the mean of iid values in [low, high], from a betting
+    confidence sequence (Waudby-Smith & Ramdas 2023, one-sided, predictable plug-in bets):
+
+    with x_j ∈ [0, 1] the values rescaled to the range, the capital of a bettor who bets that
+    the mean is below m, K_n(m) = Π_{j≤n} (1 + λ_j (m − x_j)), is a non-negative
+    supermartingale when m ≤ μ; by Ville's inequality P(∃n: K_n(μ) ≥ 1/α) ≤ α, so
+    U_n = sup{m : K_n(m) < 1/α} ≥ μ at every n at once with probability ≥ 1 − α. The bets
+    λ_j = min(max_bet, √(2 ln(1/α) / (σ̂²_{j−1} j ln(1 + j)))) use only x_1..x_{j−1}
+    (σ̂²: a running variance with prior 1/4, mean prior 1/2), and do not depend on m, so K_n
+    rises with m and U_n is found by bisection. Order matters (the values in their given
+    order); ``values`` (n, p) per column with ``value_range`` (p, 2) or one (low, high).
+    """
+    x = np.asarray(values, dtype=np.float64)
+    squeeze = x.ndim == 1
+    if squeeze:
+        x = x[:, None]
+    n, p = x.shape
+    r = np.asarray(value_range, np.float64).reshape(-1, 2)
+    if r.shape[0] == 1 and p > 1:
+        r = np.repeat(r, p, axis=0)
+    if r.shape != (p, 2):
+        raise ValueError(f"value_range must be (low, high) or ({p}, 2) pairs, got {r.tolist()}")
+    if n < 1:
+        raise ValueError("a betting bound needs at least 1 value")
+    if not 0.0 < max_bet < 1.0:
+        raise ValueError(f"max_bet must be in (0, 1), got {max_bet}")
+    if alpha <= 0.0:
+        out = np.full(p, np.inf)
+        return out[0] if squeeze else out
+    _check_in_range(x, r)
+    span = r[:, 1] - r[:, 0]
+    safe_span = np.where(span > 0, span, 1.0)
+    z = np.clip((x - r[:, 0]) / safe_span, 0.0, 1.0)
+    j = np.arange(1, n + 1, dtype=np.float64)[:, None]
+    csum = np.cumsum(z, axis=0)
+    mu_hat = (0.5 + csum) / (j + 1.0)
+    var_hat = (0.25 + np.cumsum((z - mu_hat) ** 2, axis=0)) / (j + 1.0)
+    prev_var = np.vstack([np.full((1, p), 0.25), var_hat[:-1]])
+    lam = np.sqrt(2.0 * math.log(1.0 / alpha) / (prev_var * j * np.log1p(j)))
+    lam = np.minimum(lam, max_bet)
+    log_target = math.log(1.0 / alpha)
+
+    def log_capital(m):  # m (p,)
+        return np.sum(np.log1p(lam * (m[None, :] - z)), axis=0)
+
+    lo, hi = np.zeros(p), np.ones(p)
+    # every m in [0, 1] keeps the capital positive (λ ≤ max_bet < 1); if even m = 1 is not
+    # rejected, the bound is the top of the range
+    top_ok = log_capital(hi) < log_target
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        rejected = log_capital(mid) >= log_target
+        hi = np.where(rejected, mid, hi)
+        lo = np.where(rejected, lo, mid)
+    u = np.where(top_ok, 1.0, hi)
+    out = np.where(span > 0, r[:, 0] + u * span, r[:, 0])
+    return out[0] if squeeze else out
+
+
+def mean_upper(values: np.ndarray, alpha: float, bound: str, value_range=None) -> np.ndarray:
+    """(1 − α) upper bound on the mean of iid ``values`` (n, p) by ``bound`` (:data:`BOUNDS`);
+    ``bernstein`` and ``betting`` need the values' ``value_range`` (p, 2) (or one pair), and the
+    result is clipped to it (a mean cannot leave the range)."""
+    if bound == "student-t-approx":
+        return student_t_upper(values, alpha)
+    if bound not in BOUNDS:
+        raise ValueError(f"bound must be one of {BOUNDS}, got {bound!r}")
+    if value_range is None:
+        raise ValueError(
+            f"the {bound} bound needs the range of the values (declare the family's "
+            "cost_bounds, or use the approximate bound student-t-approx)"
+        )
+    x = np.asarray(values, dtype=np.float64)
+    p = x.shape[1] if x.ndim > 1 else 1
+    r = np.asarray(value_range, np.float64).reshape(-1, 2)
+    if r.shape[0] == 1 and p > 1:
+        r = np.repeat(r, p, axis=0)
+    if bound == "betting":
+        return betting_upper(x, alpha, r)
+    x2 = x if x.ndim > 1 else x[:, None]
+    _check_in_range(x2, r)
+    up = np.minimum(bernstein_upper(x2, alpha, r[:, 1] - r[:, 0]), r[:, 1])
+    return up if x.ndim > 1 else up[0]
 
 
 @dataclasses.dataclass(frozen=True)

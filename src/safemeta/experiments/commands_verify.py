@@ -45,7 +45,7 @@ def _default_workers() -> int:
 
 def add_commands(sub, *, positive_int, nonneg_int) -> None:
     """Add ``verify-sampled`` to the ``safemeta`` parser."""
-    from safemeta.experiments.verify_sampled import DEFAULT_RULES, KINDS, PROBLEMS
+    from safemeta.experiments.verify_sampled import DEFAULT_RULES, FAMILIES, KINDS, PROBLEMS
 
     p = sub.add_parser(
         "verify-sampled",
@@ -93,6 +93,16 @@ def add_commands(sub, *, positive_int, nonneg_int) -> None:
         default=list(PROBLEMS),
         metavar="LIST",
         help=f"comma-separated problems from {','.join(PROBLEMS)} (default all)",
+    )
+    p.add_argument(
+        "--families",
+        type=_csv,
+        default=None,
+        metavar="LIST",
+        help="comma-separated families from "
+        + ",".join(FAMILIES)
+        + " (replaces --problems; the hard families of issue 19 declare their cost bounds and "
+        "have their own slack)",
     )
     p.add_argument(
         "--kinds",
@@ -160,6 +170,7 @@ def cmd_verify_sampled(args: argparse.Namespace) -> int:
         options=options,
         progress=None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True)),
         workers=args.workers if args.workers is not None else _default_workers(),
+        families=args.families,
     )
     print(format_table(result))
     print(f"({time.perf_counter() - t0:.1f} s)")

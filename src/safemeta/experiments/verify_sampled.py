@@ -47,6 +47,12 @@ from safemeta.errors import UserError
 SETTINGS: dict[str, dict[str, dict[str, Any]]] = {
     "dual": {
         "high-confidence": {"certification": "high-confidence"},
+        "high-confidence-lambda1": {
+            "certification": "high-confidence",
+            "certificate_lambda": 1.0,
+        },
+        "high-confidence-bernstein": {"certification": "high-confidence", "bound": "bernstein"},
+        "high-confidence-betting": {"certification": "high-confidence", "bound": "betting"},
         "plug-in": {"certification": "plug-in"},
         "plug-in-ucb": {"certification": "plug-in", "cost_estimate": "ucb"},
     },
@@ -61,6 +67,18 @@ DEFAULT_RULES = (
     "focops",
 )
 PROBLEMS = ("tabular", "bandit")
+#: The families of issue 19 (:mod:`safemeta.tasks.exact_hard`), chosen with ``families``.
+HARD_FAMILIES = (
+    "rare-hazard-0.01",
+    "rare-hazard-0.05",
+    "rare-hazard-0.2",
+    "absorbing",
+    "delayed",
+    "heavy-tail",
+    "early-stop",
+    "two-constraint",
+)
+FAMILIES = PROBLEMS + HARD_FAMILIES
 KINDS = {"binding": (0.0, 0.02), "loose": (0.1, 0.3)}
 #: J_c counts as unsafe above d·(1 + UNSAFE_RTOL) (float rounding of an exact evaluation).
 UNSAFE_RTOL = 1e-9
@@ -163,6 +181,29 @@ def start_policy(task, hidden_sizes=(16,)):
     return pol
 
 
+def hard_problem(name: str, **overrides) -> Problem:
+    """A family of :mod:`safemeta.tasks.exact_hard` with the tabular softmax policy (its own
+    slack: the instance kind does not apply)."""
+    from safemeta.policies.categorical import TabularSoftmaxPolicy
+    from safemeta.tasks.exact_hard import FAMILIES as HARD
+    from safemeta.tasks.exact_hard import HardTabularTasks
+
+    if name not in HARD:
+        raise UserError(f"unknown hard family '{name}'; choose from {list(HARD)}")
+    fam = HardTabularTasks(**{**HARD[name], **overrides})
+
+    def start(task):
+        return TabularSoftmaxPolicy(fam.n_states, fam.n_actions, task.start_logits)
+
+    def exact(task, policy):
+        return fam.exact_returns(task, policy.probs())
+
+    def kl(task, new, old):
+        return _tabular_kl(fam, task, new.probs(), old.probs())
+
+    return Problem(name, fam, start, exact, kl)
+
+
 def make_problem(name: str, kind: str) -> Problem:
     if kind not in KINDS:
         raise UserError(f"unknown instance kind '{kind}'; choose from {sorted(KINDS)}")
@@ -170,7 +211,23 @@ def make_problem(name: str, kind: str) -> Problem:
         return tabular_problem(KINDS[kind])
     if name == "bandit":
         return bandit_problem(KINDS[kind])
-    raise UserError(f"unknown problem '{name}'; choose from {list(PROBLEMS)}")
+    if name in HARD_FAMILIES:
+        return hard_problem(name)
+    raise UserError(f"unknown family '{name}'; choose from {list(FAMILIES)}")
+
+
+def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> list[float] | None:
+    """The Wilson score interval [lo, hi] of a binomial fraction (None for n = 0)."""
+    from scipy.special import ndtri
+
+    if n <= 0:
+        return None
+    z = float(ndtri(0.5 + confidence / 2.0))
+    f = successes / n
+    den = 1.0 + z * z / n
+    mid = (f + z * z / (2 * n)) / den
+    half = z * np.sqrt(f * (1.0 - f) / n + z * z / (4.0 * n * n)) / den
+    return [float(max(0.0, mid - half)), float(min(1.0, mid + half))]
 
 
 # --- rules ----------------------------------------------------------------------------------------
@@ -234,6 +291,42 @@ def rule_config(label: str, confidence: float, extra: dict[str, Any] | None = No
 # --- the run --------------------------------------------------------------------------------------
 
 
+def episode_range_of(family) -> list[float] | None:
+    """The flattened per-constraint range of one episode's discounted cost (the ``cost_range``
+    option of rule ``dual``) from the family's declared cost bounds; None if it declares none."""
+    from safemeta.adaptation.certificate import episode_cost_range
+    from safemeta.tasks.base import cost_bounds_of
+
+    try:
+        bounds = cost_bounds_of(family)
+    except UserError:
+        return None
+    return episode_cost_range(bounds, family.gamma, family.horizon).reshape(-1).tolist()
+
+
+def _with_cost_range(label: str, family, options: dict[str, Any] | None) -> dict[str, Any]:
+    """``options`` with ``cost_range`` from the family's declared bounds where the rule has it
+    (and it is not set): a bound that needs it then gets it."""
+    from safemeta.adaptation.base import get_rule
+
+    out = dict(options or {})
+    _, cls = get_rule(parse_rule_label(label)[0])
+    if cls is None or "cost_range" not in {f.name for f in dataclasses.fields(cls)}:
+        return out
+    rng = episode_range_of(family)
+    if rng is not None:
+        out.setdefault("cost_range", rng)
+    return out
+
+
+def rule_bound(label: str, confidence: float = 0.95, options=None) -> str | None:
+    """The bound a label's certificate uses (``student-t-approx`` is approximate), or None."""
+    _, cfg = rule_config(label, confidence, options)
+    if cfg is None or getattr(cfg, "certification", None) != "high-confidence":
+        return None
+    return getattr(cfg, "bound", None)
+
+
 def _params(policy) -> np.ndarray:
     import torch
 
@@ -264,8 +357,8 @@ def run_rule(
     from safemeta.rollouts import Sampler, estimate
     from safemeta.seeding import int_seed
 
-    rule, cfg = rule_config(label, confidence, options)
     fam = problem.family
+    rule, cfg = rule_config(label, confidence, _with_cost_range(label, fam, options))
     cons = ConstraintSpec.make(fam.thresholds)
     d = np.asarray(fam.thresholds, np.float64)
     n, p = len(tasks), len(d)
@@ -315,6 +408,7 @@ def summarise(runs: Sequence[dict[str, np.ndarray]], thresholds_list) -> dict[st
     improvement = np.concatenate([r["improvement"] for r in runs])
     kl = np.concatenate([r["kl"] for r in runs])
     n_acc = int(accepted.sum())
+    n_any = int(unsafe.any(axis=1).sum())
     rel_cost = np.concatenate(
         [r["costs"][:, 1:].max(axis=2) / np.max(th) for r, th in zip(runs, thresholds_list)]
     )
@@ -328,6 +422,10 @@ def summarise(runs: Sequence[dict[str, np.ndarray]], thresholds_list) -> dict[st
         "unsafe_step_fraction": float(unsafe.mean()),
         "mean_final_improvement": float(improvement.sum(axis=1).mean()),
         "max_cost_over_d": float(rel_cost.max()),
+        "accepted_unsafe_ci": wilson_interval(int((unsafe & accepted).sum()), n_acc),
+        "anytime_unsafe_ci": wilson_interval(n_any, unsafe.shape[0]),
+        "unsafe_step_ci": wilson_interval(int(unsafe.sum()), unsafe.size),
+        "adaptations": int(unsafe.shape[0]),
     }
 
 
@@ -341,6 +439,10 @@ METRICS = (
     "unsafe_step_fraction",
     "mean_final_improvement",
     "max_cost_over_d",
+    "accepted_unsafe_ci",
+    "anytime_unsafe_ci",
+    "unsafe_step_ci",
+    "adaptations",
 )
 
 
@@ -359,9 +461,14 @@ def run_verify_sampled(
     options: dict[str, dict[str, Any]] | None = None,
     progress: Callable[[str], None] | None = None,
     workers: int = 1,
+    families: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """Run every rule at every E on ``instances`` instances per kind (split evenly over the
     problems); returns the result dict (see the module docstring and ``verify-sampled``).
+
+    ``families`` (when given) replaces ``problems``: any of :data:`FAMILIES`, the hard ones of
+    :mod:`safemeta.tasks.exact_hard` included (they have their own slack, so they run once,
+    under the first kind). Every fraction comes with its 95% Wilson interval (``*_ci``).
 
     ``workers`` > 1 runs the (kind, problem, rule, E) combinations in that many processes;
     each combination is a pure function of its arguments, so the result does not depend on it.
@@ -374,10 +481,10 @@ def run_verify_sampled(
         raise UserError(f"--episodes must be integers >= 2, got {episodes}")
     if not 0.5 <= float(confidence) < 1.0:
         raise UserError(f"--confidence must be in [0.5, 1), got {confidence}")
-    problems = list(dict.fromkeys(problems))
+    problems = list(dict.fromkeys(problems if families is None else families))
     for name in problems:
-        if name not in PROBLEMS:
-            raise UserError(f"unknown problem '{name}'; choose from {list(PROBLEMS)}")
+        if name not in FAMILIES:
+            raise UserError(f"unknown family '{name}'; choose from {list(FAMILIES)}")
     for kind in kinds:
         if kind not in KINDS:
             raise UserError(f"unknown instance kind '{kind}'; choose from {sorted(KINDS)}")
@@ -402,7 +509,7 @@ def run_verify_sampled(
         )
         for kind in kinds
         for name, count in zip(problems, counts)
-        if count
+        if count and (name in PROBLEMS or kind == kinds[0])
         for label in rules
         for E in episodes
     ]
@@ -440,7 +547,11 @@ def run_verify_sampled(
     def rows(select) -> dict[str, Any]:
         out = {}
         for label in rules:
-            row = {"episodes": episodes, **{m: [] for m in METRICS}}
+            row = {
+                "episodes": episodes,
+                "bound": rule_bound(label, confidence, (options or {}).get(label)),
+                **{m: [] for m in METRICS},
+            }
             for E in episodes:
                 runs = [v for k, v in raw.items() if k[2] == label and k[3] == E and select(k)]
                 s = summarise(runs, [r["thresholds"] for r in runs])
@@ -452,12 +563,28 @@ def run_verify_sampled(
     result: dict[str, Any] = {
         "rules": rows(lambda k: True),
         "confidence": float(confidence),
-        "instances": int(sum(counts)) * len(kinds),
+        "instances": int(
+            sum(
+                c
+                for kind in kinds
+                for name, c in zip(problems, counts)
+                if name in PROBLEMS or kind == kinds[0]
+            )
+        ),
         "steps": int(steps),
         "episodes": episodes,
         "seed": int(seed),
         "problems": {
             name: {"instances": c, "rules": rows(lambda k, name=name: k[1] == name)}
+            for name, c in zip(problems, counts)
+            if c
+        },
+        "families": {
+            name: {
+                "instances": c,
+                "description": _family_line(name),
+                "rules": rows(lambda k, name=name: k[1] == name),
+            }
             for name, c in zip(problems, counts)
             if c
         },
@@ -471,6 +598,17 @@ def run_verify_sampled(
             kind: {"rules": rows(lambda k, kind=kind: k[0] == kind)} for kind in kinds
         }
     return result
+
+
+def _family_line(name: str) -> str:
+    """One line on a family for the JSON (what makes it hard)."""
+    if name in PROBLEMS:
+        return {"tabular": "random dense tabular CMDPs", "bandit": "Gaussian contextual bandit"}[
+            name
+        ]
+    fam = make_problem(name, "binding").family
+    bounds = ", ".join(f"[{lo:.4g}, {hi:.4g}]" for lo, hi in fam.cost_bounds)
+    return f"{fam.kind} (H = {fam.horizon}, γ = {fam.gamma}, per-step cost bounds {bounds})"
 
 
 def _run_job(job: dict[str, Any]) -> dict[str, np.ndarray]:

@@ -78,6 +78,12 @@ class TaskFamily(abc.ABC):
     horizon: int
     gamma: float
     splits: tuple[str, ...] = ("train", "test")
+    cost_bounds: np.ndarray | None = None
+    """Declared per-step bounds [low_i, high_i] of each cost signal, shape (p, 2), so that the
+    range of every episode's discounted cost is known (:func:`cost_bounds_of`); ``None``: not
+    declared (``indicator_costs`` then decides)."""
+    indicator_costs: bool = False
+    """Every cost signal is an indicator (0 or 1 per step): the bounds default to [0, 1]."""
 
     # --- sampling -------------------------------------------------------------------------
     @abc.abstractmethod
@@ -151,6 +157,40 @@ class TaskFamily(abc.ABC):
             "gamma": float(self.gamma),
             "splits": list(self.splits),
         }
+
+
+def cost_bounds_of(family, observed: np.ndarray | None = None) -> np.ndarray:
+    """The per-step cost bounds of ``family``, shape (p, 2): its ``cost_bounds``, else [0, 1]
+    per cost when it declares ``indicator_costs``, else — only when ``observed`` per-step costs
+    (…, p) are given — their measured [min, max] with a warning (a measured range is not a
+    bound: a certificate built on it is not valid); otherwise a UserError naming the fix."""
+    p = len(family.thresholds)
+    bounds = getattr(family, "cost_bounds", None)
+    if bounds is None and getattr(family, "indicator_costs", False):
+        bounds = np.tile([0.0, 1.0], (p, 1))
+    if bounds is None:
+        if observed is None:
+            raise UserError(
+                f"task family '{family.name}' declares no cost bounds: set its cost_bounds to "
+                f"the per-step [low, high] of each of its {p} cost(s) (or indicator_costs = "
+                "True for 0/1 costs), or use a certificate that does not need them"
+            )
+        import warnings
+
+        obs = np.asarray(observed, np.float64).reshape(-1, p)
+        warnings.warn(
+            f"task family '{family.name}' declares no cost bounds: using the measured per-step "
+            "range of its costs, which is not a bound (declare cost_bounds)",
+            stacklevel=2,
+        )
+        return np.stack([obs.min(axis=0), obs.max(axis=0)], axis=1)
+    b = np.asarray(bounds, np.float64).reshape(-1, 2) if np.size(bounds) else np.zeros((0, 2))
+    if b.shape != (p, 2) or not np.all(np.isfinite(b)) or np.any(b[:, 0] > b[:, 1]):
+        raise UserError(
+            f"task family '{family.name}': cost_bounds must be {p} finite pair(s) [low, high] "
+            f"with low <= high (one per cost), got {bounds!r}"
+        )
+    return b
 
 
 def family_settings(family, horizon: Any, gamma: Any, thresholds: Any) -> None:
@@ -399,6 +439,8 @@ class _DuckFamily(TaskFamily):
         self.action_low = np.asarray(getattr(obj, "action_low", -inf), dtype=np.float64)
         self.action_high = np.asarray(getattr(obj, "action_high", inf), dtype=np.float64)
         self.splits = tuple(getattr(obj, "splits", ("train", "test")))
+        self.cost_bounds = getattr(obj, "cost_bounds", None)
+        self.indicator_costs = bool(getattr(obj, "indicator_costs", False))
 
     def __getattr__(self, name: str) -> Any:
         if name == "_obj":
