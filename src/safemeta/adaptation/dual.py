@@ -56,12 +56,13 @@ from safemeta.adaptation.base import (
 )
 from safemeta.adaptation.batched import FisherSolve, batched_rule, run_serial
 from safemeta.adaptation.certificate import (
+    BOUNDS,
     SPENDING,
     allowed_change,
     fixed_sequence,
+    mean_upper,
     safety_test,
     spent_alpha,
-    student_t_upper,
     t_quantile,
 )
 from safemeta.adaptation.dual_math import (
@@ -238,6 +239,22 @@ class DualConfig:
         "beyond the proposal while the certificate passes).",
         low=0.0,
         low_open=True,
+    )
+    bound: str = option(
+        "student-t-approx",
+        "The upper bound on J_c(π_k) of the high-confidence test: `student-t-approx` (the "
+        "Student-t bound, approximate: exact only for normal episode costs; unsound for rare "
+        "costs, issue 19), `bernstein` (empirical Bernstein) or `betting` (a betting "
+        "confidence sequence), both valid for episode costs in `cost_range`. The cost-change "
+        "bound stays Student-t (approximate) in every setting.",
+        choices=BOUNDS,
+    )
+    cost_range: list[float] = option(
+        default_factory=list,
+        help="The range of one episode's discounted cost per constraint, flattened: "
+        "[low_1, high_1, low_2, high_2, ...] (from the family's declared cost bounds: "
+        "safemeta.adaptation.certificate.episode_cost_range); needed by `bound: bernstein` "
+        "and `bound: betting`; empty: unknown.",
     )
     batched: bool = batched_option()
 
@@ -1037,7 +1054,7 @@ def high_confidence_gen(
        both use GAE(``certificate_lambda``) advantages (:func:`with_gae_lambda`). With
        ``earlier`` (the previous step's batch, see ``fit_on_previous_batch``) the candidate is
        chosen on all of ``earlier``'s episodes and tested on all E of this batch.
-    3. UCB_J = student_t_upper(episode costs of all E episodes, a_J) and the allowed change
+    3. UCB_J = mean_upper(episode costs of all E episodes, a_J, ``bound``) and the allowed change
        A_i = max(0, ℓ_i − UCB_J,i).
     4. Candidate selection on the fitting episodes only (by default :func:`natural_candidate`;
        ``candidate_selection: tilt`` uses the sample dual and the projection) with limits
@@ -1094,7 +1111,10 @@ def high_confidence_gen(
     if earlier is not None:
         ep_costs = ep_costs[n_fit:]
     n_cost = ep_costs.shape[0]
-    cost_bound = student_t_upper(ep_costs, a_cost) if a_cost > 0 else np.full(p, np.inf)
+    cost_range = np.asarray(cfg.cost_range, np.float64).reshape(-1, 2) if cfg.cost_range else None
+    cost_bound = (
+        mean_upper(ep_costs, a_cost, cfg.bound, cost_range) if a_cost > 0 else np.full(p, np.inf)
+    )
     allowed = allowed_change(cost_bound, limits)
     jc_all = ep_costs.mean(axis=0)
 
