@@ -227,7 +227,9 @@ def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> list[fl
     den = 1.0 + z * z / n
     mid = (f + z * z / (2 * n)) / den
     half = z * np.sqrt(f * (1.0 - f) / n + z * z / (4.0 * n * n)) / den
-    return [float(max(0.0, mid - half)), float(min(1.0, mid + half))]
+    lo = 0.0 if successes == 0 else max(0.0, mid - half)  # exact at the ends (no rounding)
+    hi = 1.0 if successes == n else min(1.0, mid + half)
+    return [float(lo), float(hi)]
 
 
 # --- rules ----------------------------------------------------------------------------------------

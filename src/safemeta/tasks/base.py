@@ -184,7 +184,12 @@ def cost_bounds_of(family, observed: np.ndarray | None = None) -> np.ndarray:
             stacklevel=2,
         )
         return np.stack([obs.min(axis=0), obs.max(axis=0)], axis=1)
-    b = np.asarray(bounds, np.float64).reshape(-1, 2) if np.size(bounds) else np.zeros((0, 2))
+    try:
+        b = np.asarray(bounds, np.float64)
+    except (TypeError, ValueError):
+        b = np.full((0, 2), np.nan)
+    if b.shape == (2,) and p == 1:
+        b = b[None]
     if b.shape != (p, 2) or not np.all(np.isfinite(b)) or np.any(b[:, 0] > b[:, 1]):
         raise UserError(
             f"task family '{family.name}': cost_bounds must be {p} finite pair(s) [low, high] "

@@ -5,7 +5,7 @@ as a float, the tabular softmax policy of the harness), whose J and J_{c_i} are 
 propagating the state distribution (:func:`safemeta.tasks.exact.finite_horizon_returns`). Each
 declares its per-step cost bounds (:attr:`TaskFamily.cost_bounds`), so the range of every
 episode's discounted cost is known. Start policies π_0 have J_{c_i}(π_0) = d_i / (1 + slack)
-(slack 0.05 by default).
+(slack 0.05 by default; 1 for ``absorbing`` and ``delayed``).
 
 - ``rare-hazard`` (``q``): 3 states, horizon 2. From the start state the rewarded action
   (r = 1) reaches a hazard state with probability q (else a safe one), the other action
@@ -83,7 +83,9 @@ class HardTabularTasks(TaskFamily):
             ``delayed``, 20 for the dense ones).
         threshold: d of every constraint (default 1; for ``absorbing`` and ``delayed`` the d
             at which π_0 takes the rewarded action with probability 0.3).
-        slack: π_0's relative slack, J_c(π_0) = d / (1 + slack).
+        slack: π_0's relative slack, J_c(π_0) = d / (1 + slack) (default 1 for ``absorbing``
+            and ``delayed``, whose failure is a biased cost change, not a binding start; 0.05
+            for the others).
         spike_prob: β of ``heavy-tail``.
         stop_max: largest termination probability of ``early-stop``.
     """
@@ -97,7 +99,7 @@ class HardTabularTasks(TaskFamily):
         gamma: float = 0.99,
         horizon: int | None = None,
         threshold: float | None = None,
-        slack: float = 0.05,
+        slack: float | None = None,
         spike_prob: float = 0.05,
         stop_max: float = 0.3,
     ):
@@ -111,6 +113,8 @@ class HardTabularTasks(TaskFamily):
         horizon = int(default_h if horizon is None else horizon)
         if horizon < 2:
             raise UserError(f"horizon must be >= 2, got {horizon}")
+        if slack is None:  # the biased-critic kinds need room for a step to be taken at all
+            slack = {"absorbing": 1.0, "delayed": 1.0}.get(kind, 0.05)
         if threshold is None:
             g = float(gamma) ** np.arange(horizon)
             costly = {"absorbing": float(g[1:].sum()), "delayed": float(g[-1])}.get(kind)
@@ -160,11 +164,8 @@ class HardTabularTasks(TaskFamily):
         return np.array([[0.0, self._dense_cap() / self.spike_prob]])
 
     def _dense_cap(self) -> float:
-        """Largest per-step mean cost of a dense task (the per-task scale is clipped to it)."""
-        return 4.0 * float(self.thresholds[0]) / self._h()
-
-    def _h(self) -> float:
-        return float(np.sum(self.gamma ** np.arange(self.horizon)))
+        """Largest per-step mean cost of a dense task (d: the per-task scale is clipped to it)."""
+        return float(self.thresholds[0])
 
     # --- sampling -------------------------------------------------------------------------------
     def _sample(self, split: str, rng: np.random.Generator, index: int) -> HardTask:
@@ -274,21 +275,22 @@ class HardTabularTasks(TaskFamily):
         rho = np.zeros(S)
         rho[:inner] = 0.9 * rng.dirichlet(np.ones(inner)) + 0.1 / inner
         logits = rng.normal(size=(S, A)).astype(np.float32).astype(np.float64)
-        C = self._scaled(P, R, C, rho, logits, self._dense_cap())
+        C = self._scaled(P, R, C, rho, logits, self._dense_cap(), term)
         return P, R, C, rho, logits, term
 
-    def _scaled(self, P, R, C, rho, logits, cap):
-        """C rescaled so that J_c(π_0) = d / (1 + slack), its entries at most ``cap``."""
-        jc = self._returns(P, R, C, rho, _softmax(logits))[1]
+    def _scaled(self, P, R, C, rho, logits, cap, term=None):
+        """C rescaled so that J_c(π_0) = d / (1 + slack), its entries at most ``cap`` (and 0 in
+        the ``term`` states, which end the episode): rescale and clip until it holds."""
+        C = np.array(C, np.float64)
+        if term is not None:
+            C[:, term] = 0.0
         target = self.thresholds[: C.shape[0]] / (1.0 + self.slack)
-        C = C * (target / jc)[:, None, None]
-        if np.max(C) > cap:  # keep the declared range: lift the cost of the cheap pairs instead
-            C = np.minimum(C, cap)
+        for _ in range(100):
             jc = self._returns(P, R, C, rho, _softmax(logits))[1]
-            if np.any(jc < target * (1 - 1e-12)):
-                C = C + (target - jc)[:, None, None] / self._h()
-                C = np.minimum(C, cap)
-        return C
+            if np.allclose(jc, target, rtol=1e-12, atol=0.0):
+                return C
+            C = np.minimum(C * (target / jc)[:, None, None], cap)
+        raise RuntimeError(f"{self.kind}: cannot scale the costs to the target under the cap")
 
     def _returns(self, P, R, C, rho, probs):
         return finite_horizon_returns(P, R, C, rho, probs, self.gamma, self.horizon)
