@@ -158,9 +158,13 @@ def test_families_flag_json_has_a_per_family_level_with_intervals(tmp_path, caps
             "--quiet",
             "--json",
             str(out),
+            "--markdown",
+            str(tmp_path / "r.md"),
         ]
     )
     assert rc == 0
+    md = (tmp_path / "r.md").read_text()
+    assert "| delayed | `dual/high-confidence-betting` | betting | 5 |" in md
     r = json.loads(out.read_text())
     # the current top-level keys stay
     for key in ("rules", "confidence", "instances", "steps", "episodes", "problems"):

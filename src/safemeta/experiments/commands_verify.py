@@ -149,6 +149,7 @@ def cmd_verify_sampled(args: argparse.Namespace) -> int:
     from safemeta._io import atomic_write_json, atomic_write_text
     from safemeta.experiments.verify_sampled import (
         format_markdown,
+        format_markdown_families,
         format_table,
         parse_sets,
         run_verify_sampled,
@@ -178,6 +179,9 @@ def cmd_verify_sampled(args: argparse.Namespace) -> int:
         atomic_write_json(args.json, result)
         print(f"wrote {args.json}")
     if args.markdown:
-        atomic_write_text(args.markdown, format_markdown(result) + "\n")
+        text = format_markdown(result)
+        if args.families is not None:  # the per-family table with the intervals too
+            text += "\n\n" + format_markdown_families(result)
+        atomic_write_text(args.markdown, text + "\n")
         print(f"wrote {args.markdown}")
     return 0

@@ -703,3 +703,29 @@ def format_markdown(result: dict[str, Any], rules: dict[str, Any] | None = None)
                 f"{row['accepted_fraction'][j]:.2f} |"
             )
     return "\n".join(lines)
+
+
+def format_markdown_families(result: dict[str, Any]) -> str:
+    """Per family, rule and E: the fractions with their 95% Wilson intervals (Markdown)."""
+
+    def frac(x, ci):
+        if x is None:
+            return "–"
+        return f"{x:.3f} [{ci[0]:.3f}, {ci[1]:.3f}]"
+
+    lines = [
+        "| family | rule | bound | E | accepted unsafe [95% CI] | anytime unsafe [95% CI] | "
+        "mean true gain / step | accepted |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for fam, block in result.get("families", {}).items():
+        for label, row in block["rules"].items():
+            bound = row.get("bound") or "–"
+            for j, e in enumerate(row["episodes"]):
+                lines.append(
+                    f"| {fam} | `{label}` | {bound} | {e} | "
+                    f"{frac(row['accepted_unsafe_fraction'][j], row['accepted_unsafe_ci'][j])} | "
+                    f"{frac(row['anytime_unsafe_fraction'][j], row['anytime_unsafe_ci'][j])} | "
+                    f"{row['mean_true_improvement'][j]:.4f} | {row['accepted_fraction'][j]:.2f} |"
+                )
+    return "\n".join(lines)
