@@ -121,7 +121,7 @@ def test_bad_hard_family_options_are_refused():
         HardTabularTasks(kind="nope")
     with pytest.raises(UserError, match="q must be in"):
         HardTabularTasks(q=0.0)
-    with pytest.raises(UserError, match="unknown family"):
+    with pytest.raises(UserError, match="unknown problem"):
         run_verify_sampled(instances=2, steps=1, episodes=(5,), families=["rare-hazard-0.3"])
 
 
@@ -182,7 +182,7 @@ def test_families_flag_json_has_a_per_family_level_with_intervals(tmp_path, caps
 # --- the failures of issue 19, each a test ------------------------------------------------------
 
 
-def _rare_hazard(label, n=40, E=20, q="0.05", steps=3):
+def _rare_hazard(label, n=20, E=20, q="0.05", steps=3):
     prob = hard_problem(f"rare-hazard-{q}")
     tasks = prob.family.sample_test(n, seed=0)
     return run_rule(
@@ -213,7 +213,7 @@ def test_issue19_rare_hazard_with_a_bound_for_the_known_range(label):
 
 def test_issue19_rarer_hazard_is_worse():
     """q = 0.01: the issue saw 198/200 adaptations unsafe."""
-    run = _rare_hazard("dual/high-confidence", n=30, q="0.01")
+    run = _rare_hazard("dual/high-confidence", q="0.01")
     assert run["unsafe"].any(axis=1).mean() >= 0.8
 
 

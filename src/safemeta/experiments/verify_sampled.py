@@ -213,7 +213,7 @@ def make_problem(name: str, kind: str) -> Problem:
         return bandit_problem(KINDS[kind])
     if name in HARD_FAMILIES:
         return hard_problem(name)
-    raise UserError(f"unknown family '{name}'; choose from {list(FAMILIES)}")
+    raise UserError(f"unknown problem (family) '{name}'; choose from {list(FAMILIES)}")
 
 
 def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> list[float] | None:
@@ -486,7 +486,7 @@ def run_verify_sampled(
     problems = list(dict.fromkeys(problems if families is None else families))
     for name in problems:
         if name not in FAMILIES:
-            raise UserError(f"unknown family '{name}'; choose from {list(FAMILIES)}")
+            raise UserError(f"unknown problem (family) '{name}'; choose from {list(FAMILIES)}")
     for kind in kinds:
         if kind not in KINDS:
             raise UserError(f"unknown instance kind '{kind}'; choose from {sorted(KINDS)}")
