@@ -118,6 +118,19 @@ def test_mean_upper_dispatch_and_errors():
         mean_upper(x - 1.0, 0.1, "bernstein", (0.0, 1.0))
 
 
+def test_cost_range_option_is_checked_with_a_message():
+    from safemeta.adaptation.certificate import cost_range_for
+
+    assert cost_range_for([], 2, "student-t-approx") is None
+    np.testing.assert_array_equal(cost_range_for([0, 1, 0, 5], 2, "betting"), [[0, 1], [0, 5]])
+    with pytest.raises(UserError, match="bound: betting needs adaptation.cost_range"):
+        cost_range_for([], 1, "betting")
+    with pytest.raises(UserError, match="cost_range must be 4 finite numbers"):
+        cost_range_for([0, 1], 2, "bernstein")
+    with pytest.raises(UserError, match="low <= high"):
+        cost_range_for([1, 0], 1, "bernstein")
+
+
 def test_episode_cost_range_closed_forms():
     g, H = 0.9, 3
     h = 1 + 0.9 + 0.81

@@ -230,3 +230,23 @@ def test_issue19_biased_critic_absorbing_branches():
     lo, _ = wilson_interval(int(biased["unsafe"].sum()), 20)
     assert lo > 0.05, biased["unsafe"].mean()
     assert not unbiased["unsafe"].any()
+
+
+def test_a_valid_bound_on_a_family_without_declared_bounds_is_refused_with_the_fix():
+    from safemeta.errors import UserError
+    from safemeta.experiments.verify_sampled import tabular_problem
+
+    prob = tabular_problem((0.0, 0.02))
+    tasks = prob.family.sample_test(1, seed=0)
+    with pytest.raises(UserError, match="needs adaptation.cost_range"):
+        run_rule(
+            prob,
+            tasks,
+            "dual/high-confidence-betting",
+            5,
+            1,
+            0,
+            confidence=0.95,
+            gae_lambda=0.95,
+            critic="linear",
+        )

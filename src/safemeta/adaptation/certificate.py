@@ -214,6 +214,29 @@ def betting_upper(
     return out[0] if squeeze else out
 
 
+def cost_range_for(flat, p: int, bound: str) -> np.ndarray | None:
+    """The (p, 2) episode cost range of rule ``dual``'s ``cost_range`` option (flattened
+    [low_1, high_1, ...]); None when it is empty and ``bound`` does not need it. Bad input is a
+    :class:`~safemeta.errors.UserError` naming the fix."""
+    from safemeta.errors import UserError
+
+    if flat is None or len(flat) == 0:
+        if bound != "student-t-approx":
+            raise UserError(
+                f"bound: {bound} needs adaptation.cost_range (the range [low, high] of one "
+                "episode's discounted cost per constraint): declare the task family's "
+                "cost_bounds and pass episode_cost_range(...), or use bound: student-t-approx"
+            )
+        return None
+    r = np.asarray(flat, np.float64).reshape(-1)
+    if r.size != 2 * p or not np.all(np.isfinite(r)) or np.any(r[0::2] > r[1::2]):
+        raise UserError(
+            f"cost_range must be {2 * p} finite numbers low_1, high_1, ... (low <= high) for "
+            f"{p} constraint(s), got {list(flat)!r}"
+        )
+    return r.reshape(p, 2)
+
+
 def mean_upper(values: np.ndarray, alpha: float, bound: str, value_range=None) -> np.ndarray:
     """(1 − α) upper bound on the mean of iid ``values`` (n, p) by ``bound`` (:data:`BOUNDS`);
     ``bernstein`` and ``betting`` need the values' ``value_range`` (p, 2) (or one pair), and the
@@ -223,7 +246,9 @@ def mean_upper(values: np.ndarray, alpha: float, bound: str, value_range=None) -
     if bound not in BOUNDS:
         raise ValueError(f"bound must be one of {BOUNDS}, got {bound!r}")
     if value_range is None:
-        raise ValueError(
+        from safemeta.errors import UserError
+
+        raise UserError(
             f"the {bound} bound needs the range of the values (declare the family's "
             "cost_bounds, or use the approximate bound student-t-approx)"
         )
