@@ -59,6 +59,7 @@ from safemeta.adaptation.certificate import (
     BOUNDS,
     SPENDING,
     allowed_change,
+    cost_range_for,
     fixed_sequence,
     mean_upper,
     safety_test,
@@ -1111,7 +1112,7 @@ def high_confidence_gen(
     if earlier is not None:
         ep_costs = ep_costs[n_fit:]
     n_cost = ep_costs.shape[0]
-    cost_range = np.asarray(cfg.cost_range, np.float64).reshape(-1, 2) if cfg.cost_range else None
+    cost_range = cost_range_for(cfg.cost_range, p, cfg.bound)
     cost_bound = (
         mean_upper(ep_costs, a_cost, cfg.bound, cost_range) if a_cost > 0 else np.full(p, np.inf)
     )
