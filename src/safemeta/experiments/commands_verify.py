@@ -45,7 +45,7 @@ def _default_workers() -> int:
 
 def add_commands(sub, *, positive_int, nonneg_int) -> None:
     """Add ``verify-sampled`` to the ``safemeta`` parser."""
-    from safemeta.experiments.verify_sampled import DEFAULT_RULES, KINDS, PROBLEMS
+    from safemeta.experiments.verify_sampled import DEFAULT_RULES, FAMILIES, KINDS, PROBLEMS
 
     p = sub.add_parser(
         "verify-sampled",
@@ -95,6 +95,16 @@ def add_commands(sub, *, positive_int, nonneg_int) -> None:
         help=f"comma-separated problems from {','.join(PROBLEMS)} (default all)",
     )
     p.add_argument(
+        "--families",
+        type=_csv,
+        default=None,
+        metavar="LIST",
+        help="comma-separated families from "
+        + ",".join(FAMILIES)
+        + " (replaces --problems; the hard families of issue 19 declare their cost bounds and "
+        "have their own slack)",
+    )
+    p.add_argument(
         "--kinds",
         type=_csv,
         default=["binding"],
@@ -139,6 +149,7 @@ def cmd_verify_sampled(args: argparse.Namespace) -> int:
     from safemeta._io import atomic_write_json, atomic_write_text
     from safemeta.experiments.verify_sampled import (
         format_markdown,
+        format_markdown_families,
         format_table,
         parse_sets,
         run_verify_sampled,
@@ -160,6 +171,7 @@ def cmd_verify_sampled(args: argparse.Namespace) -> int:
         options=options,
         progress=None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True)),
         workers=args.workers if args.workers is not None else _default_workers(),
+        families=args.families,
     )
     print(format_table(result))
     print(f"({time.perf_counter() - t0:.1f} s)")
@@ -167,6 +179,9 @@ def cmd_verify_sampled(args: argparse.Namespace) -> int:
         atomic_write_json(args.json, result)
         print(f"wrote {args.json}")
     if args.markdown:
-        atomic_write_text(args.markdown, format_markdown(result) + "\n")
+        text = format_markdown(result)
+        if args.families is not None:  # the per-family table with the intervals too
+            text += "\n\n" + format_markdown_families(result)
+        atomic_write_text(args.markdown, text + "\n")
         print(f"wrote {args.markdown}")
     return 0
