@@ -142,6 +142,9 @@ def from_dict(cls: type, data: Mapping[str, Any] | None, prefix: str = "") -> An
     if not isinstance(data, Mapping):
         where = f"'{prefix[:-1]}'" if prefix else "the configuration"
         raise ConfigError(f"{where} must be a mapping of keys to values, got {data!r}")
+    upgrade = getattr(cls, "upgrade_keys", None)  # a config's renamed keys (with a warning)
+    if callable(upgrade):
+        data = upgrade(data, prefix)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     hints = typing.get_type_hints(cls)
     for key in data:
