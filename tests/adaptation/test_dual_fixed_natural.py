@@ -99,7 +99,7 @@ def test_unconstrained_when_the_free_step_is_feasible_and_infeasible_when_nothin
 def test_fixed_mode_step_shrinks_as_lambda_grows_on_a_real_batch():
     from safemeta import tasks as task_api
     from safemeta.adaptation.base import ConstraintSpec
-    from safemeta.adaptation.dual import DualConfig, _selection, dual_step
+    from safemeta.adaptation.dual import DualConfig, FixedCoefConfig, _selection, dual_step
     from safemeta.policies.gaussian import GaussianMLPPolicy
     from safemeta.rollouts.estimate import estimate
     from safemeta.rollouts.sampler import Sampler
@@ -112,7 +112,7 @@ def test_fixed_mode_step_shrinks_as_lambda_grows_on_a_real_batch():
     data = estimate(Sampler(family, 12, seed=3).sample(task, policy)[0])
     norms, coefs = [], []
     for lam in (0.5, 5.0, 50.0):
-        cfg = DualConfig(coef_mode="fixed", kl_coef=lam, cost_kl_coef=lam)
+        cfg = DualConfig(coef_mode="fixed", fixed=FixedCoefConfig(kl_coef=lam, cost_kl_coef=lam))
         assert _selection(cfg) == "natural"
         _, info = dual_step(policy, data, cons, cfg)
         norms.append(info.certificate["proposal_norm"])
@@ -133,6 +133,7 @@ def test_fixed_mode_binding_step_meets_the_model_constraint(family_name):
     from safemeta.adaptation.batched import run_serial
     from safemeta.adaptation.dual import (
         DualConfig,
+        FixedCoefConfig,
         natural_candidate,
         natural_moments_gen,
     )
@@ -145,7 +146,7 @@ def test_fixed_mode_binding_step_meets_the_model_constraint(family_name):
     policy = GaussianMLPPolicy(family.obs_dim, family.act_dim, seed=1)
     task = family.sample_test(1, seed=0)
     data = estimate(Sampler(family, 30, seed=5).sample(task, policy)[0])
-    cfg = DualConfig(coef_mode="fixed", kl_coef=2.0, cost_kl_coef=2.0)
+    cfg = DualConfig(coef_mode="fixed", fixed=FixedCoefConfig(kl_coef=2.0, cost_kl_coef=2.0))
     nu, h = visitation_weights(data, cfg.visitation), horizon_factor(data)
     m = run_serial(natural_moments_gen(policy, data, cfg, nu, h))
     jc = data.episode_costs.double().mean(0).numpy()

@@ -16,6 +16,7 @@ from safemeta.adaptation.certificate import spent_alpha
 from safemeta.adaptation.dual import (
     DualConfig,
     DualState,
+    HighConfidenceConfig,
     certify,
     change_terms,
     dual_step,
@@ -96,7 +97,7 @@ def test_the_held_out_episodes_do_not_choose_the_candidate():
     cfg = DualConfig()
     _, a = dual_step(pol, data, cons, cfg)
     n_fit = a.certificate["fit_episodes"]
-    assert n_fit == int(np.floor(cfg.certificate_split * 10)) and 1 <= n_fit < 8
+    assert n_fit == int(np.floor(cfg.high_confidence.certificate_split * 10)) and 1 <= n_fit < 8
     assert a.certificate["critic_fitted_on"] == "fitting episodes"
     held_out = torch.arange(batch.num_episodes) >= n_fit
     altered = dataclasses.replace(
@@ -145,7 +146,10 @@ def test_the_confidence_is_spent_over_the_steps(steps):
     assert info.state == DualState(k)
     assert info.certificate["step"] == k
     assert info.certificate["alpha"] == pytest.approx(0.1 * 6 / (math.pi**2 * k * k))
-    uni = dataclasses.replace(cfg, confidence_spending="uniform", planned_steps=3)
+    uni = dataclasses.replace(
+        cfg,
+        high_confidence=HighConfidenceConfig(confidence_spending="uniform", planned_steps=3),
+    )
     _, info = dual_step(pol, data, ConstraintSpec.make([12.0]), uni, state)
     assert info.certificate["alpha"] == pytest.approx(spent_alpha(0.1, k, "uniform", 3))
     if k > 3:  # beyond the plan nothing is certified
@@ -351,11 +355,12 @@ def test_the_safety_test_uses_the_held_out_episodes_only():
 
     refit = held_out_td_errors(data, cert["fit_episodes"])  # the step's critic: fitting episodes
     d = with_gae_lambda(
-        dataclasses.replace(data, td_errors=refit, lam=float("nan")), cfg.certificate_lambda
+        dataclasses.replace(data, td_errors=refit, lam=float("nan")),
+        cfg.high_confidence.certificate_lambda,
     )
     ids = episode_ids(d)
     test = subset_episodes(d, np.arange(cert["fit_episodes"], 30), ids)
-    a_change = cert["alpha"] * (1 - cfg.cost_bound_share)
+    a_change = cert["alpha"] * (1 - cfg.high_confidence.cost_bound_share)
     h = horizon_factor(d)
     with torch.no_grad():
         held_out = change_terms(new, test, info.cost_kl_coef, h, pol(test.obs))
@@ -375,7 +380,7 @@ def test_the_next_step_fits_its_critic_on_the_previous_batch_too():
     task = fam.sample_test(1, seed=3)[0]
     pol = start_policy(task)
     first = estimate(Sampler(fam, 10, seed=3).sample([task], [pol])[0])
-    cfg = DualConfig(fit_on_previous_batch=False)
+    cfg = DualConfig(high_confidence=HighConfidenceConfig(fit_on_previous_batch=False))
     cons = ConstraintSpec.make([12.0])
     new, info = dual_step(pol, first, cons, cfg)
     assert info.state.critic_batches == (first.source,)
@@ -400,7 +405,7 @@ def test_the_next_step_fits_its_critic_on_the_previous_batch_too():
     "options",
     [
         {"certification": "plug-in", "candidate_selection": "natural"},
-        {"certification": "plug-in", "candidate_selection": "tilt", "kl_rule": "policy"},
+        {"certification": "plug-in", "candidate_selection": "tilt", "tilt": {"kl_rule": "policy"}},
         {"certification": "high-confidence", "candidate_selection": "tilt"},
     ],
     ids=["plug-in-natural", "plug-in-tilt-policy-kl", "hc-tilt"],

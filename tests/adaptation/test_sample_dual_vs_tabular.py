@@ -78,8 +78,7 @@ def _through_the_sampler(slack, episodes, horizon, gae_lambda, lam, n_tasks):
     cfg = DualConfig(
         certification="plug-in",
         coef_mode="fixed",
-        kl_coef=lam,
-        cost_kl_coef=lam,
+        fixed={"kl_coef": lam, "cost_kl_coef": lam},
         projection_steps=40,
         fisher_damping=1e-6,
         fisher_samples=10**6,

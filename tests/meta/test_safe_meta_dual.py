@@ -308,9 +308,7 @@ def test_meta_test_with_an_infinite_margin_takes_no_step(bandit):
     assert torch.equal(new[0].mean_head.bias, learner.policy.mean_head.bias)
     assert new[0] is not learner.policy
     # the same batch in meta-training (margin 0 while calibrating) does move
-    learner._training = True
-    moved, infos, _ = learner.adapt([learner.policy], datas)
-    learner._training = False
+    moved, infos, _ = learner._adapt_with(learner.training_adaptation, [learner.policy], datas)
     assert infos[0].certification != "rejected"
     assert _bias(moved[0]) != pytest.approx(b0, abs=1e-6)
 
@@ -401,3 +399,31 @@ def test_leave_one_out_residuals_are_per_constraint_and_uncalibrated_steps_are_e
     assert info.kl == 0.0 and info.certification == "rejected" and info.status == "uncalibrated"
     assert np.allclose(info.predicted_costs, data.cost_returns.numpy())
     assert info.as_dict()["predicted_costs"] == pytest.approx(data.cost_returns.tolist())
+
+
+def test_each_phase_has_one_rule_config_resolved_at_construction(bandit):
+    """Meta-training adapts with ``training_adaptation`` (plug-in, so the tilt), the meta-test
+    with ``test_adaptation`` (high-confidence, so the natural candidate); ``iteration()``
+    changes neither, and assigning ``adaptation`` resolves both again."""
+    from safemeta.adaptation.dual import DualConfig
+
+    sampler = bandit.Sampler(40, _reward(), _cost())
+    learner = _learner(bandit, sampler)
+    train, test = learner.training_adaptation, learner.test_adaptation
+    assert (train.certification, train.candidate_selection) == ("plug-in", "tilt")
+    assert (test.certification, test.candidate_selection) == ("high-confidence", "natural")
+    assert learner.adaptation.candidate_selection == "auto"  # the user's config, as given
+    seen = []
+    rule = learner.rule
+    learner.rule = lambda pol, data, cons, cfg, state: (
+        seen.append(cfg) or rule(pol, data, cons, cfg, state)
+    )
+    learner.iteration(bandit.tasks(0.0, 0.0), 0)
+    assert seen and all(cfg is train for cfg in seen)
+    assert learner.training_adaptation is train and learner.test_adaptation is test
+    learner.adaptation = DualConfig(candidate_selection="tilt")
+    assert learner.test_adaptation.candidate_selection == "tilt"
+    assert learner.training_adaptation.certification == "plug-in"
+    same = _learner(bandit, sampler, training_certification="adaptation")
+    assert same.training_adaptation == same.test_adaptation
+    assert same.training_adaptation.certification == "high-confidence"

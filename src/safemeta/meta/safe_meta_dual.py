@@ -32,6 +32,7 @@ import torch
 
 from safemeta.adaptation.base import (
     ConstraintSpec,
+    adapt_tasks,
     cost_estimate,
     horizon_factor,
     visitation_weights,
@@ -69,6 +70,16 @@ class UncalibratedStep:
 
 class SafeMetaDual(LearnerBase):
     """Algorithm 2 with the ``dual`` adaptation rule (see the module docstring).
+
+    **One rule config per phase**, resolved once in the constructor (and again only when
+    ``adaptation`` is assigned): ``test_adaptation`` is the step of the meta-test and deployment
+    (``adaptation`` with ``candidate_selection: auto`` resolved: by default the natural candidate
+    and the high-confidence certificate); ``training_adaptation`` the inner step of
+    meta-training (with ``meta.training_certification: plug-in``, the default, ``adaptation``
+    with the plug-in certificate, so ``auto`` resolves to the tilt and its projection; with
+    ``adaptation`` the test step itself). So by default the meta-gradient is taken through a
+    step the deployed learner does not take; docs/design.md gives the measurement behind it.
+    ``iteration()`` never changes either config.
 
     Args:
         family: the task family (thresholds d, γ, horizon).
@@ -108,7 +119,36 @@ class SafeMetaDual(LearnerBase):
         )
         self._violation_streak = 0
         self._best_violation = np.inf
-        self._training = False
+        self._resolve_phases()
+
+    @property
+    def adaptation(self):
+        """The rule config as given; ``training_adaptation`` and ``test_adaptation`` are
+        resolved from it (assigning it resolves them again)."""
+        return self._adaptation
+
+    @adaptation.setter
+    def adaptation(self, config) -> None:
+        self._adaptation = config
+        if getattr(self, "meta", None) is not None:
+            self._resolve_phases()
+
+    def _resolve_phases(self) -> None:
+        """``training_adaptation`` and ``test_adaptation`` from ``adaptation`` (see the class
+        docstring); the only place either is made."""
+        from safemeta.adaptation.dual.config import resolved_selection
+
+        def resolve(cfg):
+            if hasattr(cfg, "candidate_selection") and hasattr(cfg, "certification"):
+                return dataclasses.replace(cfg, candidate_selection=resolved_selection(cfg))
+            return cfg
+
+        cfg = self._adaptation
+        self.test_adaptation = resolve(cfg)
+        training = cfg
+        if self.meta.training_certification == "plug-in" and hasattr(cfg, "certification"):
+            training = dataclasses.replace(cfg, certification="plug-in")
+        self.training_adaptation = resolve(training)
 
     # --- adaptation (used in meta-training and by the meta-test evaluator) -----------------
     @property
@@ -134,14 +174,21 @@ class SafeMetaDual(LearnerBase):
         return ConstraintSpec.make(self.thresholds, self.allowance, np.where(np.isfinite(m), m, 0))
 
     def adapt(self, policies, datas, state=None):
-        """One ``dual`` step per task (see :meth:`LearnerBase.adapt`). Outside meta-training, an
-        infinite calibrated margin (too few calibration gaps for the miss rate) certifies
-        nothing: every π_k is kept (certification ``rejected``, status ``uncalibrated``)."""
-        if self._training or np.all(np.isfinite(self.margin())):
-            return super().adapt(policies, datas, state)
+        """One meta-test ``dual`` step per task with ``test_adaptation`` (see
+        :meth:`LearnerBase.adapt`). An infinite calibrated margin (too few calibration gaps
+        for the miss rate) certifies nothing: every π_k is kept (certification ``rejected``,
+        status ``uncalibrated``)."""
+        if np.all(np.isfinite(self.margin())):
+            return self._adapt_with(self.test_adaptation, policies, datas, state)
         infos = [UncalibratedStep.of(d) for d in datas]
         states = list(state) if state is not None else [None] * len(policies)
         return [p.clone() for p in policies], infos, states
+
+    def _adapt_with(self, config, policies, datas, state=None):
+        """One step of the rule with ``config`` on every task (``adapt_tasks``)."""
+        return adapt_tasks(
+            self.rule_name, policies, datas, self.constraints(), config, state, rule=self.rule
+        )
 
     def observe(self, infos, realised_costs) -> None:
         """Record predicted vs realised costs of adapted policies (calibration, §2.4). Called by
@@ -157,15 +204,11 @@ class SafeMetaDual(LearnerBase):
 
         t = time.perf_counter()
         calibrating = self.calibrated and not self.calibrator.ready
-        self._training = True
-        rule_config = self.adaptation
-        if self.meta.training_certification == "plug-in" and hasattr(rule_config, "certification"):
-            self.adaptation = dataclasses.replace(rule_config, certification="plug-in")
-        try:
-            adapted, infos, _ = self.adapt([self.policy] * len(tasks), datas)
-        finally:
-            self._training = False
-            self.adaptation = rule_config
+        # the training phase's own step (resolved once, see the class docstring); an infinite
+        # calibrated margin counts as 0 here, so the first gaps can be collected
+        adapted, infos, _ = self._adapt_with(
+            self.training_adaptation, [self.policy] * len(tasks), datas
+        )
         timings["adaptation_seconds"] += time.perf_counter() - t
 
         datas2 = self._collect(tasks, adapted, timings)  # D'_k with π_{τ_k}

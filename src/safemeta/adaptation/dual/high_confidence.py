@@ -204,7 +204,9 @@ def high_confidence_gen(
     hc = cfg.high_confidence
     p = data.num_costs
     k = int(steps) + 1
-    alpha = spent_alpha(1.0 - cfg.confidence, k, hc.confidence_spending, hc.planned_steps)
+    spending = hc.confidence_spending
+    planned = hc.planned_steps if spending == "uniform" else 0  # K of the uniform spending
+    alpha = spent_alpha(1.0 - cfg.confidence, k, spending, planned)
     a_cost = alpha * hc.cost_bound_share / p
     a_change = alpha * (1.0 - hc.cost_bound_share) / p
     own_source = data.source  # this step's episodes: the next step's earlier batch

@@ -134,7 +134,9 @@ class PlugInCertificate(Certificate):
         t0 = clock()
         nu = visitation_weights(data, cfg.visitation)
         h = horizon_factor(data)
-        jc = cost_estimate(data, cfg.plug_in.cost_estimate, cfg.plug_in.ucb_confidence)
+        pi = cfg.plug_in
+        ucb = pi.ucb_confidence if pi.cost_estimate == "ucb" else 0.9  # 0.9: unused by `mean`
+        jc = cost_estimate(data, pi.cost_estimate, ucb)
         limits = constraints.limits
         prop = yield from propose_gen(policy, data, jc, limits, cfg, nu, h)
         t1 = clock()
