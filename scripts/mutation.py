@@ -2,17 +2,18 @@
 
     python scripts/mutation.py [FILE ...] [--max-children N] [--json OUT] [--keep] [--list]
 
-For every FILE (default: every module of ``src/safemeta/adaptation/``, ``src/safemeta/meta/``
-and ``src/safemeta/rollouts/estimate.py``) a scratch copy of the repository's ``src/``,
-``tests/`` and ``pyproject.toml`` is made under ``mutants-work/<file>/`` (git-ignored), with the
-``[tool.mutmut]`` section of ``pyproject.toml`` narrowed to that file (``only_mutate``) and to a
-fast test selection for it (``pytest_add_cli_args_test_selection``, the table ``TESTS`` below);
-``mutmut run`` there mutates the file (mutmut copies the tree again into ``mutants/``), runs the
-covering tests of every mutant, and the script prints killed / total per file: killed includes
-timeouts, as in mutmut's own score; "no tests" mutants (code no selected test runs) count as
-not killed. Per-mutant outcomes go to the JSON (``--json``, default
-``mutants-work/mutation.json``), so surviving mutants can be read with ``mutmut show NAME`` in the
-scratch directory (kept with ``--keep``).
+For every FILE (default: every module of ``src/safemeta/adaptation/``, its ``dual/`` package
+included, ``src/safemeta/meta/``, ``src/safemeta/rollouts/estimate.py`` and ``split.py``) a
+scratch copy of the repository's ``src/``, ``tests/`` and ``pyproject.toml`` is made under
+``mutants-work/<file>/`` (git-ignored), with the ``[tool.mutmut]`` section of ``pyproject.toml``
+narrowed to that file (``only_mutate``) and to a fast test selection for it
+(``pytest_add_cli_args_test_selection``, the table ``TESTS`` below); ``mutmut run`` there
+mutates the file (mutmut copies the tree again into ``mutants/``), runs the covering tests of
+every mutant, and the script prints killed / total per file: killed includes timeouts, as in
+mutmut's own score; "no tests" mutants (code no selected test runs) count as not killed.
+Per-mutant outcomes go to the JSON (``--json``, default ``mutants-work/mutation.json``), so
+surviving mutants can be read with ``mutmut show NAME`` in the scratch directory (kept with
+``--keep``).
 
 A full run is slow on 2 cores (minutes to an hour per file): pass the files you changed.
 """
@@ -32,11 +33,26 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 WORK = ROOT / "mutants-work"
-TARGET_DIRS = ("src/safemeta/adaptation", "src/safemeta/meta")
-TARGET_FILES = ("src/safemeta/rollouts/estimate.py",)
+TARGET_DIRS = ("src/safemeta/adaptation", "src/safemeta/adaptation/dual", "src/safemeta/meta")
+TARGET_FILES = ("src/safemeta/rollouts/estimate.py", "src/safemeta/rollouts/split.py")
+#: The modules of rule ``dual`` (the package that was ``adaptation/dual.py``).
+DUAL = tuple(
+    f"src/safemeta/adaptation/dual/{m}.py"
+    for m in (
+        "config",
+        "state",
+        "natural",
+        "tilt",
+        "candidate",
+        "plug_in",
+        "high_confidence",
+        "step",
+    )
+)
 #: Files that must reach the issue-10 target (≥ 80% of mutants killed).
 TARGETED = (
-    "src/safemeta/adaptation/dual.py",
+    *DUAL,
+    "src/safemeta/rollouts/split.py",
     "src/safemeta/adaptation/dual_math.py",
     "src/safemeta/meta/safe_meta_dual.py",
     "src/safemeta/meta/calibration.py",
@@ -46,15 +62,20 @@ TARGET_SCORE = 0.8
 
 _A, _M = "tests/adaptation/", "tests/meta/"
 #: The fast test selection of each file (globs; missing ones are skipped).
+_DUAL_TESTS = [
+    _A + "test_dual_step.py",
+    _A + "test_batched.py",
+    _A + "test_sample_dual_vs_tabular.py",
+    _A + "test_certificate*.py",
+    _A + "test_dual_high_confidence.py",
+    _A + "test_dual_previous_batch.py",
+    _A + "test_dual_fixed_natural.py",
+    _A + "test_dual_config.py",
+    _M + "test_dual_step_certificate.py",
+]
 TESTS: dict[str, list[str]] = {
-    "src/safemeta/adaptation/dual.py": [
-        _A + "test_dual_step.py",
-        _A + "test_batched.py",
-        _A + "test_sample_dual_vs_tabular.py",
-        _A + "test_certificate*.py",
-        _A + "test_dual_high_confidence.py",
-        _M + "test_dual_step_certificate.py",
-    ],
+    **dict.fromkeys(DUAL, _DUAL_TESTS),
+    "src/safemeta/rollouts/split.py": _DUAL_TESTS,
     "src/safemeta/adaptation/dual_math.py": [
         _A + "test_dual_math.py",
         _A + "test_sample_dual_vs_tabular.py",

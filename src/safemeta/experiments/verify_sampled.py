@@ -48,7 +48,7 @@ SETTINGS: dict[str, dict[str, dict[str, Any]]] = {
     "dual": {
         "high-confidence": {"certification": "high-confidence"},
         "plug-in": {"certification": "plug-in"},
-        "plug-in-ucb": {"certification": "plug-in", "cost_estimate": "ucb"},
+        "plug-in-ucb": {"certification": "plug-in", "plug_in": {"cost_estimate": "ucb"}},
     },
 }
 
@@ -221,6 +221,7 @@ def rule_config(label: str, confidence: float, extra: dict[str, Any] | None = No
     name, overrides = parse_rule_label(label)
     rule, cls = get_rule(name)
     fields = {f.name for f in dataclasses.fields(cls)} if cls is not None else set()
+    fields |= set(getattr(cls, "MOVED_KEYS", ()))  # earlier flat keys (from_dict moves them)
     opts = dict(overrides)
     if "confidence" in fields:
         opts.setdefault("confidence", confidence)

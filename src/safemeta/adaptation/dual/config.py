@@ -329,6 +329,7 @@ def _flat_property(group: str, key: str):
 
 for _key, _group in MOVED_KEYS.items():
     setattr(DualConfig, _key, _flat_property(_group, _key))
+DualConfig.MOVED_KEYS = MOVED_KEYS  # not a field: the keys ``upgrade_keys`` accepts
 
 
 def resolved_selection(cfg: DualConfig) -> str:
