@@ -7,7 +7,7 @@ control flow, forward passes, the certificate) runs inside the generator as in t
 code. Two drivers run such generators:
 
 - :func:`run_serial`: one task, each request solved by the per-task reference kernels
-  (:func:`safemeta.adaptation.cpo.weighted_fvp` or
+  (:func:`safemeta.policies.trust_region.weighted_fvp` or
   :func:`safemeta.policies.trust_region.fisher_vector_product`, double backprop per product,
   and :func:`~safemeta.policies.trust_region.conjugate_gradient` per right-hand side): the
   rules' per-task functions (``dual_step``, ``cpo_step``, ...) are this driver, bitwise equal
@@ -100,8 +100,11 @@ class TaskClock:
 
 def solve_serial(req: FisherSolve) -> FisherSolution:
     """The per-task reference: autograd Fisher-vector products and one CG per right-hand side."""
-    from safemeta.adaptation.cpo import weighted_fvp
-    from safemeta.policies.trust_region import conjugate_gradient, fisher_vector_product
+    from safemeta.policies.trust_region import (
+        conjugate_gradient,
+        fisher_vector_product,
+        weighted_fvp,
+    )
 
     if req.weights is None:
         fvp = fisher_vector_product(req.policy, req.obs, damping=req.damping)

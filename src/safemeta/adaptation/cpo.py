@@ -72,6 +72,7 @@ from safemeta.adaptation.pg import (
 )
 from safemeta.config import option
 from safemeta.policies.params import flat_grad, flat_params, set_flat_params
+from safemeta.policies.trust_region import weighted_fvp  # re-exported: its old home
 
 _EPS = 1e-12
 
@@ -311,24 +312,6 @@ def dense_cpo_step(H, g, B, c, max_kl: float) -> tuple[np.ndarray, CPOSolution]:
 
 
 # --- Fisher-vector products, line search -------------------------------------------------------
-
-
-def weighted_fvp(policy, obs: torch.Tensor, weights: torch.Tensor, damping: float):
-    """v ↦ (H + damping·I) v with H = ∇²_θ Σ_n w_n KL(π_θk(.|s_n) ‖ π_θ(.|s_n)) at θ = θ_k.
-
-    ``weights`` (N,) should sum to 1 (the Fisher matrix of the weighted mean KL). One double
-    backward per call, as :func:`safemeta.policies.trust_region.fisher_vector_product`.
-    """
-    params = list(policy.parameters())
-    with torch.no_grad():
-        old = policy(obs)
-    kl = weights @ policy.dist_kl(old, policy(obs)).to(weights.dtype)
-    grad_kl = flat_grad(kl, params, create_graph=True)
-
-    def fvp(v: torch.Tensor) -> torch.Tensor:
-        return flat_grad(grad_kl @ v.detach(), params, retain_graph=True) + damping * v
-
-    return fvp
 
 
 def fisher_subsample(data: AdaptationData, w: torch.Tensor, samples: int):

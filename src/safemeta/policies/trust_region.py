@@ -291,3 +291,21 @@ def trpo_step(
         grad_norm=grad_norm,
         reason="accepted",
     )
+
+
+def weighted_fvp(policy, obs: torch.Tensor, weights: torch.Tensor, damping: float):
+    """v ↦ (H + damping·I) v with H = ∇²_θ Σ_n w_n KL(π_θk(.|s_n) ‖ π_θ(.|s_n)) at θ = θ_k.
+
+    ``weights`` (N,) should sum to 1 (the Fisher matrix of the weighted mean KL). One double
+    backward per call, as :func:`fisher_vector_product`.
+    """
+    params = list(policy.parameters())
+    with torch.no_grad():
+        old = policy(obs)
+    kl = weights @ policy.dist_kl(old, policy(obs)).to(weights.dtype)
+    grad_kl = flat_grad(kl, params, create_graph=True)
+
+    def fvp(v: torch.Tensor) -> torch.Tensor:
+        return flat_grad(grad_kl @ v.detach(), params, retain_graph=True) + damping * v
+
+    return fvp
