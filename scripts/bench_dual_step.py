@@ -96,6 +96,7 @@ def main(argv=None) -> int:
             cmd = [sys.executable, __file__, "--tasks", args.tasks, "--repeats", str(args.repeats)]
             out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
             rows[name].append(json.loads(out.strip().splitlines()[-1]))
+            print(name, json.dumps(rows[name][-1]), flush=True)
     for name, rs in rows.items():
         sec = {k: statistics.median(r["seconds"][k] for r in rs) for k in rs[0]["seconds"]}
         print(
