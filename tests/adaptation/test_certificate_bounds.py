@@ -123,7 +123,9 @@ def test_cost_range_option_is_checked_with_a_message():
 
     assert cost_range_for([], 2, "student-t-approx") is None
     np.testing.assert_array_equal(cost_range_for([0, 1, 0, 5], 2, "betting"), [[0, 1], [0, 5]])
-    with pytest.raises(UserError, match="bound: betting needs adaptation.cost_range"):
+    with pytest.raises(
+        UserError, match="bound: betting needs adaptation.high_confidence.cost_range"
+    ):
         cost_range_for([], 1, "betting")
     with pytest.raises(UserError, match="cost_range must be 4 finite numbers"):
         cost_range_for([0, 1], 2, "bernstein")

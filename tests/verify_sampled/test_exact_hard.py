@@ -238,7 +238,7 @@ def test_a_valid_bound_on_a_family_without_declared_bounds_is_refused_with_the_f
 
     prob = tabular_problem((0.0, 0.02))
     tasks = prob.family.sample_test(1, seed=0)
-    with pytest.raises(UserError, match="needs adaptation.cost_range"):
+    with pytest.raises(UserError, match="needs adaptation.high_confidence.cost_range"):
         run_rule(
             prob,
             tasks,

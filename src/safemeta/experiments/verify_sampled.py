@@ -49,12 +49,18 @@ SETTINGS: dict[str, dict[str, dict[str, Any]]] = {
         "high-confidence": {"certification": "high-confidence"},
         "high-confidence-lambda1": {
             "certification": "high-confidence",
-            "certificate_lambda": 1.0,
+            "high_confidence": {"certificate_lambda": 1.0},
         },
-        "high-confidence-bernstein": {"certification": "high-confidence", "bound": "bernstein"},
-        "high-confidence-betting": {"certification": "high-confidence", "bound": "betting"},
+        "high-confidence-bernstein": {
+            "certification": "high-confidence",
+            "high_confidence": {"bound": "bernstein"},
+        },
+        "high-confidence-betting": {
+            "certification": "high-confidence",
+            "high_confidence": {"bound": "betting"},
+        },
         "plug-in": {"certification": "plug-in"},
-        "plug-in-ucb": {"certification": "plug-in", "cost_estimate": "ucb"},
+        "plug-in-ucb": {"certification": "plug-in", "plug_in": {"cost_estimate": "ucb"}},
     },
 }
 
@@ -280,10 +286,14 @@ def rule_config(label: str, confidence: float, extra: dict[str, Any] | None = No
     name, overrides = parse_rule_label(label)
     rule, cls = get_rule(name)
     fields = {f.name for f in dataclasses.fields(cls)} if cls is not None else set()
+    fields |= set(getattr(cls, "MOVED_KEYS", ()))  # earlier flat keys (from_dict moves them)
     opts = dict(overrides)
     if "confidence" in fields:
         opts.setdefault("confidence", confidence)
-    opts.update(extra or {})
+    for key, value in (extra or {}).items():  # nested configs merged, not replaced
+        if isinstance(value, dict) and isinstance(opts.get(key), dict):
+            value = {**opts[key], **value}
+        opts[key] = value
     unknown = sorted(set(opts) - fields)
     if unknown:
         raise UserError(f"rule '{name}' has no option(s) {unknown} (label '{label}')")
@@ -313,11 +323,13 @@ def _with_cost_range(label: str, family, options: dict[str, Any] | None) -> dict
 
     out = dict(options or {})
     _, cls = get_rule(parse_rule_label(label)[0])
-    if cls is None or "cost_range" not in {f.name for f in dataclasses.fields(cls)}:
+    if cls is None or "high_confidence" not in {f.name for f in dataclasses.fields(cls)}:
         return out
     rng = episode_range_of(family)
-    if rng is not None:
-        out.setdefault("cost_range", rng)
+    if rng is not None and "cost_range" not in out:
+        nested = dict(out.get("high_confidence") or {})
+        nested.setdefault("cost_range", rng)
+        out["high_confidence"] = nested
     return out
 
 
@@ -326,7 +338,7 @@ def rule_bound(label: str, confidence: float = 0.95, options=None) -> str | None
     _, cfg = rule_config(label, confidence, options)
     if cfg is None or getattr(cfg, "certification", None) != "high-confidence":
         return None
-    return getattr(cfg, "bound", None)
+    return cfg.high_confidence.bound
 
 
 def _params(policy) -> np.ndarray:
