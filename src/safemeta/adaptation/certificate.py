@@ -225,7 +225,8 @@ def cost_range_for(flat, p: int, bound: str) -> np.ndarray | None:
             raise UserError(
                 f"bound: {bound} needs adaptation.high_confidence.cost_range (the range "
                 "[low, high] of one episode's discounted cost per constraint): declare the task "
-                "family's cost_bounds and pass episode_cost_range(...), or use bound: student-t-approx"
+                "family's cost_bounds and pass episode_cost_range(...), or use "
+                "bound: student-t-approx"
             )
         return None
     r = np.asarray(flat, np.float64).reshape(-1)
