@@ -106,10 +106,11 @@ def test_a_node_removed_mid_grid_gives_the_local_results(tmp_path, cluster):
         atomic_write_json(out / "cells" / cell.file_name, record)
         seen.append(record)
         if len(seen) == 1:  # mid-grid: the next cell runs on `first`, the others wait
+            nodes["first"] = first.node_id
+            cluster.remove_node(first)  # the cells left wait (no CPU) and the one running dies
+            nodes["removed_at"] = time.time()
             nodes["second"] = cluster.add_node(num_cpus=1)
             cluster.wait_for_nodes()
-            nodes["first"] = first.node_id
-            cluster.remove_node(first)
 
     ray_grid.run_cells_on_ray(cells, out, _base, finish, address=cluster.address, log=print)
 
@@ -119,9 +120,14 @@ def test_a_node_removed_mid_grid_gives_the_local_results(tmp_path, cluster):
         assert got[name]["status"] == "ok", got[name].get("error")
         assert strip(got[name]) == strip(want[name]), name
     assert run_files(out) == run_files(tmp_path / "local")
-    # the first cell ran on the removed node, every later one on the node that was left
+    # the first cell ran on the removed node; every later one on the new node, except one that
+    # had finished there while the driver was still writing the first record
     assert seen[0]["ray"]["node"] == nodes["first"]
-    assert {r["ray"]["node"] for r in seen[1:]} == {nodes["second"].node_id}
+    for r in seen[1:]:
+        assert r["ray"]["node"] == nodes["second"].node_id or (
+            r["ray"]["node"] == nodes["first"] and r["ray"]["started"] < nodes["removed_at"]
+        )
+    assert sum(r["ray"]["node"] == nodes["second"].node_id for r in seen) >= 2
     # the rule cell got its source run directory shipped to it (no shared filesystem needed)
     assert got[cells[2].file_name]["result"]["steps"]
 
