@@ -23,6 +23,12 @@ from safemeta.rollouts import estimate
 
 RTOL, ATOL = 1e-2, 1e-5
 STEP_RTOL = 1e-3
+# λ is tuned by brentq to xtol = 0.01 in log λ (adaptation/dual/tilt.py), so what scales with
+# it — the tilt's KL ``weight_kl`` and the natural proposal's length ``proposal_norm`` — is
+# determined to the tuner's precision, not to rounding. Measured on car-circle-hazard (task 2 of
+# the case below): scaling θ by 1 ± 1e-7 moves the per-task reference's own weight_kl
+# 0.0295 → 0.0300 and proposal_norm 0.878 → 0.849 (3.4 %); these two are compared to 5 %.
+TUNED_RTOL = {"weight_kl": 5e-2, "proposal_norm": 5e-2}
 EPISODES = {"context-bandit": 30}
 
 
@@ -68,7 +74,8 @@ def _assert_infos_equal(a, b):
             if math.isnan(x) or math.isnan(y):
                 assert math.isnan(x) and math.isnan(y), k
             else:
-                assert x == pytest.approx(y, rel=RTOL, abs=ATOL), k
+                rtol = TUNED_RTOL.get(k.rsplit(".", 1)[-1], RTOL)
+                assert x == pytest.approx(y, rel=rtol, abs=ATOL), k
         else:
             assert x == y, k
 
