@@ -369,7 +369,7 @@ def test_worker_dying_twice_exits_5(tmp_path, capsys):
         ("task_overrides: {thresholds: abc}\n", "task_overrides"),
         ("task_overrides: {horizon: 0}\n", "task_overrides.horizon"),
         ("task_overrides: {bogus: 1}\n", "task_overrides.bogus"),
-        ("adaptation: {kl_coef: -1}\n", "adaptation.kl_coef"),
+        ("adaptation: {fixed: {kl_coef: -1}}\n", "adaptation.fixed.kl_coef"),
         ("meta: {max_kl: -0.01}\n", "meta.max_kl"),
         ("sampler: {backend: threads}\n", "sampler.backend"),
         ("sampler: {workers: 0}\n", "sampler.workers"),
