@@ -401,6 +401,12 @@ class MetaPolicy:
             "seed": int(seed),
         }
         low, high = _spaces_of(family)
+        if getattr(final, "is_episode_mixture", False):  # safe-pce: a per-episode mixture
+            from safemeta.deploy.mixture import MixturePolicy
+
+            return MixturePolicy.from_actor(
+                final, action_low=low, action_high=high, metadata=meta, seed=seed
+            )
         return AdaptedPolicy(final, action_low=low, action_high=high, metadata=meta, seed=seed)
 
 

@@ -248,6 +248,10 @@ class Policy:
                 else ""
             )
             raise UserError(f"{where} is not a {POLICY_FORMAT} file (found {found!r}){hint}")
+        if state.get("class") == "EpisodeMixture":  # a per-episode mixture (safe-pce)
+            from safemeta.deploy.mixture import MixturePolicy
+
+            return MixturePolicy.from_mixture_state(state, seed=seed, where=where)
         for key in ("class", "architecture", "state_dict", "spaces"):
             if key not in state:
                 raise UserError(f"{where} has no '{key}' entry; it is incomplete or corrupted")

@@ -138,7 +138,11 @@ class TrainConfig:
         from safemeta.config import from_dict
         from safemeta.meta.base import get_learner
 
-        rule_name = getattr(get_learner(self.algo), "rule_name", None)
+        learner = get_learner(self.algo)
+        own = getattr(learner, "config_class", None)  # a learner with its own options (safe-pce)
+        if own is not None:
+            return from_dict(own, self.adaptation, prefix="adaptation.")
+        rule_name = getattr(learner, "rule_name", None)
         if rule_name is None:
             return dict(self.adaptation)
         _, cls = get_rule(rule_name)

@@ -260,5 +260,6 @@ def _load() -> None:
         "safemeta.meta.maml",
         "safemeta.meta.meta_cpo",
         "safemeta.meta.meta_crpo",
+        "safemeta.meta.safe_pce",
     ):
         importlib.import_module(mod)

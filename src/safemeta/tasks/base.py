@@ -134,6 +134,16 @@ class TaskFamily(abc.ABC):
     def num_costs(self) -> int:
         return int(len(self.thresholds))
 
+    def task_distance(self, a: TaskSpec, b: TaskSpec) -> float:
+        """A distance between two tasks of the family (the ``safe-pce`` cover's check oracle).
+
+        The default is :func:`default_task_distance`: the largest absolute difference of the
+        tasks' real-valued parameters. Families whose parameters are not on one scale, or that
+        know a value-relevant distance (Ni & Kamgarpour's max of reward, cost, initial-state and
+        transition differences), override it.
+        """
+        return default_task_distance(a, b)
+
     def describe(self) -> str:
         """One line for ``safemeta list``."""
         doc = (type(self).__doc__ or "").strip().splitlines()
@@ -178,6 +188,38 @@ def family_settings(family, horizon: Any, gamma: Any, thresholds: Any) -> None:
             f"{p} non-negative number(s), got {thresholds!r}"
         )
     family.thresholds = d
+
+
+def task_parameters(task: Any) -> np.ndarray:
+    """The real-valued parameters of a task spec, flattened in field order, ``(n,)`` float64.
+
+    Float fields and float arrays of a dataclass spec; ``task_id``, strings, integers and
+    booleans (seeds, counts, flags) are left out. A spec that is not a dataclass has none.
+    """
+    if not dataclasses.is_dataclass(task):
+        return np.zeros(0)
+    parts = []
+    for f in dataclasses.fields(task):
+        v = getattr(task, f.name)
+        if isinstance(v, (bool, np.bool_, int, np.integer, str)) or v is None:
+            continue
+        if isinstance(v, (float, np.floating)):
+            parts.append(np.array([float(v)]))
+        elif isinstance(v, np.ndarray) and v.dtype.kind == "f":
+            parts.append(v.astype(np.float64).reshape(-1))
+    return np.concatenate(parts) if parts else np.zeros(0)
+
+
+def default_task_distance(a: Any, b: Any) -> float:
+    """max |θ_a − θ_b| over the tasks' real-valued parameters (:func:`task_parameters`); 0 when
+    they have none (every task is then one cover element)."""
+    pa, pb = task_parameters(a), task_parameters(b)
+    if pa.shape != pb.shape:
+        raise UserError(
+            f"tasks {getattr(a, 'task_id', a)!r} and {getattr(b, 'task_id', b)!r} have different "
+            "parameter layouts; give the family a task_distance(a, b) method"
+        )
+    return float(np.max(np.abs(pa - pb))) if pa.size else 0.0
 
 
 class ConcatVecEnv:
@@ -422,6 +464,10 @@ class _DuckFamily(TaskFamily):
         if hasattr(self._obj, "make_batch_env"):
             return _checked_env(self._obj.make_batch_env(tasks, envs_per_task, seed), self.name)
         return super().make_batch_env(tasks, envs_per_task, seed)
+
+    def task_distance(self, a, b) -> float:
+        own = getattr(self._obj, "task_distance", None)
+        return float(own(a, b)) if callable(own) else default_task_distance(a, b)
 
     def describe(self) -> str:
         describe = getattr(self._obj, "describe", None)
