@@ -241,6 +241,27 @@ def _iteration_seconds(run_dir: Path) -> float:
     return statistics.median(vals) if vals else float("nan")
 
 
+def _training_episodes(run_dir: Path) -> int:
+    """Meta-training episodes of one run: the sum of ``training_episodes`` in metrics.jsonl
+    (learners that report it, e.g. safe-pce), else 2·K·E per logged iteration (D and D′ of
+    every task: what the MAML-style learners sample)."""
+    import json
+
+    cfg = load_yaml(run_dir / "config.yaml") if (run_dir / "config.yaml").is_file() else {}
+    per_iteration = (
+        2 * int(cfg.get("tasks_per_iteration", 0)) * int(cfg.get("episodes_per_task", 0))
+    )
+    total = 0
+    with open(run_dir / "metrics.jsonl", encoding="utf-8") as f:
+        for line in f:
+            try:
+                row = json.loads(line)
+            except ValueError:
+                continue
+            total += int(row.get("training_episodes", per_iteration))
+    return total
+
+
 def _mean_std(values) -> dict[str, Any]:
     arr = np.asarray(values, dtype=np.float64)
     return {
@@ -272,6 +293,7 @@ def summarise(results: dict[str, list[dict]], run_dirs: dict[str, list[Path]]) -
             "test_sampling_seconds_per_step": _mean_std(
                 [r["sampling_seconds"] / (steps + 1) for r in runs]
             ),
+            "training_episodes": _mean_std([_training_episodes(d) for d in run_dirs[algo]]),
             "run_dirs": [str(d) for d in run_dirs[algo]],
         }
     ref = REFERENCE if REFERENCE in out else next(iter(out))

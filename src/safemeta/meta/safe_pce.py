@@ -115,6 +115,10 @@ class SafePCEConfig:
     max_updates: int = option(15, "Cap on the α updates per candidate (m(l)).", low=0)
     seed: int = option(0, "Seed of the per-episode mixture draws.", low=0)
 
+    def validate(self) -> None:
+        _, rule_cls = get_rule(self.expert_rule)
+        from_dict(rule_cls, dict(self.expert), prefix="adaptation.expert.")
+
 
 @dataclasses.dataclass
 class PCEStepInfo:
