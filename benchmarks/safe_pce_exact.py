@@ -190,13 +190,8 @@ def main(argv=None):
             a: [run(fam, a, s, args, overrides) for s in range(args.seeds)]
             for a in ("safe-pce", "safe-meta-dual")
         }
-        # shared reference: best exact reward of a truly feasible deployed policy, per task
-        best = None
-        for a, rs in runs.items():
-            for r in rs:
-                feas = np.all(r["C"] <= r["d"], axis=-1)
-                jb = np.where(feas, r["J"], -np.inf).max(1)
-                best = jb if best is None else best
+        # shared reference: the best exact reward of a truly feasible deployed policy of
+        # either algorithm, per (seed, task)
         per_seed_best = [
             np.maximum.reduce(
                 [

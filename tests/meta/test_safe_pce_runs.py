@@ -1,4 +1,4 @@
-"""safe-pce end to end: `safemeta train`, the shared evaluator, deployment, a cover task, budgets."""
+"""safe-pce end to end: `safemeta train`, the evaluator, deployment, a cover task, budgets."""
 
 from __future__ import annotations
 
