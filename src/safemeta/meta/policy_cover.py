@@ -100,17 +100,18 @@ def _slacks(s) -> np.ndarray:
     return arr
 
 
-def first_alpha(s, *, eps: float, gamma: float, mode: str) -> float:
+def first_alpha(s, *, eps: float, gamma: float, mode: str, code_bound: float = 2.0) -> float:
     """α₁ of Eq. 6, the minimum over constraints (s_j = v_s^j, π_s's margin on the candidate's
     cover task).
 
     ``paper``: α₁ = (s − 2ε(L+2)) / (s − 2ε(L+2) + 2/(1−γ)), 0 when the numerator is ≤ 0.
-    ``code``: s ← max(|s|, 10⁻⁶), α₁ = s / (s + 2) (Eq. 6 with ε = 0 and 2/(1−γ) → 2).
+    ``code``: s ← max(|s|, 10⁻⁶), α₁ = s / (s + B) with the code's B = 2 (Eq. 6 with ε = 0 and
+    2/(1−γ) → 2: twice the largest violation π_l may have, in the cost's units; ``code_bound``).
     """
     s = _slacks(s)
     if _mode(mode) == "code":
         s = np.maximum(np.abs(s), 1e-6)
-        return float(np.min(s / (s + 2.0)))
+        return float(np.min(s / (s + float(code_bound))))
     L = lipschitz_constant(gamma)
     top = s - 2.0 * eps * (L + 2.0)
     vals = np.where(top > 0, top / (np.maximum(top, 0.0) + 2.0 / (1.0 - gamma)), 0.0)
@@ -129,11 +130,13 @@ def next_alpha(alpha: float, s, *, eps: float, gamma: float, mode: str) -> float
     return float(alpha * np.min(3.0 * s / ((2.0 + alpha) * s + c * eps)))
 
 
-def alpha_closed_form(m: int, s: float, *, eps: float, gamma: float, mode: str) -> float:
+def alpha_closed_form(
+    m: int, s: float, *, eps: float, gamma: float, mode: str, code_bound: float = 2.0
+) -> float:
     """α_{m+1} in closed form for one constraint (App. E, exponent corrected):
     α_{m+1} = (s − cε) α₁ / (s α₁ + (s − cε − s α₁) C^m), C = 2/3 + cε/(3s)
     (``code``: ε = 0, C = 2/3). ``m = 0`` gives α₁."""
-    a1 = first_alpha(s, eps=eps, gamma=gamma, mode=mode)
+    a1 = first_alpha(s, eps=eps, gamma=gamma, mode=mode, code_bound=code_bound)
     if m == 0 or a1 == 0.0:
         return a1
     if _mode(mode) == "code":
@@ -166,11 +169,13 @@ def max_updates(s, *, eps: float, gamma: float, mode: str, cap: int) -> int:
     return int(min(cap, math.floor(math.log(eps) / math.log(big_c))))
 
 
-def alpha_schedule(s, *, eps: float, gamma: float, mode: str, updates: int) -> list[float]:
+def alpha_schedule(
+    s, *, eps: float, gamma: float, mode: str, updates: int, code_bound: float = 2.0
+) -> list[float]:
     """[α₁, …, α_updates] by the recursion (``next_alpha``); Hopper's code, s = .3585:
     .152, .212, .287, … (spec §3)."""
     out: list[float] = []
-    a = first_alpha(s, eps=eps, gamma=gamma, mode=mode)
+    a = first_alpha(s, eps=eps, gamma=gamma, mode=mode, code_bound=code_bound)
     for _ in range(int(updates)):
         out.append(a)
         a = next_alpha(a, s, eps=eps, gamma=gamma, mode=mode)

@@ -113,6 +113,14 @@ class SafePCEConfig:
         choices=("measured", "normalised"),
     )
     max_updates: int = option(15, "Cap on the α updates per candidate (m(l)).", low=0)
+    code_alpha_bound: float = option(
+        2.0,
+        "B of `code` mode's α₁ = s/(s+B): twice the largest violation the candidate may have, "
+        "in the cost's units (the code's 2 is Hopper's, d = 5). It is not unit-free: on a "
+        "family with larger costs, raise it (docs/tutorials/baselines.md measures both).",
+        low=0.0,
+        low_open=True,
+    )
     seed: int = option(0, "Seed of the per-episode mixture draws.", low=0)
 
     def validate(self) -> None:
@@ -462,7 +470,7 @@ class SafePCE:
             if n >= need and st.m < cap:
                 kw = {"eps": cfg.test_epsilon, "gamma": gamma, "mode": cfg.mode}
                 if st.m == 0:
-                    st.alpha = pc.first_alpha(c["vs"], **kw)
+                    st.alpha = pc.first_alpha(c["vs"], code_bound=cfg.code_alpha_bound, **kw)
                 else:
                     st.alpha = pc.next_alpha(st.alpha, c["vs"], **kw)
                 st.m += 1
