@@ -115,6 +115,7 @@ def run(family_name, algo, seed, args, overrides):
                     "safe_steps": args.expert_steps,
                     "value_episodes": 50,
                     "test_episodes": args.steps * args.explore,
+                    "code_alpha_bound": args.code_alpha_bound,
                 }
                 if algo == "safe-pce"
                 else {}
@@ -180,6 +181,8 @@ def main(argv=None):
     ap.add_argument("--cover-tasks", type=int, default=400)
     ap.add_argument("--cover-radius", type=float, default=0.5)
     ap.add_argument("--expert-steps", type=int, default=40)
+    ap.add_argument("--code-alpha-bound", type=float, default=2.0)
+    ap.add_argument("--algos", default="safe-pce,safe-meta-dual")
     ap.add_argument("--slack", type=float, nargs=2, default=(0.1, 0.3))
     ap.add_argument("--out", default="runs/pce-exact.json")
     args = ap.parse_args(argv)

@@ -275,10 +275,25 @@ def config_markdown() -> str:
         "| `algo` | adaptation rule |",
         "|---|---|",
     ]
+    own = []  # learners with their own options instead of a rule's (safe-pce)
     for name in learners():
         rule = getattr(get_learner(name), "rule_name", None)
-        out.append(f"| `{name}` | {f'`{rule}`' if rule else '—'} |")
+        cls = getattr(get_learner(name), "config_class", None)
+        if cls is not None:
+            own.append((name, cls))
+            out.append(f"| `{name}` | its own options (`{cls.__name__}`, below) |")
+        else:
+            out.append(f"| `{name}` | {f'`{rule}`' if rule else '—'} |")
     out.append("")
+    for name, cls in own:
+        out += [
+            f"### Learner `{name}` (`{cls.__name__}`)",
+            "",
+            _doc_first_line(cls),
+            "",
+            *_config_table(cls, prefix="adaptation."),
+            "",
+        ]
     for rule_name in rules():
         _, cls = get_rule(rule_name)
         if cls is None:
