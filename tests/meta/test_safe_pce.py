@@ -216,3 +216,26 @@ def test_config_is_validated_through_the_train_config():
         from_dict(TrainConfig, {"algo": "safe-pce", "adaptation": {"mode": "nope"}})
     with pytest.raises(ConfigError, match="adaptation.expert.max_kl"):
         from_dict(TrainConfig, {"algo": "safe-pce", "adaptation": {"expert": {"max_kl": -1}}})
+
+
+def test_the_cover_depends_on_the_run_seed():
+    """Bug caught: the cover's sample was seeded from the first task's id ("train-0") only, so
+    every run seed had the same cover."""
+    from safemeta.experiments.run import build
+
+    covers = []
+    for seed in (0, 0, 1):
+        config = from_dict(
+            TrainConfig,
+            {"algo": "safe-pce", "tasks": "context-bandit", "seed": seed,
+             "adaptation": {"cover_tasks": 40, "cover_radius": 0.5}},
+        )  # fmt: skip
+        family, learner, sampler = build(config, backend="local")
+        sampler.close()
+        learner._build_cover(family.sample_train(2, seed=0))
+        covers.append([pc_task_key(t) for t in learner.cover])
+    assert covers[0] == covers[1] and covers[0] != covers[2]
+
+
+def pc_task_key(task):
+    return tuple(task_parameters(task).round(12))

@@ -244,6 +244,7 @@ class SafePCE:
             "branch": branch,
             "phase_after": self.phase,
             "meta_reward_mean": float(np.mean(rewards)) if rewards else float("nan"),
+            "adapted_reward_mean": float("nan"),  # no inner step in training
             "meta_cost_max": cmax,
             "training_episodes": int(episodes),
             "training_episodes_total": int(self.episodes_total),
@@ -258,7 +259,7 @@ class SafePCE:
         cfg = self.adaptation
         delta = cfg.cover_delta
         n = cfg.cover_tasks or pc.default_cover_tasks(delta)
-        seed = int_seed(self.adaptation.seed, "pce-cover", getattr(tasks[0], "task_id", "") or 0)
+        seed = int_seed(self.adaptation.seed, "pce-cover", self._run_seed())
         for attempt in range(cfg.cover_doublings + 1):
             sample = self.family.sample_train(n, seed=int_seed(seed, attempt))
             close = close_matrix(self.family, sample, cfg.cover_radius)
@@ -281,6 +282,12 @@ class SafePCE:
         self.expert_best = [{} for _ in self.cover]
         self.steps_done = 0
         self.phase = "experts"
+
+    def _run_seed(self) -> int:
+        """The run's randomness (the training sampler's seed, a function of the run seed), so
+        that seeds give different covers and mixture draws; ``adaptation.seed`` varies them
+        within a seed."""
+        return int(getattr(self.sampler, "seed", 0))
 
     def _measure(self, policies, tasks):
         batches = self.sampler.sample(tasks, policies)
@@ -479,7 +486,7 @@ class SafePCE:
                 fresh = False
         st.calls += 1
         cand = st.order[0] if st.order else None
-        seed = int_seed(cfg.seed, "pce-arms", task_position, st.calls)
+        seed = int_seed(cfg.seed, "pce-arms", self._run_seed(), task_position, st.calls)
         mixture = pc.EpisodeMixture(
             self.experts[cand] if cand is not None else None,
             self.policy,
