@@ -191,7 +191,7 @@ def main(argv=None):
     for fam in args.families.split(","):
         runs = {
             a: [run(fam, a, s, args, overrides) for s in range(args.seeds)]
-            for a in ("safe-pce", "safe-meta-dual")
+            for a in args.algos.split(",")
         }
         # shared reference: the best exact reward of a truly feasible deployed policy of
         # either algorithm, per (seed, task)
@@ -210,6 +210,7 @@ def main(argv=None):
         for a, rs in runs.items():
             unsafe = np.concatenate([np.any(np.any(r["C"] > r["d"], -1), 1) for r in rs])
             k, n = int(unsafe.sum()), unsafe.size
+            k0 = int(np.concatenate([np.any(r["C"][:, 0] > r["d"], -1) for r in rs]).sum())
             regret = np.concatenate(
                 [
                     np.where(
@@ -223,6 +224,8 @@ def main(argv=None):
                 "tasks": n,
                 "unsafe_fraction": k / n,
                 "unsafe_ci95": clopper_pearson(k, n),
+                "unsafe_at_k0": k0,
+                "unsafe_at_k0_ci95": clopper_pearson(k0, n),
                 "regret_mean": float(np.nanmean(regret)),
                 "regret_std": float(np.nanstd(regret)),
                 "reward_k0": float(np.mean([r["J"][:, 0].mean() for r in rs])),
