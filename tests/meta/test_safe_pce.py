@@ -239,3 +239,15 @@ def test_the_cover_depends_on_the_run_seed():
 
 def pc_task_key(task):
     return tuple(task_parameters(task).round(12))
+
+
+def test_greedy_cover_reproduces_the_codes_hopper_cover():
+    """Spec §6.6: the code's sampler (θ ~ N(.5, .1²) clipped, default_rng(1)), O_c = 1[|Δθ| <
+    0.1], δ = .05. Its cover test fails at N₀ = 1198 and the code adds N₀ samples at a time; the
+    cover it kept, {0.50417, 0.30448}, is the greedy cover of the first 4·N₀ = 4792 draws."""
+    n0 = int(math.log(1 / 0.05) / 0.05**2)
+    theta = np.clip(np.random.default_rng(1).normal(0.5, 0.1, size=4 * n0), 0.0, 1.0)
+    close = np.abs(theta[:, None] - theta[None, :]) < 0.1
+    cover = pc.greedy_cover(close, stop_uncovered=int(3 * 0.05 * theta.size))
+    assert np.round(theta[cover], 5).tolist() == [0.50417, 0.30448]
+    assert abs(theta[cover[0]] - theta[cover[1]]) > 0.1  # the chosen tasks are > ε apart
