@@ -516,7 +516,16 @@ class MetaPolicy:
         meta["certified"] = bool(record_of["certified"])
         meta["certificate"] = record_of
         low, high = _spaces_of(family)
-        policy = AdaptedPolicy(final, action_low=low, action_high=high, metadata=meta, seed=seed)
+        if getattr(final, "is_episode_mixture", False):  # safe-pce: a per-episode mixture
+            from safemeta.deploy.mixture import MixturePolicy
+
+            policy = MixturePolicy.from_actor(
+                final, action_low=low, action_high=high, metadata=meta, seed=seed
+            )
+        else:
+            policy = AdaptedPolicy(
+                final, action_low=low, action_high=high, metadata=meta, seed=seed
+            )
         if not meta["certified"]:
             name = source.get("env") or (
                 f"{source['split']}-{source['index']}" if source["kind"] == "index" else
@@ -529,9 +538,14 @@ class MetaPolicy:
         return policy
 
     def _uncertified_reason(self, diagnostics: list[dict[str, Any]]) -> str:
-        rule = getattr(self.learner, "rule_name", "") or "the learner's"
+        rule = getattr(self.learner, "rule_name", "")
         if len(diagnostics) <= 1:
             return "no adaptation step was taken (steps=0), so no certificate tested a policy"
+        if not rule:
+            return (
+                f"learner '{self.config.algo}' has no adaptation rule with a certificate, so it "
+                "certifies no policy"
+            )
         if rule != "dual":
             return f"rule '{rule}' has no certificate, so it certifies no policy"
         counts: dict[str, int] = {}
