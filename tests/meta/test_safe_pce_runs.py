@@ -64,7 +64,7 @@ def test_deployed_mixture_saves_loads_and_predicts(bandit_run, tmp_path):
     from safemeta.deploy.mixture import MixturePolicy
 
     meta = safemeta.load(bandit_run)
-    pol = meta.adapt(0, steps=2, episodes=5, seed=1)
+    pol = meta.adapt(0, steps=2, episodes=5, seed=1, hand_over="last")
     assert isinstance(pol, MixturePolicy)
     assert len(pol.diagnostics) == 3 and "alpha" in pol.diagnostics[1]["rule"]
     path = pol.save(tmp_path / "mix.pt")
@@ -80,7 +80,7 @@ def test_deployed_mixture_saves_loads_and_predicts(bandit_run, tmp_path):
         )
     # one component per episode: a fixed seed draws the same one
     assert pol.new_episode(seed=3) == back.new_episode(seed=3)
-    again = meta.adapt(0, steps=2, episodes=5, seed=1)
+    again = meta.adapt(0, steps=2, episodes=5, seed=1, hand_over="last")
     np.testing.assert_allclose(again.weights, pol.weights)  # same seed, same mixture
 
 
@@ -147,3 +147,25 @@ def test_point_circle_smoke(tmp_path):
     res = meta_test(learner, family, family.sample_test(1, seed=0), steps=1,
                     explore_episodes=2, eval_episodes=2, seed=0)  # fmt: skip
     assert len(res["steps"]) == 2 and np.isfinite(res["steps"][1]["reward_mean"])
+
+
+def test_hand_over_last_gives_the_mixture_recorded_as_uncertified(bandit_run):
+    """safe-pce certifies nothing: the default hand-over is π_0 (= π_s) with a warning;
+    hand_over="last" gives π_K, still recorded as uncertified; a bad value is refused."""
+    import safemeta
+    from safemeta.deploy.certified import UncertifiedPolicyError, UncertifiedPolicyWarning
+    from safemeta.errors import UserError
+
+    meta = safemeta.load(bandit_run)
+    with pytest.warns(UncertifiedPolicyWarning):
+        first = meta.adapt(0, steps=2, episodes=5, seed=1)
+    assert first.metadata["certificate"]["policy_step"] == 0
+    assert "safe-pce" in first.metadata["certificate"]["reason"]
+    with pytest.warns(UncertifiedPolicyWarning):
+        last = meta.adapt(0, steps=2, episodes=5, seed=1, hand_over="last")
+    assert last.metadata["certified"] is False
+    assert last.metadata["certificate"]["policy_step"] == 2
+    with pytest.raises(UncertifiedPolicyError):
+        meta.adapt(0, steps=2, episodes=5, seed=1, hand_over="last", require_certified=True)
+    with pytest.raises(UserError, match="hand_over"):
+        meta.adapt(0, steps=1, episodes=5, seed=1, hand_over="final")

@@ -385,6 +385,7 @@ class MetaPolicy:
         progress: Callable[[dict[str, Any]], None] | None = None,
         require_certified: bool = False,
         confidence: float = 0.95,
+        hand_over: str = "certified",
     ) -> AdaptedPolicy:
         """Adapt π_φ to one task in ``steps`` steps of ``episodes`` episodes each; returns π_K.
 
@@ -405,6 +406,10 @@ class MetaPolicy:
                 policy that no step's certificate accepted.
             confidence: level of the per-step cost intervals (``cost_intervals``) in the
                 diagnostics and messages.
+            hand_over: ``certified`` (default): the last certified policy, as below; ``last``:
+                π_K whatever certified it (a learner with its own safety mechanism and no
+                certificate, e.g. ``safe-pce``'s mixture); an uncertified π_K is still
+                recorded as such, warned about, and refused under ``require_certified``.
 
         What comes back is the last *certified* policy: π_j for the last step j whose
         certificate accepted it (the ``dual`` rule's high-confidence or plug-in certificate; a
@@ -498,8 +503,22 @@ class MetaPolicy:
             "episodes": int(episodes),
             "seed": int(seed),
         }
+        if hand_over not in ("certified", "last"):
+            raise UserError(f"hand_over must be 'certified' or 'last', got {hand_over!r}")
         chosen = max((k for k, c in enumerate(certificates) if c is not None), default=None)
-        if chosen is not None:
+        if hand_over == "last" and chosen != len(policies) - 1:
+            final, record_of = (
+                policies[-1],
+                {
+                    "certified": False,
+                    "policy_step": len(policies) - 1,
+                    "policy": f"π_{len(policies) - 1}",
+                    "kind": None,
+                    "bound": None,
+                    "reason": self._uncertified_reason(diagnostics),
+                },
+            )
+        elif chosen is not None:
             final, record_of = policies[chosen], dict(certificates[chosen])
             record_of.update(policy_step=chosen, certified=True, reason=None)
         else:
