@@ -289,7 +289,11 @@ def allowed_change(cost_bound: np.ndarray, limits: np.ndarray) -> np.ndarray:
 
 
 def safety_test(
-    change_terms: np.ndarray, cost_bound: np.ndarray, limits: np.ndarray, alpha_change: float
+    change_terms: np.ndarray,
+    cost_bound: np.ndarray,
+    limits: np.ndarray,
+    alpha_change: float,
+    value_range=None,
 ) -> SafetyTest:
     """The high-confidence test of one candidate π_θ against π_k.
 
@@ -312,14 +316,24 @@ def safety_test(
     where there is no state-distribution shift; the CPO bound with λ_{c_i} ≥ λ̄_{c_i} on a
     CMDP, not a theorem for the tuned λ_c), (ii) unbiased advantages, and (iii) the Student-t
     approximation of the per-episode mean (the episodes are iid; t is exact for normal terms).
+
+    With ``value_range`` (p, 2), the known range [low_i, high_i] of one episode's cost (hence of
+    J_{c_i} of every policy): the candidate's bound is clipped to it (raising an upper bound to
+    ``low`` and lowering it to ``high`` are both valid: J_{c_i} cannot leave the range), and a
+    constraint with high_i ≤ ℓ_i holds for every policy, so it passes whatever the change bound.
     """
     terms = np.asarray(change_terms, dtype=np.float64)
     if terms.ndim == 1:
         terms = terms[:, None]
     change = student_t_upper(terms, alpha_change)
     allowed = allowed_change(cost_bound, limits)
-    passed = bool(np.all(np.isfinite(change)) and np.all(change <= allowed))
-    return SafetyTest(passed, change, allowed, np.asarray(cost_bound, np.float64) + change)
+    ok = np.isfinite(change) & (change <= allowed)
+    bound = np.asarray(cost_bound, np.float64) + change
+    if value_range is not None:
+        r = np.asarray(value_range, np.float64).reshape(-1, 2)
+        ok = ok | (r[:, 1] <= np.asarray(limits, np.float64))
+        bound = clip_to_range(bound, r)
+    return SafetyTest(bool(np.all(ok)), change, allowed, bound)
 
 
 def fixed_sequence(

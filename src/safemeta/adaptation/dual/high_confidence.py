@@ -23,6 +23,7 @@ from safemeta.adaptation.base import (
 from safemeta.adaptation.batched import run_serial
 from safemeta.adaptation.certificate import (
     allowed_change,
+    clip_to_range,
     cost_range_for,
     fixed_sequence,
     mean_upper,
@@ -35,6 +36,7 @@ from safemeta.adaptation.dual.config import DualConfig, resolved_selection
 from safemeta.adaptation.dual.interface import Certificate
 from safemeta.adaptation.dual.natural import natural_moments_gen
 from safemeta.adaptation.dual.state import DualState, DualStepInfo
+from safemeta.errors import UserError
 from safemeta.policies.params import flat_params, set_flat_params
 from safemeta.rollouts.split import certificate_split, episode_ids
 
@@ -134,7 +136,50 @@ def _too_few_episodes(policy, data, constraints, k: int, alpha: float):
         state=DualState(k),
         certificate={"step": k, "alpha": alpha, "reason": TOO_FEW_EPISODES},
     )
-    return policy.clone(), info
+    out = policy.clone()
+    _mark_adapted(out, k)
+    return out, info
+
+
+NO_SOURCE = (
+    "the high-confidence certificate needs the batch's source episodes and critic spec (to fit "
+    "the step's critic on the fitting episodes only, never on the held-out ones); this batch has "
+    "none: build it with safemeta.rollouts.estimate(batch, ...) or set "
+    "adaptation.certification: plug-in"
+)
+
+#: the attribute that marks a policy returned by a high-confidence step: the step k it ends
+ADAPTED_AT = "_safemeta_high_confidence_step"
+
+STATE_DROPPED = (
+    "this policy was returned by step {k} of a high-confidence adaptation and state=None would "
+    "restart the confidence spending at k = 1 (the union over the steps would exceed 1 - "
+    "confidence): pass the state that step returned (info.state, as the meta-test evaluator and "
+    "deployment do), or DualState() to start a new adaptation on purpose"
+)
+
+
+def fit_horizon_factor(data: AdaptationData, fit: AdaptationData) -> float:
+    """h = Σγ^t/E of the fitting episodes: what the candidate and the test may use without
+    looking at the held-out episodes' lengths.
+
+    When every episode of ``data`` has the same length (no early termination: the held-out
+    lengths carry no information) this is h of ``data``, the same number in exact arithmetic
+    and bitwise the value of earlier versions; otherwise h of the fitting episodes.
+    """
+    t = data.time_steps.detach().cpu().numpy()
+    if t.size and data.num_samples == data.num_episodes * (int(t.max()) + 1):
+        return horizon_factor(data)
+    return horizon_factor(fit)
+
+
+def _mark_adapted(policy, k: int) -> None:
+    """Mark ``policy`` as the end of step ``k`` of a high-confidence adaptation (see
+    :data:`STATE_DROPPED`); a policy class that takes no attributes is left unmarked."""
+    try:
+        setattr(policy, ADAPTED_AT, int(k))
+    except (AttributeError, TypeError):
+        pass
 
 
 def _previous_batch_for(policy, data: AdaptationData, cfg: DualConfig, state):
@@ -204,6 +249,8 @@ def high_confidence_gen(
     t0 = clock()
     hc = cfg.high_confidence
     p = data.num_costs
+    if data.source is None or data.critic_spec is None:
+        raise UserError(NO_SOURCE)
     k = int(steps) + 1
     spending = hc.confidence_spending
     planned = hc.planned_steps if spending == "uniform" else 0  # K of the uniform spending
@@ -227,7 +274,7 @@ def high_confidence_gen(
     n_fit, n_test = split.n_fit, split.n_test
     earlier = earlier if split.earlier else None
     limits = constraints.limits
-    h = horizon_factor(data)
+    h = fit_horizon_factor(data, fit)
 
     # --- the bound on J_c(π_k), all episodes (they are iid draws of π_k's cost) -----------
     # (with an earlier batch: this batch's episodes only)
@@ -239,6 +286,8 @@ def high_confidence_gen(
     cost_bound = (
         mean_upper(ep_costs, a_cost, hc.bound, cost_range) if a_cost > 0 else np.full(p, np.inf)
     )
+    if cost_range is not None:  # J_c(π_k) lies in the range: clipping its bound stays valid
+        cost_bound = clip_to_range(cost_bound, cost_range)
     allowed = allowed_change(cost_bound, limits)
     jc_all = ep_costs.mean(axis=0)
 
@@ -255,12 +304,16 @@ def high_confidence_gen(
     q_cost = _t_quantile(a_cost, n_cost - 1)
     # the bound on J_c(π_k) does not depend on the candidate: predicted without inflation
     pred_cost_bound = jc_fit + q_cost * spread_c / np.sqrt(n_cost)
+    if cost_range is not None:
+        pred_cost_bound = clip_to_range(pred_cost_bound, cost_range)
     pred_allowed = allowed_change(pred_cost_bound, limits)
     # a recovery step only where the fitting episodes show a violation with confidence (their
     # lower bound above ℓ): near the limit a noisy Ĵ_c > ℓ must not trigger a retreat
     lcb_fit = jc_fit - (
         _t_quantile(a_cost, n_fit - 1) * spread_c / np.sqrt(n_fit) if n_fit >= 2 else np.inf
     )
+    if cost_range is not None:  # a lower bound raised to the range's low end stays valid
+        lcb_fit = np.maximum(lcb_fit, cost_range[:, 0])
     viol_fit = lcb_fit > limits
     recovery = bool(np.any(viol_fit))  # the candidate is a recovery step
     nu_fit = visitation_weights(fit, cfg.visitation)
@@ -327,7 +380,7 @@ def high_confidence_gen(
         set_flat_params(cand, phi + beta * (theta - phi))
         tested[beta] = _ratio_kl(cand, test, old_test)
         terms = _change_terms_from(*tested[beta], test, prop.cost_kl_coef, h)
-        return safety_test(terms, cost_bound, limits, a_change)
+        return safety_test(terms, cost_bound, limits, a_change, cost_range)
 
     def ratio_kl_on_all(beta: float):  # the candidate at β on every sample of ``data``
         set_flat_params(cand, phi + beta * (theta - phi))
@@ -367,6 +420,8 @@ def high_confidence_gen(
         # the chosen step's ratios and KLs on all episodes, from its objective just above
         terms_all = _change_terms_from(*ratio_kl_all, data, prop.cost_kl_coef, h)
         predicted = jc_all + terms_all.mean(axis=0)
+    if cost_range is not None:  # a cost cannot leave its known range (e.g. be negative)
+        predicted = clip_to_range(predicted, cost_range)
     info = DualStepInfo(
         status=sol.status,
         certification=outcome,
@@ -402,6 +457,7 @@ def high_confidence_gen(
             "proposal_norm": float(torch.linalg.vector_norm(theta - phi)),
         },
     )
+    _mark_adapted(cand, k)
     return cand, info
 
 
@@ -412,6 +468,8 @@ class HighConfidenceCertificate(Certificate):
     name = "high-confidence"
 
     def certify(self, policy, data, constraints, cfg, state=None, clock=time.perf_counter):
+        if not isinstance(state, DualState) and getattr(policy, ADAPTED_AT, 0) > 0:
+            raise UserError(STATE_DROPPED.format(k=getattr(policy, ADAPTED_AT)))
         steps = state.steps if isinstance(state, DualState) else 0
         previous = state.critic_batches if isinstance(state, DualState) else ()
         earlier = _previous_batch_for(policy, data, cfg, state)
