@@ -23,6 +23,7 @@ from safemeta.adaptation.dual import (
     episode_ids,
     subset_episodes,
 )
+from safemeta.errors import UserError
 from safemeta.experiments.verify_sampled import bandit_problem, run_rule, start_policy
 from safemeta.policies.gaussian import GaussianMLPPolicy, gaussian_kl
 from safemeta.rollouts import Sampler, estimate
@@ -112,11 +113,10 @@ def test_the_held_out_episodes_do_not_choose_the_candidate():
     np.testing.assert_array_equal(a.multipliers, b.multipliers)
     # ... while the test's numbers do depend on them
     assert not np.allclose(a.certificate["change_bound"], b.certificate["change_bound"])
-    # with the batch's own critic (fitted on every episode) the proposal would have moved
+    # the batch's own critic (fitted on every episode) would leak: such a batch is refused
     leaky = dataclasses.replace(estimate(altered), source=None)
-    _, c = dual_step(pol, leaky, cons, cfg)
-    assert c.certificate["critic_fitted_on"] == "all episodes"
-    assert c.certificate["proposal_norm"] != a.certificate["proposal_norm"]
+    with pytest.raises(UserError, match="source episodes"):
+        dual_step(pol, leaky, cons, cfg)
 
 
 def test_held_out_td_errors_use_a_critic_fitted_on_the_first_episodes():

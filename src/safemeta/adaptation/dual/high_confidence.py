@@ -143,9 +143,9 @@ def _too_few_episodes(policy, data, constraints, k: int, alpha: float):
 
 NO_SOURCE = (
     "the high-confidence certificate needs the batch's source episodes and critic spec (to fit "
-    "the step's critic on the fitting episodes only, never on the held-out ones); this batch has "
-    "none: build it with safemeta.rollouts.estimate(batch, ...) or set "
-    "adaptation.certification: plug-in"
+    "the step's critic on the fitting episodes only, never on the held-out ones); this batch's "
+    "advantages come from a critic it cannot refit: pass the batch safemeta.rollouts.estimate "
+    "returned (with its source) or set adaptation.certification: plug-in"
 )
 
 #: the attribute that marks a policy returned by a high-confidence step: the step k it ends
@@ -249,7 +249,10 @@ def high_confidence_gen(
     t0 = clock()
     hc = cfg.high_confidence
     p = data.num_costs
-    if data.source is None or data.critic_spec is None:
+    # advantages from a fitted critic (TD residuals) that cannot be refitted on the fitting
+    # episodes would come from a critic that saw the held-out ones: refused. A hand-built batch
+    # (no TD residuals, no source) keeps the advantages its caller gave.
+    if data.td_errors is not None and (data.source is None or data.critic_spec is None):
         raise UserError(NO_SOURCE)
     k = int(steps) + 1
     spending = hc.confidence_spending
