@@ -424,6 +424,8 @@ class MetaPolicy:
         with the rule's state carried from step to step. The learner is restored afterwards, so
         adapting twice with the same seed gives the same result.
         """
+        if hand_over not in ("certified", "last"):
+            raise UserError(f"hand_over must be 'certified' or 'last', got {hand_over!r}")
         from safemeta.meta.evaluator import adaptation_steps
         from safemeta.rollouts.sampler import Sampler
 
@@ -503,8 +505,6 @@ class MetaPolicy:
             "episodes": int(episodes),
             "seed": int(seed),
         }
-        if hand_over not in ("certified", "last"):
-            raise UserError(f"hand_over must be 'certified' or 'last', got {hand_over!r}")
         chosen = max((k for k, c in enumerate(certificates) if c is not None), default=None)
         if hand_over == "last" and chosen != len(policies) - 1:
             final, record_of = (
