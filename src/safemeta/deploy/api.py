@@ -132,12 +132,18 @@ def test(
 
     Args:
         run: the run directory, or a :class:`~safemeta.deploy.MetaPolicy` (its ``run_dir``).
-        steps, num_tasks, episodes, seed, split: as ``safemeta test`` (``None``: the run's
-            ``test:`` config).
+        steps: adaptation steps K, as ``safemeta test --steps`` (``None``: the run's
+            ``test:`` config; likewise for the next four).
+        num_tasks: the number of test tasks.
+        episodes: episodes per adaptation batch.
+        seed: the meta-test seed.
+        split: the task split (``"test"`` or ``"train"``).
         out: the result file (default: ``RUN/meta_test.json``).
         verbose: one progress line per step on stderr.
         family_module: module(s) to import first (they register the run's task family).
-        backend, workers, address: where the episodes run (as the CLI's flags).
+        backend: where the episodes run (``--backend``).
+        workers: the number of worker processes (``--workers``).
+        address: the Ray cluster address (``--address``).
     """
     from safemeta.experiments.run import run_meta_test
 

@@ -35,8 +35,10 @@ class MixturePolicy(AdaptedPolicy):
         seed: seed of the policy's generator (episode draws and action noise).
 
     Attributes:
-        components, weights, episode_component (the index acting in the current episode, or
-        None before the first draw).
+        components: the component policies.
+        weights: w.
+        episode_component: the index acting in the current episode (None before the first
+            draw).
     """
 
     def __init__(
