@@ -153,7 +153,12 @@ def _check_in_range(x: np.ndarray, r: np.ndarray) -> None:
 
 
 def betting_upper(
-    values: np.ndarray, alpha: float, value_range, *, max_bet: float = 0.5
+    values: np.ndarray,
+    alpha: float,
+    value_range,
+    *,
+    max_bet: float = 0.5,
+    hedge: float | None = 0.75,
 ) -> np.ndarray:
     """(1 − α) upper confidence bound on the mean of iid values in [low, high], from a betting
     confidence sequence (Waudby-Smith & Ramdas 2023, one-sided, predictable plug-in bets):
@@ -162,9 +167,11 @@ def betting_upper(
     the mean is below m, K_n(m) = Π_{j≤n} (1 + λ_j (m − x_j)), is a non-negative
     supermartingale when m ≤ μ; by Ville's inequality P(∃n: K_n(μ) ≥ 1/α) ≤ α, so
     U_n = sup{m : K_n(m) < 1/α} ≥ μ at every n at once with probability ≥ 1 − α. The bets
-    λ_j = min(max_bet, √(2 ln(1/α) / (σ̂²_{j−1} j ln(1 + j)))) use only x_1..x_{j−1}
-    (σ̂²: a running variance with prior 1/4, mean prior 1/2), and do not depend on m, so K_n
-    rises with m and U_n is found by bisection. Order matters (the values in their given
+    λ_j = √(2 ln(1/α) / (σ̂²_{j−1} j ln(1 + j))) use only x_1..x_{j−1} (σ̂²: a running variance
+    with prior 1/4, mean prior 1/2), capped at ``hedge``/(1 − m) for the candidate mean m
+    (WSR's truncation: every factor stays positive; a low-variance sample can then bet
+    boldly), or — ``hedge=None``, the earlier form — at ``max_bet`` for every m. Either way
+    K_n rises with m and U_n is found by bisection. Order matters (the values in their given
     order); ``values`` (n, p) per column with ``value_range`` (p, 2) or one (low, high).
     """
     x = np.asarray(values, dtype=np.float64)
@@ -194,11 +201,21 @@ def betting_upper(
     var_hat = (0.25 + np.cumsum((z - mu_hat) ** 2, axis=0)) / (j + 1.0)
     prev_var = np.vstack([np.full((1, p), 0.25), var_hat[:-1]])
     lam = np.sqrt(2.0 * math.log(1.0 / alpha) / (prev_var * j * np.log1p(j)))
-    lam = np.minimum(lam, max_bet)
     log_target = math.log(1.0 / alpha)
+    if hedge is None:
+        lam = np.minimum(lam, max_bet)
 
-    def log_capital(m):  # m (p,)
-        return np.sum(np.log1p(lam * (m[None, :] - z)), axis=0)
+        def log_capital(m):  # m (p,)
+            return np.sum(np.log1p(lam * (m[None, :] - z)), axis=0)
+
+    else:
+        # bets capped per candidate mean m at hedge/(1 − m) < 1/(1 − m): every factor
+        # 1 + λ(m)(m − x) stays positive, and λ(m)(m − x) rises with m for every x in [0, 1]
+        # (d/dm of hedge(m − x)/(1 − m) is hedge(1 − x)/(1 − m)² ≥ 0), so the capital still
+        # rises with m and the bisection finds the bound
+        def log_capital(m):  # m (p,)
+            cap = hedge / np.maximum(1.0 - m, 1e-12)
+            return np.sum(np.log1p(np.minimum(lam, cap[None, :]) * (m[None, :] - z)), axis=0)
 
     lo, hi = np.zeros(p), np.ones(p)
     # every m in [0, 1] keeps the capital positive (λ ≤ max_bet < 1); if even m = 1 is not
@@ -294,6 +311,8 @@ def safety_test(
     limits: np.ndarray,
     alpha_change: float,
     value_range=None,
+    bound: str = "student-t-approx",
+    terms_range=None,
 ) -> SafetyTest:
     """The high-confidence test of one candidate π_θ against π_k.
 
@@ -317,6 +336,10 @@ def safety_test(
     CMDP, not a theorem for the tuned λ_c), (ii) unbiased advantages, and (iii) the Student-t
     approximation of the per-episode mean (the episodes are iid; t is exact for normal terms).
 
+    ``bound`` (:data:`BOUNDS`) bounds the mean of the terms, with ``terms_range`` (p, 2) when
+    it needs one (the ``importance`` terms of :func:`importance_change_terms`: valid then for
+    the true change, under the cost bounds, with no assumption (i)–(iii) but iid episodes).
+
     With ``value_range`` (p, 2), the known range [low_i, high_i] of one episode's cost (hence of
     J_{c_i} of every policy): the candidate's bound is clipped to it (raising an upper bound to
     ``low`` and lowering it to ``high`` are both valid: J_{c_i} cannot leave the range), and a
@@ -325,7 +348,10 @@ def safety_test(
     terms = np.asarray(change_terms, dtype=np.float64)
     if terms.ndim == 1:
         terms = terms[:, None]
-    change = student_t_upper(terms, alpha_change)
+    if bound == "student-t-approx":
+        change = student_t_upper(terms, alpha_change)
+    else:
+        change = mean_upper(terms, alpha_change, bound, terms_range)
     allowed = allowed_change(cost_bound, limits)
     ok = np.isfinite(change) & (change <= allowed)
     bound = np.asarray(cost_bound, np.float64) + change
@@ -353,3 +379,114 @@ def fixed_sequence(
             return passed, result
         passed.append((c, result))
     return passed, None
+
+
+#: the statistics the high-confidence certificate can test a candidate with
+COST_TESTS = ("importance", "surrogate-approx")
+
+
+def importance_cost_terms(
+    log_ratios, costs, mask, gamma: float, step_bounds, rho_max: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-episode variables X_{e,i} whose mean is an upper bound on J_{c_i}(π_θ), from
+    episodes of the behaviour policy π_k, whatever any critic; with their known range.
+
+    Truncated per-decision importance sampling with the truncated mass charged at the cost's
+    upper bound: with ρ_{0:t} = Π_{u≤t} π_θ(a_u|s_u)/π_k(a_u|s_u) and w_t = min(ρ_{0:t}, ρ_max),
+
+        X_{e,i} = Σ_{t<T} γ^t [ w_t c_{i,t} + c̄_i (1 − w_t) ],   c̄_i = max(hi_i, 0).
+
+    Why E_{π_k}[X_i] ≥ J_{c_i}(π_θ) (exactly, for any π_θ ≪ π_k): J_{c_i}(π_θ) =
+    Σ_t γ^t E_{π_k}[ρ_{0:t} c_{i,t}] (per-decision IS); ρ c = w c + (ρ − w) c ≤ w c + (ρ − w) c̄
+    because ρ − w ≥ 0 and c ≤ c̄; and E_{π_k}[ρ_{0:t}] = 1 for every t < T. After an episode
+    ends it sits in a cost-free absorbing state whose actions have ratio 1: its steps add
+    γ^t c̄ (1 − w) with w frozen (the π_θ-trajectories that live longer are charged at c̄).
+    With ρ_max = ∞ the mean is J_{c_i}(π_θ) itself. Each X_{e,i} lies in
+    [h·(c̄_i − ρ_max (c̄_i − c_i)), h·c̄_i], c_i = min(lo_i, 0), h = Σ_{t<T} γ^t: a bounded
+    variable, so a bound valid for bounded iid values (``bernstein``, ``betting``) on its
+    mean is an upper confidence bound on J_{c_i}(π_θ) under the declared cost bounds only.
+
+    Args:
+        log_ratios: log π_θ(a_t|s_t) − log π_k(a_t|s_t), ``(T, n)`` (entries after the end
+            are ignored).
+        costs: c_{i,t}, ``(T, n, p)`` (ignored after the end).
+        mask: ``(T, n)``, 1 while alive (a prefix of ones).
+        gamma: γ.
+        step_bounds: per-step [lo_i, hi_i] of each cost, ``(p, 2)`` (or one pair).
+        rho_max: the truncation ρ_max ≥ 1 (``inf``: none; the range is then unbounded).
+
+    Returns:
+        ``(X, value_range)``: X ``(n, p)`` float64 and its range ``(p, 2)``.
+    """
+    lr = np.asarray(log_ratios, np.float64)
+    c = np.asarray(costs, np.float64)
+    m = np.asarray(mask, np.float64)
+    if c.ndim == 2:
+        c = c[:, :, None]
+    T, n, p = c.shape
+    if lr.shape != (T, n) or m.shape != (T, n):
+        raise ValueError(
+            f"log_ratios and mask must be (T, n) = {(T, n)}, got {lr.shape} and {m.shape}"
+        )
+    if not (rho_max >= 1.0):
+        raise ValueError(f"rho_max must be >= 1, got {rho_max}")
+    b = np.asarray(step_bounds, np.float64).reshape(-1, 2)
+    if b.shape[0] == 1 and p > 1:
+        b = np.repeat(b, p, axis=0)
+    if b.shape != (p, 2) or not np.all(np.isfinite(b)) or np.any(b[:, 0] > b[:, 1]):
+        raise ValueError(f"step_bounds must be {p} finite pairs (low <= high), got {step_bounds!r}")
+    alive = m > 0
+    # the log-ratio of a dead step is 0 (absorbing state, ratio 1): ρ_{0:t} is frozen
+    cum = np.cumsum(np.where(alive, lr, 0.0), axis=0)
+    w = np.exp(np.minimum(cum, math.log(rho_max))) if np.isfinite(rho_max) else np.exp(cum)
+    hi = np.maximum(b[:, 1], 0.0)
+    lo = np.minimum(b[:, 0], 0.0)
+    cc = np.where(alive[:, :, None], c, 0.0)
+    disc = np.power(float(gamma), np.arange(T, dtype=np.float64))
+    per_step = w[:, :, None] * cc + hi[None, None, :] * (1.0 - w[:, :, None])
+    x = np.einsum("t,tnp->np", disc, per_step)
+    h = float(disc.sum())
+    value_range = np.stack([h * (hi - rho_max * (hi - lo)), h * hi], axis=1)
+    return x, value_range
+
+
+def importance_change_terms(
+    log_ratios, costs, mask, gamma: float, step_bounds, rho_max: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-episode variables D_{e,i} whose mean is an upper bound on the cost change
+    J_{c_i}(π_θ) − J_{c_i}(π_k), from episodes of π_k, whatever any critic; with their range.
+
+    D = X − Y, X of :func:`importance_cost_terms` and Y = Σ_t γ^t c_{i,t} the episode's own
+    discounted cost (E[Y] = J_{c_i}(π_k)):
+
+        D_{e,i} = Σ_{t<T} γ^t (w_t − 1)(c_{i,t} − c̄_i),
+
+    paired on the same episode, so that a small step has a small D (w ≈ 1) and its bound is
+    narrow. Per step (w − 1) ∈ [−1, ρ_max − 1] and c − c̄ ∈ [c_i − c̄_i, 0], so D_{e,i} lies in
+    [−h (ρ_max − 1)(c̄_i − c_i), h (c̄_i − c_i)] (c_i = min(lo_i, 0), c̄_i = max(hi_i, 0)).
+    Same arguments as :func:`importance_cost_terms`.
+    """
+    x, _ = importance_cost_terms(log_ratios, costs, mask, gamma, step_bounds, rho_max)
+    c = np.asarray(costs, np.float64)
+    if c.ndim == 2:
+        c = c[:, :, None]
+    alive = np.asarray(mask, np.float64) > 0
+    T = c.shape[0]
+    disc = np.power(float(gamma), np.arange(T, dtype=np.float64))
+    y = np.einsum("t,tnp->np", disc, np.where(alive[:, :, None], c, 0.0))
+    b = np.asarray(step_bounds, np.float64).reshape(-1, 2)
+    if b.shape[0] == 1 and c.shape[2] > 1:
+        b = np.repeat(b, c.shape[2], axis=0)
+    span = np.maximum(b[:, 1], 0.0) - np.minimum(b[:, 0], 0.0)
+    h = float(disc.sum())
+    value_range = np.stack([-h * (rho_max - 1.0) * span, h * span], axis=1)
+    return x - y, value_range
+
+
+def mean_lower(values: np.ndarray, alpha: float, bound: str, value_range=None) -> np.ndarray:
+    """(1 − α) lower bound on the mean of iid ``values`` (n, p): :func:`mean_upper` of the
+    negated values (and range)."""
+    r = None
+    if value_range is not None:
+        r = -np.asarray(value_range, np.float64).reshape(-1, 2)[:, ::-1]
+    return -mean_upper(-np.asarray(values, np.float64), alpha, bound, r)

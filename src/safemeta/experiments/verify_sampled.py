@@ -59,6 +59,18 @@ SETTINGS: dict[str, dict[str, dict[str, Any]]] = {
             "certification": "high-confidence",
             "high_confidence": {"bound": "betting"},
         },
+        "high-confidence-t-approx": {
+            "certification": "high-confidence",
+            "high_confidence": {"cost_test": "surrogate-approx", "bound": "student-t-approx"},
+        },
+        "high-confidence-importance": {
+            "certification": "high-confidence",
+            "high_confidence": {"cost_test": "importance", "bound": "betting"},
+        },
+        "high-confidence-importance-bernstein": {
+            "certification": "high-confidence",
+            "high_confidence": {"cost_test": "importance", "bound": "bernstein"},
+        },
         "plug-in": {"certification": "plug-in"},
         "plug-in-ucb": {"certification": "plug-in", "plug_in": {"cost_estimate": "ucb"}},
     },
@@ -261,20 +273,29 @@ def parse_rule_label(label: str) -> tuple[str, dict[str, Any]]:
 
 
 def parse_sets(items: Sequence[str], labels: Sequence[str]) -> dict[str, dict[str, Any]]:
-    """``LABEL.KEY=VALUE`` items → {label: {key: value}} (values parsed as YAML scalars)."""
+    """``LABEL.KEY=VALUE`` items → {label: {key: value}} (values parsed as YAML scalars); a
+    dotted KEY sets a nested option (``dual/high-confidence.high_confidence.bound=betting``)."""
     import yaml
 
     out: dict[str, dict[str, Any]] = {}
     for item in items:
         head, eq, value = item.partition("=")
-        label, dot, key = head.rpartition(".")
-        if not eq or not dot or not key:
+        matches = [lab for lab in labels if head.startswith(lab + ".")]
+        label = max(matches, key=len) if matches else head.rpartition(".")[0]
+        key = head[len(label) + 1 :]
+        if not eq or not label or not key:
             raise UserError(
                 f"--set takes LABEL.KEY=VALUE (e.g. dual/plug-in.target_kl=0.01), got {item!r}"
             )
         if label not in labels:
             raise UserError(f"--set {item!r}: '{label}' is not one of the --rules {list(labels)}")
-        out.setdefault(label, {})[key] = yaml.safe_load(value)
+        *path, last = key.split(".")
+        node = out.setdefault(label, {})
+        for part in path:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise UserError(f"--set {item!r}: '{part}' is set both as a value and a group")
+        node[last] = yaml.safe_load(value)
     return out
 
 

@@ -6,6 +6,7 @@ import dataclasses
 import functools
 from typing import Any
 
+import numpy as np
 import torch
 
 
@@ -28,6 +29,10 @@ class EpisodeBatch:
         task_id: the task's id (for logs and error messages).
         gamma: the family's discount γ (the default for the discounted sums below).
         task: the task spec itself (not compared, not shown in the repr).
+        cost_bounds: the family's declared per-step bounds [low_i, high_i] of every cost,
+            ``(p, 2)`` float64 (set by the samplers from :attr:`TaskFamily.cost_bounds` or
+            ``indicator_costs``; None when the family declares none): what the importance test
+            of the high-confidence certificate needs (not compared, not shown in the repr).
     """
 
     obs: torch.Tensor
@@ -40,6 +45,7 @@ class EpisodeBatch:
     task_id: str
     gamma: float
     task: Any = dataclasses.field(default=None, repr=False)
+    cost_bounds: Any = dataclasses.field(default=None, repr=False, compare=False)
 
     # --- combining ------------------------------------------------------------------------
     def after(self, earlier: EpisodeBatch) -> EpisodeBatch:
@@ -123,3 +129,18 @@ class EpisodeBatch:
     def episode_costs(self, gamma: float | None = None) -> torch.Tensor:
         """Discounted cost Σ_t γ^t c_{i,t} of each episode and cost, ``(E, p)`` float64."""
         return self._discounted(self.costs, gamma)
+
+
+def with_family_cost_bounds(batches: list[EpisodeBatch], family) -> list[EpisodeBatch]:
+    """``batches`` with ``cost_bounds`` set to the declared per-step cost bounds: the task
+    spec's own ``cost_bounds`` where it has them (a per-task bound), else ``family``'s
+    (:func:`safemeta.tasks.base.declared_cost_bounds`); unchanged when neither declares any."""
+    from safemeta.tasks.base import declared_cost_bounds
+
+    family_bounds = declared_cost_bounds(family)
+    out = []
+    for b in batches:
+        own = getattr(b.task, "cost_bounds", None)
+        bounds = family_bounds if own is None else np.asarray(own, np.float64).reshape(-1, 2)
+        out.append(b if bounds is None else dataclasses.replace(b, cost_bounds=bounds))
+    return out

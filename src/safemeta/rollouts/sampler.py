@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from safemeta.errors import EnvironmentSignalError, UserError
-from safemeta.rollouts.batch import EpisodeBatch
+from safemeta.rollouts.batch import EpisodeBatch, with_family_cost_bounds
 from safemeta.seeding import int_seed
 from safemeta.tasks.base import TaskFamily, TaskSpec, VecEnv
 
@@ -243,7 +243,8 @@ class Sampler:
             UserError: empty ``tasks``, or the wrong number of policies.
         """
         with _num_threads(self.torch_threads):
-            return self._sample(tasks, policies, deterministic, seed)
+            batches = self._sample(tasks, policies, deterministic, seed)
+        return with_family_cost_bounds(batches, self.family)
 
     def _sample(self, tasks, policies, deterministic: bool, seed: int | None):
         t_start = time.perf_counter()

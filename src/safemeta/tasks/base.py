@@ -169,6 +169,16 @@ class TaskFamily(abc.ABC):
         }
 
 
+def declared_cost_bounds(family) -> np.ndarray | None:
+    """``family``'s declared per-step cost bounds, (p, 2) float64, or None when it declares
+    none (:func:`cost_bounds_of` without the fallback; malformed bounds are a UserError)."""
+    if getattr(family, "cost_bounds", None) is None and not getattr(
+        family, "indicator_costs", False
+    ):
+        return None
+    return cost_bounds_of(family)
+
+
 def cost_bounds_of(family, observed: np.ndarray | None = None) -> np.ndarray:
     """The per-step cost bounds of ``family``, shape (p, 2): its ``cost_bounds``, else [0, 1]
     per cost when it declares ``indicator_costs``, else — only when ``observed`` per-step costs

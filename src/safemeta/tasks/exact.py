@@ -80,6 +80,13 @@ class TabularTask(TaskSpec):
     __eq__ = object.__eq__
     __hash__ = object.__hash__
 
+    @property
+    def cost_bounds(self) -> np.ndarray:
+        """This task's per-step cost bounds [min(0, min c_i), max c_i], ``(p, 2)`` (known:
+        the costs are a table; the samplers pass them on to the certificate)."""
+        c = np.asarray(self.costs, np.float64).reshape(len(self.costs), -1)
+        return np.stack([np.minimum(c.min(axis=1), 0.0), c.max(axis=1)], axis=1)
+
 
 class TabularCMDPTasks(TaskFamily):
     """Random tabular CMDPs with exact finite-horizon returns (one-hot states, discrete actions).

@@ -458,6 +458,19 @@ class LocomotionFamily(TaskFamily):
         self.obs_dim, self.act_dim = robot.obs_dim, robot.act_dim
         self.action_low = np.full(robot.act_dim, -robot.action_bound)
         self.action_high = np.full(robot.act_dim, robot.action_bound)
+        self.cost_bounds = self._cost_bounds()
+
+    def _cost_bounds(self) -> np.ndarray:
+        """Per-step cost bounds (p, 2): energy w_E Σ a² ∈ [0, w_E · act_dim · bound²] (the
+        action is clipped to the box before the cost), velocity an indicator."""
+        rows = []
+        for name in self.cost_names:
+            if name == "energy":
+                w = self.robot.energy_weight if self.energy_weight is None else self.energy_weight
+                rows.append([0.0, float(w) * self.act_dim * float(self.robot.action_bound) ** 2])
+            else:
+                rows.append([0.0, 1.0])
+        return np.asarray(rows, np.float64)
 
     def _param(self, task: TaskSpec) -> float:
         field = "goal_velocity" if self.robot.task_kind == "velocity" else "direction"

@@ -168,6 +168,10 @@ class _NavigationFamily(TaskFamily):
 
     splits = ("train", "test", "out-of-range")
     default_thresholds: tuple[float, ...] = ()
+    # every cost is 0 or 1 per step: the wall cost is an indicator, and the hazard cost counts
+    # the discs containing the robot, which is at most 1 because the discs are placed
+    # 2·hazard_radius + 0.05 apart (disjoint)
+    indicator_costs = True
 
     def __init__(
         self,

@@ -30,7 +30,7 @@ from safemeta.adaptation.base import (
     ucb_confidence_option,
     visitation_option,
 )
-from safemeta.adaptation.certificate import BOUNDS, SPENDING
+from safemeta.adaptation.certificate import BOUNDS, COST_TESTS, SPENDING
 from safemeta.config import option
 
 
@@ -174,13 +174,38 @@ class HighConfidenceConfig:
         high=1.0,
     )
     bound: str = option(
-        "student-t-approx",
-        "The upper bound on J_c(π_k) of the high-confidence test: `student-t-approx` (the "
-        "Student-t bound, approximate: exact only for normal episode costs; unsound for rare "
-        "costs, docs/limits.md), `bernstein` (empirical Bernstein) or `betting` (a betting "
-        "confidence sequence), both valid for episode costs in `cost_range`. The cost-change "
-        "bound stays Student-t (approximate) in every setting.",
+        "betting",
+        "The confidence bound of the high-confidence test (on J_c(π_k), and on the mean of "
+        "the `importance` test's variable): `student-t-approx` (the Student-t bound, "
+        "approximate: exact only for normal values; unsound for rare costs, docs/limits.md), "
+        "`bernstein` (empirical Bernstein) or `betting` (a betting confidence sequence), both "
+        "valid for values in a known range (the declared cost bounds). With `cost_test: "
+        "surrogate-approx` the cost-change bound stays Student-t (approximate) in every "
+        "setting.",
         choices=BOUNDS,
+    )
+    cost_test: str = option(
+        "importance",
+        "The statistic the held-out episodes test a candidate with: `importance` (truncated "
+        "per-decision importance sampling of the candidate's own cost, the truncated mass "
+        "charged at the cost's upper bound: valid whatever the critic, under the declared "
+        "per-step cost bounds, with `bound` bernstein or betting) or `surrogate-approx` (UCB of "
+        "J_c(π_k) plus a Student-t bound on the first-order surrogate change: approximate, it "
+        "trusts the critic and the surrogate; docs/limits.md).",
+        choices=COST_TESTS,
+    )
+    rho_max: float = option(
+        2.0,
+        "ρ_max of the `importance` test: the cumulative importance weight is truncated there "
+        "(the truncated mass is charged at the cost's upper bound; a larger ρ_max widens the "
+        "range of the test variable).",
+        low=1.0,
+    )
+    cost_bounds: list[float] = option(
+        default_factory=list,
+        help="Per-step bounds of every cost, flattened [low_1, high_1, low_2, high_2, ...], for "
+        "the `importance` test; empty: the task family's declared bounds (TaskFamily."
+        "cost_bounds, or [0, 1] for indicator costs), carried by the sampled batches.",
     )
     cost_range: list[float] = option(
         default_factory=list,

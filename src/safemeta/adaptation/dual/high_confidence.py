@@ -25,7 +25,9 @@ from safemeta.adaptation.certificate import (
     allowed_change,
     clip_to_range,
     cost_range_for,
+    episode_cost_range,
     fixed_sequence,
+    importance_change_terms,
     mean_upper,
     safety_test,
     spent_alpha,
@@ -196,6 +198,74 @@ def _previous_batch_for(policy, data: AdaptationData, cfg: DualConfig, state):
     return prev
 
 
+NO_COST_BOUNDS = (
+    "the importance test of the high-confidence certificate needs per-step cost bounds: the "
+    "task family declares none (set its cost_bounds, or indicator_costs = True for 0/1 "
+    "costs) and adaptation.high_confidence.cost_bounds is empty; using the measured range of "
+    "this batch's costs, which is NOT a bound: the certificate is then not valid"
+)
+
+
+def step_cost_bounds(hc, data: AdaptationData) -> np.ndarray:
+    """The per-step cost bounds (p, 2) the importance test uses: ``cost_bounds`` of the config,
+    else the family's (carried by the batch's source), else — with a warning that it is not a
+    bound — the measured range of the batch's costs."""
+    p = data.num_costs
+    if len(hc.cost_bounds):
+        b = np.asarray(hc.cost_bounds, np.float64).reshape(-1)
+        if b.size != 2 * p or not np.all(np.isfinite(b)) or np.any(b[0::2] > b[1::2]):
+            raise UserError(
+                f"adaptation.high_confidence.cost_bounds must be {2 * p} finite numbers "
+                f"low_1, high_1, ... (low <= high) for {p} cost(s), got {list(hc.cost_bounds)!r}"
+            )
+        return b.reshape(p, 2)
+    src = data.source
+    if src is None:
+        raise UserError(
+            "the importance test of the high-confidence certificate needs the batch's source "
+            "episodes (their per-step costs): pass the batch safemeta.rollouts.estimate "
+            "returned, or set adaptation.high_confidence.cost_test: surrogate-approx"
+        )
+    if src.cost_bounds is not None:
+        return np.asarray(src.cost_bounds, np.float64).reshape(p, 2)
+    import warnings
+
+    warnings.warn(NO_COST_BOUNDS, UserWarning, stacklevel=4)
+    alive = src.mask.detach().cpu().numpy() > 0
+    c = src.costs.detach().double().cpu().numpy()[alive]
+    return np.stack([c.min(axis=0), c.max(axis=0)], axis=1)
+
+
+def _log_ratio_grid(ratio: np.ndarray, part: AdaptationData, horizon: int) -> np.ndarray:
+    """The per-sample ratios ρ_t of ``part``'s samples as log-ratios on a (T, n) grid (zeros
+    where no sample: after the episode's end)."""
+    t = part.time_steps.detach().cpu().numpy().astype(np.int64)
+    e = episode_ids(part)
+    grid = np.zeros((int(horizon), part.num_episodes))
+    with np.errstate(divide="ignore"):
+        grid[t, e] = np.clip(np.log(ratio), -700.0, 700.0)
+    return grid
+
+
+def importance_terms(
+    ratio: np.ndarray,
+    test: AdaptationData,
+    source,
+    first_episode: int,
+    gamma: float,
+    step_bounds: np.ndarray,
+    rho_max: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The ``importance`` test's change terms D (n_test, p) and their range (p, 2) of one
+    candidate on the episodes of ``test`` (source episodes ``first_episode`` on), from its
+    per-sample ratios on them (:func:`importance_change_terms`)."""
+    rows = slice(first_episode, first_episode + test.num_episodes)
+    costs = source.costs[:, rows].detach().double().cpu().numpy()
+    mask = source.mask[:, rows].detach().cpu().numpy()
+    log_ratio = _log_ratio_grid(ratio, test, source.horizon)
+    return importance_change_terms(log_ratio, costs, mask, gamma, step_bounds, rho_max)
+
+
 def high_confidence_step(
     policy,
     data: AdaptationData,
@@ -285,7 +355,21 @@ def high_confidence_gen(
     if earlier is not None:
         ep_costs = ep_costs[n_fit:]
     n_cost = ep_costs.shape[0]
-    cost_range = cost_range_for(hc.cost_range, p, hc.bound)
+    importance = hc.cost_test == "importance"
+    bounds = None
+    if importance:
+        bounds = step_cost_bounds(hc, data)
+    elif len(hc.cost_bounds) or (data.source is not None and data.source.cost_bounds is not None):
+        bounds = step_cost_bounds(hc, data)  # declared: the episode range follows from them
+    if bounds is not None and not len(hc.cost_range):
+        horizon = (
+            data.source.horizon
+            if data.source is not None
+            else int(data.time_steps.max().item()) + 1
+        )
+        cost_range = episode_cost_range(bounds, data.gamma, horizon)
+    else:
+        cost_range = cost_range_for(hc.cost_range, p, hc.bound)
     cost_bound = (
         mean_upper(ep_costs, a_cost, hc.bound, cost_range) if a_cost > 0 else np.full(p, np.inf)
     )
@@ -356,6 +440,9 @@ def high_confidence_gen(
         if it == hc.margin_iterations:
             break
         ratio, kl_s = _ratio_kl(prop.policy, fit, old_fit)
+        # the candidate is chosen with the surrogate's predicted test (for the importance test
+        # too: predicting its wider bound instead, or testing from β = 1 on, gained less on
+        # verify-sampled — the test alone decides what runs)
         terms = _change_terms_from(ratio, kl_s, fit, prop.cost_kl_coef, h)
         per_sample = disc_fit[:, None] * (
             (ratio - 1.0)[:, None] * fit.cost_advantages.double().numpy()
@@ -382,6 +469,13 @@ def high_confidence_gen(
     def test_scale(beta: float):
         set_flat_params(cand, phi + beta * (theta - phi))
         tested[beta] = _ratio_kl(cand, test, old_test)
+        if importance:  # critic-free: truncated importance sampling of the true change
+            terms, terms_range = importance_terms(
+                tested[beta][0], test, data.source, n_fit, data.gamma, bounds, hc.rho_max
+            )
+            return safety_test(
+                terms, cost_bound, limits, a_change, cost_range, hc.bound, terms_range
+            )
         terms = _change_terms_from(*tested[beta], test, prop.cost_kl_coef, h)
         return safety_test(terms, cost_bound, limits, a_change, cost_range)
 
@@ -450,6 +544,11 @@ def high_confidence_gen(
             "cost_bound": cost_bound,
             "allowed": allowed,
             "change_bound": change_bound,
+            "cost_test": hc.cost_test,
+            "bound": hc.bound,
+            "candidate_bound": (
+                np.asarray(chosen[1].cost_bound, np.float64) if chosen is not None else None
+            ),
             "step_scale": float(beta),
             "tested_scales": [float(b) for b, _ in passed],
             "fit_episodes": n_fit,

@@ -53,7 +53,7 @@ import numpy as np
 import torch
 
 from safemeta.errors import EnvironmentSignalError, UserError
-from safemeta.rollouts.batch import EpisodeBatch
+from safemeta.rollouts.batch import EpisodeBatch, with_family_cost_bounds
 from safemeta.rollouts.sampler import (
     Sampler,
     _num_threads,
@@ -486,7 +486,7 @@ class DistributedSampler(Sampler):
             "agent_steps_per_second": agent_steps / total if total > 0 else float("inf"),
             "workers_used": float(len(results)),
         }
-        return batches
+        return with_family_cost_bounds(batches, self.family)
 
     def _fill_tail(self, results, plist, call_seed: int, deterministic: bool, last: int):
         """Actions ``(T, K·E, act_dim)`` and log-probs ``(T, K·E)`` of finished copies for the
