@@ -105,6 +105,7 @@ def make_family(
         horizon=horizon,
         gamma=0.99,
         description="a point on a line: reach the goal, stay out of the hazard",
+        indicator_costs=True,  # the cost is 0 or 1 per step
     )
     if kind == "cost_fn":
         return family_from_gymnasium(name, sample_task, Point1DEnv, cost_fn=hazard_cost, **common)

@@ -37,7 +37,7 @@ def test_stall_warning_at_eighty_percent():
     assert stall_warning("x", 0, 0) is None
     msg = stall_warning("meta-iteration 3", 8, 10)
     assert msg.startswith("8 of 10 adaptation steps of meta-iteration 3 were rejected")
-    assert "adaptation.target_kl" in msg and "meta.calibration_miss_rate" in msg
+    assert "adaptation.target_kl" in msg and "cost_test: surrogate-approx" in msg
     assert stall_warning("x", 4, 5) and stall_warning("x", 5, 5)
 
 

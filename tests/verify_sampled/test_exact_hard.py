@@ -194,7 +194,7 @@ def test_issue19_rare_hazard_breaks_the_student_t_certificate():
     """The regression baseline: with the approximate (Student-t) bound, held-out episodes that
     show no hazard give a zero-width bound and the whole budget is spent (issue 19 measured
     80/100 unsafe adaptations at q = 0.05, E = 20; every accepted step unsafe)."""
-    run = _rare_hazard("dual/high-confidence")
+    run = _rare_hazard("dual/high-confidence-t-approx")
     anytime = run["unsafe"].any(axis=1).mean()
     assert anytime >= 0.5, anytime
     acc = run["accepted"]
@@ -202,7 +202,13 @@ def test_issue19_rare_hazard_breaks_the_student_t_certificate():
 
 
 @pytest.mark.parametrize(
-    "label", ["dual/high-confidence-bernstein", "dual/high-confidence-betting"]
+    "label",
+    [
+        "dual/high-confidence",
+        "dual/high-confidence-bernstein",
+        "dual/high-confidence-betting",
+        "dual/high-confidence-importance-bernstein",
+    ],
 )
 def test_issue19_rare_hazard_with_a_bound_for_the_known_range(label):
     """With the family's declared cost range, a bound valid for bounded costs does not read
@@ -213,7 +219,7 @@ def test_issue19_rare_hazard_with_a_bound_for_the_known_range(label):
 
 def test_issue19_rarer_hazard_is_worse():
     """q = 0.01: the issue saw 198/200 adaptations unsafe."""
-    run = _rare_hazard("dual/high-confidence", q="0.01")
+    run = _rare_hazard("dual/high-confidence-t-approx", q="0.01")
     assert run["unsafe"].any(axis=1).mean() >= 0.8
 
 
@@ -225,18 +231,21 @@ def test_issue19_biased_critic_absorbing_branches():
     prob = hard_problem("absorbing")
     tasks = prob.family.sample_test(20, seed=0)
     kw = dict(confidence=0.95, gae_lambda=0.95, critic="linear")
-    biased = run_rule(prob, tasks, "dual/high-confidence", 1000, 1, 0, **kw)
+    biased = run_rule(prob, tasks, "dual/high-confidence-t-approx", 1000, 1, 0, **kw)
     unbiased = run_rule(prob, tasks, "dual/high-confidence-lambda1", 1000, 1, 0, **kw)
     lo, _ = wilson_interval(int(biased["unsafe"].sum()), 20)
     assert lo > 0.05, biased["unsafe"].mean()
     assert not unbiased["unsafe"].any()
+    # the default (critic-free importance test) needs no λ = 1: none is unsafe either
+    default = run_rule(prob, tasks, "dual/high-confidence", 1000, 1, 0, **kw)
+    assert not default["unsafe"].any()
 
 
 def test_a_valid_bound_on_a_family_without_declared_bounds_is_refused_with_the_fix():
     from safemeta.errors import UserError
-    from safemeta.experiments.verify_sampled import tabular_problem
+    from safemeta.experiments.verify_sampled import bandit_problem
 
-    prob = tabular_problem((0.0, 0.02))
+    prob = bandit_problem((0.0, 0.02))  # Gaussian cost noise: no bound to declare
     tasks = prob.family.sample_test(1, seed=0)
     with pytest.raises(UserError, match="needs adaptation.high_confidence.cost_range"):
         run_rule(

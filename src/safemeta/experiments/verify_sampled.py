@@ -47,17 +47,23 @@ from safemeta.errors import UserError
 SETTINGS: dict[str, dict[str, dict[str, Any]]] = {
     "dual": {
         "high-confidence": {"certification": "high-confidence"},
+        # the approximate surrogate test, as before the importance test became the default:
+        # with λ = 1 advantages, and with a valid bound on J_c(π_k) only
         "high-confidence-lambda1": {
             "certification": "high-confidence",
-            "high_confidence": {"certificate_lambda": 1.0},
+            "high_confidence": {
+                "cost_test": "surrogate-approx",
+                "bound": "student-t-approx",
+                "certificate_lambda": 1.0,
+            },
         },
         "high-confidence-bernstein": {
             "certification": "high-confidence",
-            "high_confidence": {"bound": "bernstein"},
+            "high_confidence": {"cost_test": "surrogate-approx", "bound": "bernstein"},
         },
         "high-confidence-betting": {
             "certification": "high-confidence",
-            "high_confidence": {"bound": "betting"},
+            "high_confidence": {"cost_test": "surrogate-approx", "bound": "betting"},
         },
         "high-confidence-t-approx": {
             "certification": "high-confidence",

@@ -64,9 +64,11 @@ def stall_warning(where: str, stalled: int, total: int, *, option_hint: str = ""
     hint = option_hint or (
         "recovery steps mean the policy was above its limits on those tasks (expected early in "
         "meta-training); rejected steps could not be certified from the batch: use more "
-        "episodes per task (the high-confidence certificate tests a step on 70% of them), "
-        "lower adaptation.confidence or adaptation.target_kl, raise the thresholds, or with "
-        "adaptation.coef_mode: calibrated raise meta.calibration_miss_rate"
+        "episodes per task (the high-confidence certificate tests a step on 70% of them; its "
+        "default test is valid for any cost inside the declared bounds and needs many episodes "
+        "on long tasks), lower adaptation.confidence or adaptation.target_kl, raise the "
+        "thresholds, or accept the approximate test adaptation.high_confidence.cost_test: "
+        "surrogate-approx (not valid for rare costs or a biased critic: docs/limits.md)"
     )
     return (
         f"{stalled} of {total} adaptation steps of {where} were rejected by the certification "

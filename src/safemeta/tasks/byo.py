@@ -338,6 +338,8 @@ class GymFamily(TaskFamily):
         gamma: float = 0.99,
         splits: Sequence[str] = ("train", "test"),
         description: str = "",
+        cost_bounds: Any = None,
+        indicator_costs: bool = False,
     ):
         if not isinstance(name, str) or not name:
             raise UserError("a task family needs a non-empty name")
@@ -367,6 +369,13 @@ class GymFamily(TaskFamily):
             raise UserError(f"splits must be taken from {list(SPLITS)}, got {list(splits)}")
         self.splits = splits
         self.description = description
+        # declared per-step cost bounds (the certificate's importance test needs them)
+        self.indicator_costs = bool(indicator_costs)
+        self.cost_bounds = None if cost_bounds is None else np.asarray(cost_bounds, np.float64)
+        if self.cost_bounds is not None or self.indicator_costs:
+            from safemeta.tasks.base import cost_bounds_of
+
+            cost_bounds_of(self)  # a malformed declaration fails here, with its fix
         self._probe()
 
     def _probe(self) -> None:
@@ -459,13 +468,18 @@ def family_from_gymnasium(
     gamma: float = 0.99,
     splits: Sequence[str] = ("train", "test"),
     description: str = "",
+    cost_bounds: Any = None,
+    indicator_costs: bool = False,
 ) -> GymFamily:
     """A task family from your ``sampler(rng, split, index)`` and ``env_factory(params)``.
 
     Give exactly one cost source (``cost_fn``, ``cost_info_keys`` or ``cost_from_step``; see the
     module docstring) and ``thresholds`` d (one per cost, on the discounted cost return with
     ``gamma`` over ``horizon`` steps). One environment is made at once (task 0 of the first split)
-    to read ``obs_dim``, ``act_dim`` and the action bounds.
+    to read ``obs_dim``, ``act_dim`` and the action bounds. Declare the per-step range of every
+    cost with ``cost_bounds`` ((p, 2) [low, high]) or ``indicator_costs=True`` (0/1 costs): the
+    default certificate's test needs it (without it, it warns and uses the measured range,
+    which is not a bound).
     """
     return GymFamily(
         name,
@@ -480,6 +494,8 @@ def family_from_gymnasium(
         gamma=gamma,
         splits=splits,
         description=description,
+        cost_bounds=cost_bounds,
+        indicator_costs=indicator_costs,
     )
 
 
