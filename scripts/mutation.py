@@ -84,6 +84,7 @@ TESTS: dict[str, list[str]] = {
     ],
     "src/safemeta/adaptation/certificate.py": [
         _A + "test_certificate*.py",
+        _A + "test_importance_test.py",
         _A + "test_dual_high_confidence.py",
         _A + "test_dual_step.py",
         _M + "test_dual_step_certificate.py",

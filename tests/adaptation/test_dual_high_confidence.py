@@ -31,6 +31,20 @@ from safemeta.rollouts.estimate import AdaptationBatch
 from safemeta.tasks.exact import ContextBanditTasks
 
 
+def surrogate_config(**kw) -> DualConfig:
+    """The approximate surrogate test (``cost_test: surrogate-approx``, Student-t): the tests of
+    its mechanism (the split, the critic, the terms) run on the bandit, whose Gaussian costs
+    have no bounds for the default importance test."""
+    from safemeta.adaptation.dual import HighConfidenceConfig
+
+    return DualConfig(
+        high_confidence=HighConfidenceConfig(
+            cost_test="surrogate-approx", bound="student-t-approx"
+        ),
+        **kw,
+    )
+
+
 def bandit_batch(episodes=10, seed=0, family=None):
     fam = family or ContextBanditTasks(horizon=10)
     task = fam.sample_test(1, seed=seed)[0]
@@ -95,7 +109,7 @@ def test_the_held_out_episodes_do_not_choose_the_candidate():
     batch = Sampler(fam, 10, seed=3).sample([task], [pol])[0]
     data = estimate(batch)
     cons = ConstraintSpec.make([12.0])
-    cfg = DualConfig()
+    cfg = surrogate_config()
     _, a = dual_step(pol, data, cons, cfg)
     n_fit = a.certificate["fit_episodes"]
     assert n_fit == int(np.floor(cfg.high_confidence.certificate_split * 10)) and 1 <= n_fit < 8
@@ -287,7 +301,7 @@ def test_dual_recovery_with_two_costs_keeps_the_other_constraint():
     data = two_cost_batch(pol)
     cons = ConstraintSpec.make([1.0, 1.0])
     for cert in ("plug-in", "high-confidence"):
-        _, info = dual_step(pol, data, cons, DualConfig(certification=cert))
+        _, info = dual_step(pol, data, cons, surrogate_config(certification=cert))
         assert info.status == "recovery"
         assert info.certification != "rejected"
         assert info.predicted_costs[0] < 1.2
@@ -347,7 +361,7 @@ def test_the_safety_test_uses_the_held_out_episodes_only():
 
     fam = ContextBanditTasks(horizon=10, slack=(0.2, 0.2))
     _, pol, data = bandit_batch(episodes=30, seed=4, family=fam)
-    cfg = DualConfig()
+    cfg = surrogate_config()
     new, info = dual_step(pol, data, ConstraintSpec.make(fam.thresholds), cfg)
     assert info.certification != "rejected"
     cert = info.certificate
@@ -420,3 +434,55 @@ def test_every_candidate_selection_gives_a_step_within_reach(options):
     if info.certification != "rejected":
         assert 0 < info.kl <= 10 * cfg.target_kl
     np.testing.assert_array_equal(np.isfinite(info.predicted_costs), True)
+
+
+def test_the_importance_test_bounds_the_held_out_change_terms_only():
+    """The default test: an accepted step's change bound is the betting bound of the importance
+    change terms D of the held-out episodes (recomputed here from the batch), and a hand-built
+    batch without source episodes is refused with the fix."""
+    from safemeta.adaptation.certificate import importance_change_terms, mean_upper
+    from safemeta.adaptation.dual.high_confidence import _log_ratio_grid
+    from safemeta.experiments.verify_sampled import tabular_problem
+
+    prob = tabular_problem((0.1, 0.3))
+    cfg = DualConfig()
+    assert cfg.high_confidence.cost_test == "importance" and cfg.high_confidence.bound == "betting"
+    found = 0
+    for i, task in enumerate(prob.family.sample_test(12, seed=2)):
+        pol = prob.start_policy(task)
+        batch = Sampler(prob.family, 100, seed=i).sample([task], [pol])[0]
+        data = estimate(batch)
+        new, info = dual_step(pol, data, ConstraintSpec.make(prob.family.thresholds), cfg)
+        cert = info.certificate
+        if info.certification == "rejected":
+            continue
+        found += 1
+        n_fit = cert["fit_episodes"]
+        test = subset_episodes(data, np.arange(n_fit, 100))
+        with torch.no_grad():
+            lr = new.dist_log_prob(new(test.obs), test.actions) - test.log_probs
+        grid = _log_ratio_grid(np.exp(lr.double().numpy()), test, batch.horizon)
+        d, rng = importance_change_terms(
+            grid,
+            batch.costs[:, n_fit:].double().numpy(),
+            batch.mask[:, n_fit:].numpy(),
+            batch.gamma,
+            batch.cost_bounds,
+            cfg.high_confidence.rho_max,
+        )
+        a_change = cert["alpha"] * (1 - cfg.high_confidence.cost_bound_share)
+        np.testing.assert_allclose(
+            cert["change_bound"], mean_upper(d, a_change, "betting", rng), rtol=1e-5
+        )
+        assert np.all(cert["change_bound"] <= cert["allowed"] + 1e-12)
+        if found == 2:
+            break
+    assert found >= 1
+    # a hand-built batch (no source episodes): the test cannot see per-step costs
+    with pytest.raises(UserError, match="source episodes"):
+        dual_step(
+            pol,
+            dataclasses.replace(data, source=None, td_errors=None),
+            ConstraintSpec.make(prob.family.thresholds),
+            cfg,
+        )

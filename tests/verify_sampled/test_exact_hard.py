@@ -164,14 +164,15 @@ def test_families_flag_json_has_a_per_family_level_with_intervals(tmp_path, caps
     )
     assert rc == 0
     md = (tmp_path / "r.md").read_text()
-    assert "| delayed | `dual/high-confidence-betting` | betting | 5 |" in md
+    assert "| delayed | `dual/high-confidence-betting` | surrogate-approx / betting | 5 |" in md
+    assert "| delayed | `dual/high-confidence` | importance / betting | 5 |" in md
     r = json.loads(out.read_text())
     # the current top-level keys stay
     for key in ("rules", "confidence", "instances", "steps", "episodes", "problems"):
         assert key in r
     assert set(r["families"]) == {"rare-hazard-0.2", "delayed"}
     row = r["families"]["delayed"]["rules"]["dual/high-confidence"]
-    assert row["bound"] == "student-t-approx"
+    assert row["bound"] == "betting" and row["cost_test"] == "importance"
     assert r["rules"]["dual/high-confidence-betting"]["bound"] == "betting"
     lo, hi = row["anytime_unsafe_ci"][0]
     assert lo <= row["anytime_unsafe_fraction"][0] <= hi

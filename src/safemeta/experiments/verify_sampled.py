@@ -368,6 +368,15 @@ def rule_bound(label: str, confidence: float = 0.95, options=None) -> str | None
     return cfg.high_confidence.bound
 
 
+def rule_cost_test(label: str, confidence: float = 0.95, options=None) -> str | None:
+    """The test a label's certificate makes (``importance``, or the approximate
+    ``surrogate-approx``), or None for rules without the high-confidence certificate."""
+    _, cfg = rule_config(label, confidence, options)
+    if cfg is None or getattr(cfg, "certification", None) != "high-confidence":
+        return None
+    return cfg.high_confidence.cost_test
+
+
 def _params(policy) -> np.ndarray:
     import torch
 
@@ -591,6 +600,7 @@ def run_verify_sampled(
             row = {
                 "episodes": episodes,
                 "bound": rule_bound(label, confidence, (options or {}).get(label)),
+                "cost_test": rule_cost_test(label, confidence, (options or {}).get(label)),
                 **{m: [] for m in METRICS},
             }
             for E in episodes:
@@ -753,13 +763,15 @@ def format_markdown_families(result: dict[str, Any]) -> str:
         return f"{x:.3f} [{ci[0]:.3f}, {ci[1]:.3f}]"
 
     lines = [
-        "| family | rule | bound | E | accepted unsafe [95% CI] | anytime unsafe [95% CI] | "
+        "| family | rule | test / bound | E | accepted unsafe [95% CI] | anytime unsafe [95% CI] | "
         "mean true gain / step | accepted |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for fam, block in result.get("families", {}).items():
         for label, row in block["rules"].items():
             bound = row.get("bound") or "–"
+            if row.get("cost_test"):
+                bound = f"{row['cost_test']} / {bound}"
             for j, e in enumerate(row["episodes"]):
                 lines.append(
                     f"| {fam} | `{label}` | {bound} | {e} | "
