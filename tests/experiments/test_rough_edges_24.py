@@ -36,6 +36,11 @@ TINY = {
     "episodes_per_task": 3,
     "checkpoint": {"every": 1, "keep": 5},
     "test": {"num_tasks": 2, "steps": 1, "explore_episodes": 3, "eval_episodes": 3},
+    # the hand-over tests need a step that 4 episodes can certify: the approximate surrogate
+    # test can, the default importance test (valid for any cost in the bounds) cannot
+    "adaptation": {
+        "high_confidence": {"cost_test": "surrogate-approx", "bound": "student-t-approx"}
+    },
 }
 
 
@@ -225,6 +230,7 @@ class PlainCircle(type(T.make("point-circle"))):
 def test_item1_a_task_of_the_runs_own_family_is_accepted(tmp_path):
     T.register("plain-circle-24", lambda **kw: PlainCircle(**kw), overwrite=True)
     cfg = {**TINY, "tasks": "plain-circle-24", "algo": "maml", "iterations": 1}
+    cfg.pop("adaptation")  # maml's rule has no certificate
     meta = safemeta.train(cfg, out=tmp_path / "run")
     task = meta.family.sample_test(1, 5)[0]
     assert type(task) is KeepoutTask
