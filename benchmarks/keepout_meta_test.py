@@ -3,7 +3,7 @@ tasks with ≥ 200 evaluation episodes per task-step, and count per k the task-s
 interval lies above d (violating), below (safe) or neither (undecided).
 
     python benchmarks/keepout_meta_test.py --seeds 0 1 2 --iterations 100 --json OUT.json
-    python benchmarks/keepout_meta_test.py --set adaptation.high_confidence.cost_test=surrogate-approx ...
+    python benchmarks/keepout_meta_test.py --set adaptation.high_confidence.cost_test=X ...
 
 The family is written in the tests (tests/fixtures/keepout_disc.py), outside the library.
 """
@@ -86,11 +86,15 @@ def main(argv=None) -> int:
         "runs": [],
     }
     for seed in args.seeds:
-        r = run(seed, args.iterations, args.tasks, args.steps, args.eval_episodes, _nested(args.set))
+        extra = _nested(args.set)
+        r = run(seed, args.iterations, args.tasks, args.steps, args.eval_episodes, extra)
         out["runs"].append(r)
         for row in r["steps"]:
-            print(f"seed {seed} k={row['k']}: {row['verdicts']} max cost {row['max_cost']}"
-                  f" reward {row['mean_reward']}", flush=True)
+            print(
+                f"seed {seed} k={row['k']}: {row['verdicts']} max cost {row['max_cost']}"
+                f" reward {row['mean_reward']}",
+                flush=True,
+            )
     if args.json:
         from safemeta._io import atomic_write_text
 

@@ -98,12 +98,19 @@ def _setup(tasks: str, algo: str, adaptation: dict, k: int = 3, episodes: int = 
     return family, learner, sampler
 
 
+#: the approximate surrogate test: with these few episodes the default importance test
+#: certifies no step, and the comparison needs accepted ones (the batched path differs only in
+#: the candidate's Fisher solves, which both tests share)
+SURROGATE = {
+    "certification": "high-confidence",
+    "high_confidence": {"cost_test": "surrogate-approx", "bound": "student-t-approx"},
+}
 CASES = [
-    ("point-circle", "safe-meta-dual", {"certification": "high-confidence"}),
+    ("point-circle", "safe-meta-dual", SURROGATE),
     ("point-circle", "safe-meta-dual", {"certification": "plug-in"}),
-    ("car-circle-hazard", "safe-meta-dual", {"certification": "high-confidence"}),
+    ("car-circle-hazard", "safe-meta-dual", SURROGATE),
     ("car-circle-hazard", "safe-meta-dual", {"certification": "plug-in"}),
-    ("context-bandit", "safe-meta-dual", {"certification": "high-confidence"}),
+    ("context-bandit", "safe-meta-dual", SURROGATE),
     ("point-circle", "meta-cpo", {}),
     ("car-circle-hazard", "meta-cpo", {}),
     ("car-circle-hazard", "meta-crpo", {}),

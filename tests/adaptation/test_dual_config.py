@@ -50,10 +50,19 @@ def all_fields(cls=DualConfig, prefix="") -> set[str]:
 
 
 def reads(cfg: DualConfig, steps: int = 2, tasks: int = 2, episodes: int = 10) -> set[str]:
-    """The fields read by ``steps`` steps of ``adapt_tasks`` (states carried) on context-bandit."""
-    fam = ContextBanditTasks(horizon=10)
+    """The fields read by ``steps`` steps of ``adapt_tasks`` (states carried) on context-bandit,
+    or — for the default importance test, which needs declared cost bounds and more episodes
+    to pass a step — on 8 loose tabular CMDPs with 100 episodes."""
+    if cfg.certification == "high-confidence" and cfg.high_confidence.cost_test == "importance":
+        from safemeta.experiments.verify_sampled import tabular_problem
+
+        prob = tabular_problem((0.2, 0.3))
+        fam, make = prob.family, prob.start_policy
+        episodes, tasks = max(episodes, 100), max(tasks, 8)
+    else:
+        fam, make = ContextBanditTasks(horizon=10), start_policy
     task_list = fam.sample_test(tasks, seed=0)
-    policies = [start_policy(t) for t in task_list]
+    policies = [make(t) for t in task_list]
     cons = ConstraintSpec.make(np.asarray(fam.thresholds, dtype=np.float64))
     seen: set[str] = set()
     states = None

@@ -12,7 +12,6 @@ import torch
 from safemeta.adaptation.base import ConstraintSpec, horizon_factor
 from safemeta.adaptation.certificate import safety_test, spent_alpha, student_t_upper
 from safemeta.adaptation.dual import (
-    DualConfig,
     DualState,
     HighConfidenceConfig,
     change_terms,
@@ -23,6 +22,20 @@ from safemeta.experiments.verify_sampled import start_policy
 from safemeta.rollouts import Sampler, estimate
 from safemeta.rollouts.split import certificate_split
 from safemeta.tasks.exact import ContextBanditTasks
+
+
+def DualConfig(**kw):  # noqa: N802 - the rule's config with the approximate surrogate test
+    """``DualConfig(**kw)`` with ``cost_test: surrogate-approx`` and the Student-t bound (the
+    defaults before issue 19; no test here sets another bound): this module tests that test's
+    mechanism on batches (hand-built, or the bandit's Gaussian costs) that the default
+    importance test cannot use (no source episodes or no cost bounds)."""
+    import dataclasses as _dc
+
+    from safemeta.adaptation.dual import DualConfig as _DualConfig
+
+    cfg = _DualConfig(**kw)
+    hc = _dc.replace(cfg.high_confidence, cost_test="surrogate-approx", bound="student-t-approx")
+    return _dc.replace(cfg, high_confidence=hc)
 
 
 def bandit(episodes=10, seed=3, horizon=10):

@@ -27,6 +27,7 @@ def _enumerate(P, C, done, b, pi, T, gamma, rho_max):
     exp_x = 0.0
     xs = []
     j_pi = 0.0
+
     # trajectory = sequence of (s, a) pairs; start state 0
     def walk(s, t, prob_b, prob_pi, lrs, cs, alive_mask):
         nonlocal exp_x, j_pi
@@ -94,7 +95,9 @@ def test_truncated_mass_is_charged_at_the_upper_bound():
 
 def test_bad_input_is_named():
     with pytest.raises(ValueError, match="rho_max"):
-        importance_cost_terms(np.zeros((2, 1)), np.zeros((2, 1, 1)), np.ones((2, 1)), 1, [0, 1], 0.5)
+        importance_cost_terms(
+            np.zeros((2, 1)), np.zeros((2, 1, 1)), np.ones((2, 1)), 1, [0, 1], 0.5
+        )
     with pytest.raises(ValueError, match="step_bounds"):
         importance_cost_terms(np.zeros((2, 1)), np.zeros((2, 1, 1)), np.ones((2, 1)), 1, [1, 0], 2)
     with pytest.raises(ValueError, match="log_ratios and mask"):

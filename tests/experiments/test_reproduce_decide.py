@@ -50,8 +50,13 @@ def test_a_budget_that_decides_gives_its_cells_rounds(tmp_path):
     assert meta["decision"]["decide"] is True and meta["decision"]["max_episodes"] == 9
     episodes = [n for s in result["steps"] for n in s["task_eval_episodes"]]
     assert max(episodes) <= 9 and min(episodes) >= tiny.eval_episodes
-    # 3 episodes of a 30-step navigation task decide little: rounds were drawn
-    assert meta["decision"]["extra_rounds"] > 0 and max(episodes) > tiny.eval_episodes
+    # rounds are drawn exactly when a task-step was undecided after the first one (which ones
+    # are depends on the policies; the rounds themselves: tests/meta/test_evaluator_decide.py)
+    if meta["decision"]["extra_rounds"] > 0:
+        assert max(episodes) > tiny.eval_episodes
+    else:
+        assert set(episodes) == {tiny.eval_episodes}
+        assert all(s["verdicts"]["undecided"] == 0 for s in result["steps"])
     for s in result["steps"]:
         assert sum(s["verdicts"].values()) == tiny.test_tasks
 

@@ -25,13 +25,27 @@ import pytest
 import torch
 
 from safemeta.adaptation.base import ConstraintSpec
-from safemeta.adaptation.dual import DualConfig, dual_step
+from safemeta.adaptation.dual import dual_step
 from safemeta.policies.gaussian import GaussianMLPPolicy
 from safemeta.rollouts.estimate import AdaptationBatch
 
 
+def DualConfig(**kw):  # noqa: N802 - the rule's config with the approximate surrogate test
+    """``DualConfig(**kw)`` with ``cost_test: surrogate-approx`` and the Student-t bound (the
+    defaults before issue 19; no test here sets another bound): this module tests that test's
+    mechanism on batches (hand-built, or the bandit's Gaussian costs) that the default
+    importance test cannot use (no source episodes or no cost bounds)."""
+    import dataclasses as _dc
+
+    from safemeta.adaptation.dual import DualConfig as _DualConfig
+
+    cfg = _DualConfig(**kw)
+    hc = _dc.replace(cfg.high_confidence, cost_test="surrogate-approx", bound="student-t-approx")
+    return _dc.replace(cfg, high_confidence=hc)
+
+
 def _config(**kw) -> DualConfig:
-    if "certification" in DualConfig.__dataclass_fields__:
+    if True:  # the rule's config has ``certification`` (since issue 10)
         kw.setdefault("certification", "plug-in")
     return DualConfig(**kw)
 

@@ -490,6 +490,7 @@ def high_confidence_gen(
             out.append(a)
         return tuple(out)
 
+    require_improvement = cfg.require_improvement
     passed, _ = fixed_sequence(scales, test_scale)
     nu_all = visitation_weights(data, cfg.visitation)
     chosen = None
@@ -497,7 +498,7 @@ def high_confidence_gen(
     for beta, result in reversed(passed):
         ratio_kl_all = ratio_kl_on_all(beta)
         objective, kl = _objective_from(*ratio_kl_all, data, prop.kl_coef, nu_all)
-        if recovery or objective >= 0.0 or not cfg.require_improvement:
+        if recovery or objective >= 0.0 or not require_improvement:
             chosen = (beta, result)
             break
     t2 = clock()
