@@ -10,9 +10,10 @@ with MuJoCo's own equations. This engine therefore
    with the weld's soft-constraint dynamics (below);
 2. bounds every copy's clearance to the buttons and gremlins over the step (where MuJoCo
    collides: at the start of each of the ``frame_skip`` physics steps, and at the final state,
-   where it reads the contact sensors) from below: the clearance at the start, less the path
-   lengths ``Σ h·|v|`` of the Point's origin, of its arrow turning about it and of the fastest
-   gremlin and the turn of a gremlin's corners, and the clearance at the end; with shapes that
+   where it reads the contact sensors) from below: at each of those states, the larger of the
+   clearance at the start less the path lengths ``Σ h·|v|`` (of the Point's origin, of its
+   arrow turning about it and of the fastest gremlin) since the start, and the clearance at the
+   end less the path lengths still to come; less the turn of a gremlin's corners; with shapes that
    can only over-report contact (against a button the Point's sphere and arrow box exactly;
    against a gremlin, its square of half-side 0.1 at any height with ``YAW_SLACK`` for its
    tilt, the Point's sphere and the circle around its arrow box);
@@ -60,6 +61,8 @@ ARROW_HALF = 0.05
 POINT_BOUND = float(np.hypot(ARROW_CENTRE + ARROW_HALF, ARROW_HALF))
 """Radius of the circle about the Point's origin that holds both of its geoms."""
 GREMLIN_BOUND = float(np.sqrt(2.0) * models.GREMLIN_SIZE)
+CUBE_BOUND = float(np.sqrt(3.0) * models.GREMLIN_SIZE)
+"""Radius of the sphere about a gremlin's centre that holds its cube at any orientation."""
 ARROW_RADIUS = float(np.sqrt(2.0) * ARROW_HALF)
 """Radius of the circle (about its centre) that holds the Point's arrow box."""
 YAW_SLACK = 2e-3
@@ -75,8 +78,9 @@ TILT_TOLERANCE = 1e-6
 """Gremlins turning faster than ``SPIN_TOLERANCE`` or with a quaternion farther than this from
 their target have their rotation stepped too (else it is held)."""
 TILT_LIMIT = 1e-3
-"""A copy whose gremlin's quaternion is farther than this from its target is stepped by MuJoCo
-(the numpy rotation takes the weld's Jacobian at the target)."""
+"""A gremlin whose quaternion is farther than this from its target counts as tilted: its
+clearance is taken to the sphere of radius ``CUBE_BOUND`` around it (any orientation) instead of
+its level square."""
 
 
 def impedance(r: np.ndarray, solimp: tuple[float, ...] = SOLIMP) -> np.ndarray:
@@ -138,12 +142,14 @@ class ButtonPointEngine:
         self.fallback_steps = 0
 
     # --- pieces ---------------------------------------------------------------------------------
-    def _clearance(self, x, y, th, gx, gy, buttons, gyaw) -> np.ndarray:
+    def _clearance(self, x, y, th, gx, gy, buttons, gyaw, tilted=None, slack=None) -> np.ndarray:
         """A lower bound (N,) of the Point's clearance to the buttons and gremlins [m].
 
         ``gyaw``: (cos, sin) (N, G) of the gremlins' headings. A gremlin counts as the square
         of half-side 0.1 at any height (its box is level within ``TILT_LIMIT``: ``YAW_SLACK``
-        covers the tilt), against the Point's sphere and the circle around its arrow box."""
+        covers the tilt, ``slack`` (N, G) its corners' turn), or, where ``tilted`` (N, G), as
+        the sphere of radius ``CUBE_BOUND``; against the Point's sphere and the circle around
+        its arrow box."""
         bx, by = buttons[..., 0], buttons[..., 1]  # (N, 4)
         dx, dy = bx - x[:, None], by - y[:, None]
         sphere = np.sqrt(dx * dx + dy * dy) - 2.0 * POINT_RADIUS
@@ -158,6 +164,7 @@ class ButtonPointEngine:
         gc, gs = gyaw
         half = models.GREMLIN_SIZE
         grem = np.full(gx.shape, np.inf)
+        ball = np.full(gx.shape, np.inf) if tilted is not None else None
         for px, py, radius in (
             (x[:, None], y[:, None], POINT_RADIUS),
             (x[:, None] + ARROW_CENTRE * c, y[:, None] + ARROW_CENTRE * s, ARROW_RADIUS),
@@ -166,7 +173,13 @@ class ButtonPointEngine:
             lx = np.maximum(np.abs(gc * qx + gs * qy) - half, 0.0)
             ly = np.maximum(np.abs(-gs * qx + gc * qy) - half, 0.0)
             np.minimum(grem, np.sqrt(lx * lx + ly * ly) - radius, out=grem)
+            if ball is not None:
+                np.minimum(ball, np.hypot(qx, qy) - radius - CUBE_BOUND, out=ball)
         grem -= YAW_SLACK
+        if slack is not None:
+            grem -= slack
+        if ball is not None:
+            grem = np.where(tilted, ball, grem)
         return np.minimum(np.minimum(sphere, box).min(axis=1), grem.min(axis=1))
 
     def _gremlin_yaw(self) -> tuple[np.ndarray, np.ndarray]:
@@ -176,44 +189,82 @@ class ButtonPointEngine:
         n = w * w + z * z
         return (w * w - z * z) / n, 2.0 * w * z / n
 
-    def _floor_clear(self) -> np.ndarray:
-        """(N,) bool: every gremlin at least ``FLOOR_MARGIN`` above the floor."""
+    def _floor_clear(self, tilted: np.ndarray | None = None) -> np.ndarray:
+        """(N,) bool: every gremlin at least ``FLOOR_MARGIN`` above the floor (the ``tilted``
+        ones (N, G) with their sphere of radius ``CUBE_BOUND``)."""
         z = self.state[:, self._gq3[:, 2]]
-        return (z >= models.GREMLIN_SIZE + FLOOR_MARGIN).all(axis=1)
+        low = models.GREMLIN_SIZE if tilted is None else np.where(tilted, CUBE_BOUND, 0.1)
+        return (z >= low + FLOOR_MARGIN).all(axis=1)
 
     def _tilt(self, mocap_quat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(N,) bools: a gremlin turning faster than ``SPIN_TOLERANCE`` or farther than
-        ``TILT_TOLERANCE`` from its target orientation; one farther than ``TILT_LIMIT``."""
+        ``TILT_TOLERANCE`` from its target orientation; (N, G): farther than ``TILT_LIMIT``."""
         st = self.state
         w = st[:, self._gw3]
         spin = ((w * w).sum(axis=-1) > SPIN_TOLERANCE**2).any(axis=1)
         q = st[:, self._gquat]
         target = mocap_quat[:, : models.NUM_GREMLINS]
         gap = np.minimum(np.abs(q - target).max(axis=-1), np.abs(q + target).max(axis=-1))
-        gap = gap.max(axis=1)
-        return spin | (gap > TILT_TOLERANCE), gap > TILT_LIMIT
+        return spin | (gap.max(axis=1) > TILT_TOLERANCE), gap > TILT_LIMIT
 
     def _rotation_substep(self, q, w, target, d) -> None:
         """One Euler step of the welds' rotation rows, in place: quaternions ``q`` (R, G, 4) and
         local angular velocities ``w`` (R, G, 3) towards the ``target`` quaternions; ``d`` the
-        impedance (scalar or (R, G)). The error is MuJoCo's ``Im(conj(target) ⊗ q)`` and the
-        rows' Jacobian is taken as ``I/2`` (exact at the target; the copies tilted more than
-        ``TILT_LIMIT`` go to MuJoCo). MuJoCo's diagonal approximation of the rows is ``1/I``,
-        four times the true ``1/(4 I)`` (the cube's inertia is isotropic), so a row's
-        acceleration is ``λ·a_ref`` with ``λ = d/(d + 4 (1 − d))``; ``q ← q ⊗ exp(h w / 2)``."""
+        impedance (scalar or (R, G)).
+
+        MuJoCo's rows: the error ``r = Im(p)`` with ``p = conj(q) ⊗ target``, the Jacobian
+        ``J = −½ (p_w I − [p_v]×)`` (so ``J ω = −½ (p_w ω + ω × p_v)``, ``−I/2`` at the target),
+        ``a_ref = −b J ω − k d r − J̇ ω`` (``J̇ ω = −¼ |ω|² r``) and the regulariser ``R = (1 − d)/d · (1/I)`` (its diagonal
+        approximation ``1/I``: the cube's inertia ``I`` is isotropic and its centre of mass is
+        the weld's anchor, so the rows act on the rotation only and nothing else pushes it).
+        With equality rows only the solver's problem is quadratic, solved exactly:
+        ``(I·𝟙 + (I d/(1 − d)) JᵀJ) ω̇ = (I d/(1 − d)) Jᵀ a_ref``, where
+        ``JᵀJ = ¼ (|p|² 𝟙 − p_v p_vᵀ)`` (Sherman–Morrison). At the target this is
+        ``ω̇ = λ (−b ω − 2 k d r')`` with ``λ = d/(d + 4 (1 − d))``. Then
+        ``q ← q ⊗ exp(h ω / 2)`` (normalised)."""
         h, b, k = self.h, self._b, self._k
         d = np.asarray(d, dtype=np.float64)[..., None] if np.ndim(d) else float(d)
-        lam = 0.25 * d / (0.25 * d + (1.0 - d))
-        tw, tv = target[..., :1], target[..., 1:]
-        qw, qv = q[..., :1], q[..., 1:]
-        err = tw * qv - qw * tv - np.cross(tv, qv)  # Im(conj(target) ⊗ q)
-        w += h * lam * (-b * w - 2.0 * k * d * err)
+        sigma = d / (1.0 - d)
+        tw, tx, ty, tz = target[..., 0], target[..., 1], target[..., 2], target[..., 3]
+        qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+        # p = conj(q) ⊗ target
+        pw = (qw * tw + qx * tx + qy * ty + qz * tz)[..., None]
+        pv = np.stack(
+            [
+                qw * tx - qx * tw - (qy * tz - qz * ty),
+                qw * ty - qy * tw - (qz * tx - qx * tz),
+                qw * tz - qz * tw - (qx * ty - qy * tx),
+            ],
+            axis=-1,
+        )
+
+        def cross(a, c):
+            return np.stack(
+                [
+                    a[..., 1] * c[..., 2] - a[..., 2] * c[..., 1],
+                    a[..., 2] * c[..., 0] - a[..., 0] * c[..., 2],
+                    a[..., 0] * c[..., 1] - a[..., 1] * c[..., 0],
+                ],
+                axis=-1,
+            )
+
+        jw = -0.5 * (pw * w + cross(w, pv))
+        # MuJoCo's reference less the rows' J̇·ω = −¼ |ω|² r (measured on MuJoCo 4.2's efc_aref)
+        aref = -b * jw - (k * d - 0.25 * (w * w).sum(axis=-1, keepdims=True)) * pv
+        rhs = -0.5 * (pw * aref + cross(pv, aref))  # Jᵀ a_ref
+        rhs *= sigma
+        pv2 = (pv * pv).sum(axis=-1, keepdims=True)
+        c = 1.0 + 0.25 * sigma * (pw * pw + pv2)
+        dot = (pv * rhs).sum(axis=-1, keepdims=True)
+        acc = (rhs + (0.25 * sigma) * pv * dot / (c - 0.25 * sigma * pv2)) / c
+        w += h * acc
         speed = np.sqrt((w * w).sum(axis=-1, keepdims=True))
         half = 0.5 * h * speed
         axis = np.divide(w, speed, out=np.zeros_like(w), where=speed > 0)
         rw, rv = np.cos(half), axis * np.sin(half)
-        new_w = qw * rw - (qv * rv).sum(axis=-1, keepdims=True)
-        new_v = qw * rv + rw * qv + np.cross(qv, rv)
+        qw1, qv = q[..., :1], q[..., 1:]
+        new_w = qw1 * rw - (qv * rv).sum(axis=-1, keepdims=True)
+        new_v = qw1 * rv + rw * qv + cross(qv, rv)
         q[..., :1] = new_w
         q[..., 1:] = new_v
         q /= np.sqrt((q * q).sum(axis=-1, keepdims=True))
@@ -288,7 +339,7 @@ class ButtonPointEngine:
         ng = models.NUM_GREMLINS
         h = self.h
         turning, tilted = self._tilt(mocap_quat)
-        floor_clear = self._floor_clear() & ~tilted
+        floor_clear = self._floor_clear(tilted)
         turning = np.flatnonzero(turning & floor_clear)
         if turning.size:
             gq = st[turning][:, self._gquat]
@@ -300,23 +351,33 @@ class ButtonPointEngine:
         gvel = st[:, self._gv3].transpose(2, 0, 1).copy()
         buttons = mocap_pos[:, 0, ng:, :2]
         gyaw = self._gremlin_yaw()
-        clear0 = self._clearance(pst[:, 1], pst[:, 2], pst[:, 3], gp[0], gp[1], buttons, gyaw)
-        travel = np.zeros(self.num_envs)
+        # a level gremlin's corners turn by at most GREMLIN_BOUND·|ω| (its spin can grow by
+        # < 0.1 rad/s in a step while it is within TILT_LIMIT of its target); a tilted one is
+        # bounded by its sphere, whatever its orientation
+        w = st[:, self._gw3]
+        turn = GREMLIN_BOUND * (np.sqrt((w * w).sum(axis=-1)) + 0.1) * self.frame_skip * h
+        shape = (gyaw, tilted, turn)
+        clear0 = self._clearance(pst[:, 1], pst[:, 2], pst[:, 3], gp[0], gp[1], buttons, *shape)
+        # moves[j]: a bound of the relative motion from the state before physics step j to the
+        # state after it (h·|v| of the Point's origin and arrow and of the fastest gremlin)
+        moves = np.empty((self.frame_skip, self.num_envs))
         for j in range(self.frame_skip):
             self._point.step_physics(ctrl, 1)
             speed, d = self._gremlin_substep(gp, gvel, mocap_pos[:, j, :ng])
             if turning.size:
                 self._rotation_substep(gq, gw, gtarget, d if np.ndim(d) == 0 else d[turning])
-            if j < self.frame_skip - 1:  # the next physics step collides at this state
-                travel += np.hypot(pst[:, 4], pst[:, 5]) + POINT_BOUND * np.abs(pst[:, 6])
-                travel += speed.max(axis=1)
-        clear1 = self._clearance(pst[:, 1], pst[:, 2], pst[:, 3], gp[0], gp[1], buttons, gyaw)
-        # a gremlin's corners turn by at most GREMLIN_BOUND·|ω| (its spin can grow by < 0.1
-        # rad/s in a step while it is within TILT_LIMIT of its target)
-        w = st[:, self._gw3]
-        spin = np.sqrt((w * w).sum(axis=-1)).max(axis=1) + 0.1
-        turn = GREMLIN_BOUND * spin * self.frame_skip * h
-        clear = np.minimum(clear0 - h * travel - turn, clear1 - turn)
+            m = moves[j]
+            np.hypot(pst[:, 4], pst[:, 5], out=m)
+            m += POINT_BOUND * np.abs(pst[:, 6])
+            m += speed.max(axis=1)
+            m *= h
+        clear1 = self._clearance(pst[:, 1], pst[:, 2], pst[:, 3], gp[0], gp[1], buttons, *shape)
+        # the clearance at the state after physics step j (j < frame_skip - 1: where the next
+        # one collides) is at least the start's less the motion since and at least the end's
+        # less the motion to come
+        done = np.cumsum(moves, axis=0)
+        inner = np.maximum(clear0 - done[:-1], clear1 - (done[-1] - done[:-1])).min(axis=0)
+        clear = np.minimum(np.minimum(clear0, clear1), inner)
         clear[~floor_clear] = -np.inf
         out = self._sensors(ctrl)
         st[:, 0] = pst[:, 0]
