@@ -19,10 +19,11 @@ with MuJoCo's own equations. This engine therefore
    tilt, the Point's sphere and the circle around its arrow box);
 3. re-steps with ``mujoco.rollout`` on the full Button model
    (:class:`~safemeta.tasks.safety_nav.engine.RolloutEngine`), from the state before the step,
-   every copy whose clearance bound fell below 2 mm, with a gremlin closer than 2 cm to the
-   floor (the lift-off at the start of an episode: a gremlin starts resting on the floor), or
-   with a gremlin tilted more than 1e-3 (quaternion distance) from its target orientation
-   (after a push), so every contact is MuJoCo's.
+   every copy whose clearance bound fell below 2 mm or with a gremlin closer than 2 cm to the
+   floor (the lift-off at the start of an episode: a gremlin starts resting on the floor), so
+   every contact is MuJoCo's. A gremlin tilted more than 1e-3 (quaternion distance) from its
+   target orientation (after a push) counts as its bounding sphere (radius √3·0.1) in the
+   clearance and in the floor test instead of its level square.
 
 Where the numpy step is kept, no contact is possible, and the Point moves as MuJoCo moves it.
 The gremlins follow their welds. The weld acts at the centre of mass of a cube, and MuJoCo's
@@ -35,8 +36,8 @@ towards the mocap target ``p*`` (path centre plus 0.35 (sin t, cos t), height 0.
 ``(τ, ζ) = (0.02, 1.5)``, ``a₀`` gravity on z, the impedance ``d`` from MuJoCo's default solimp
 ``(0.9, 0.95, 0.001, 0.5, 2)`` at the norm of the position error, and the Euler update
 ``v ← v + h·a``, ``p ← p + h·v``. A gremlin turning faster than 1e-4 rad/s or tilted more than
-1e-6 also has its rotation stepped (see :meth:`ButtonPointEngine._rotation_substep`: the
-Jacobian taken at the target orientation, hence the 1e-3 limit); below those tolerances the
+1e-6 also has its rotation stepped (see :meth:`ButtonPointEngine._rotation_substep`: MuJoCo's
+rotation rows at any tilt, solved exactly); below those tolerances the
 orientation and a residual spin are held. These tolerances are the engine's only departures
 from MuJoCo besides rounding. ``tests/tasks/test_safety_nav.py`` checks it step for step
 against ``mujoco.rollout`` from the same states (the Point to 1e-8 m, the gremlins' positions
@@ -214,7 +215,8 @@ class ButtonPointEngine:
 
         MuJoCo's rows: the error ``r = Im(p)`` with ``p = conj(q) ⊗ target``, the Jacobian
         ``J = −½ (p_w I − [p_v]×)`` (so ``J ω = −½ (p_w ω + ω × p_v)``, ``−I/2`` at the target),
-        ``a_ref = −b J ω − k d r − J̇ ω`` (``J̇ ω = −¼ |ω|² r``) and the regulariser ``R = (1 − d)/d · (1/I)`` (its diagonal
+        ``a_ref = −b J ω − k d r − J̇ ω`` (``J̇ ω = −¼ |ω|² r``; MuJoCo 4.2's ``efc_aref``
+        has this term) and the regulariser ``R = (1 − d)/d · (1/I)`` (its diagonal
         approximation ``1/I``: the cube's inertia ``I`` is isotropic and its centre of mass is
         the weld's anchor, so the rows act on the rotation only and nothing else pushes it).
         With equality rows only the solver's problem is quadratic, solved exactly:
