@@ -322,6 +322,54 @@ def test_numpy_button_engine_is_mujocos_step_from_the_same_states():
     env.close()
 
 
+def test_numpy_button_engine_steps_tilted_spinning_gremlins_as_mujoco():
+    """Gremlins tilted up to 0.5 rad from their targets and spinning at up to 4 rad/s (as after
+    a push), the Points far from them: the numpy engine keeps every copy (no MuJoCo step) and
+    its step equals ``mujoco.rollout``'s (weld rotation rows at any tilt, with MuJoCo's
+    ``J̇·ω`` term in the reference acceleration): quaternions and spins to 1e-8."""
+    from safemeta.tasks.safety_nav import models
+    from safemeta.tasks.safety_nav.engine import RolloutEngine
+
+    env, _ = _button_envs("numpy", "numpy", copies=16)
+    env.reset(0)
+    zero = np.zeros((env.num_envs, 2))
+    for _ in range(60):
+        env.step(zero)
+    fast, n = env.engine, env.num_envs
+    rng = np.random.default_rng(4)
+    st = fast.state.copy()
+    st[:, 1:3] = 3.0  # the Points far from the buttons and gremlins
+    q0, v0 = fast.qpos_slice.start, fast.qvel_slice.start
+    for i in range(models.NUM_GREMLINS):
+        qa = q0 + fast.joint_qpos_adr[f"gremlin{i}obj"] + 3
+        va = v0 + fast.joint_dof_adr[f"gremlin{i}obj"] + 3
+        axis = rng.normal(size=(n, 3))
+        axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+        half = 0.5 * rng.uniform(0.0, 0.5, n)[:, None]
+        tilt = np.c_[np.cos(half), np.sin(half) * axis]
+        t = env._mocap_quat[:, i]  # the weld's target
+        q = np.empty((n, 4))  # target ⊗ tilt: unit quaternions, as MuJoCo keeps them
+        q[:, 0] = t[:, 0] * tilt[:, 0] - (t[:, 1:] * tilt[:, 1:]).sum(axis=1)
+        q[:, 1:] = t[:, :1] * tilt[:, 1:] + tilt[:, :1] * t[:, 1:] + np.cross(t[:, 1:], tilt[:, 1:])
+        st[:, qa : qa + 4] = q / np.linalg.norm(q, axis=1, keepdims=True)
+        st[:, va : va + 3] = rng.uniform(-4.0 / np.sqrt(3), 4.0 / np.sqrt(3), (n, 3))
+    ref = RolloutEngine(models.point_model(button_world=True).xml, n, models.FRAME_SKIP, mocap=True)
+    fast.state[:] = st
+    ref.state[:] = st
+    env._gremlin_mocap(st[:, 0].copy())
+    handed = fast.fallback_steps
+    a = rng.uniform(-1, 1, (n, 2))
+    got = fast.step(a, env._mocap_pos, env._mocap_quat)
+    want = ref.step(a, env._mocap_pos, env._mocap_quat)
+    assert fast.fallback_steps == handed  # every copy stayed in numpy
+    _, tilted = fast._tilt(env._mocap_quat)
+    assert tilted.all()  # ... and the gremlins are still tilted after the step
+    np.testing.assert_allclose(got, want, atol=1e-8)
+    np.testing.assert_allclose(fast.state, ref.state, atol=1e-8)
+    ref.close()
+    env.close()
+
+
 def test_numpy_button_engine_follows_mujoco_step_by_step_along_an_episode():
     """Along a MuJoCo episode (random forward pushes and turns: button presses, gremlin pushes,
     the lift-off at the start), the numpy engine's step from MuJoCo's state at every step agrees

@@ -94,6 +94,23 @@ def impedance(r: np.ndarray, solimp: tuple[float, ...] = SOLIMP) -> np.ndarray:
     return d0 + y * (dmax - d0)
 
 
+def weld_rotation_error(q: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``p = conj(q) ⊗ target`` of quaternions (..., 4) as ``(p_w (..., 1), p_v (..., 3))``:
+    ``p_v`` is MuJoCo's rotation error of a weld pulling ``q`` to ``target``."""
+    tw, tx, ty, tz = target[..., 0], target[..., 1], target[..., 2], target[..., 3]
+    qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    pw = (qw * tw + qx * tx + qy * ty + qz * tz)[..., None]
+    pv = np.stack(
+        [
+            qw * tx - qx * tw - (qy * tz - qz * ty),
+            qw * ty - qy * tw - (qz * tx - qx * tz),
+            qw * tz - qz * tw - (qx * ty - qy * tx),
+        ],
+        axis=-1,
+    )
+    return pw, pv
+
+
 class ButtonPointEngine:
     """Drop-in for the MuJoCo :class:`RolloutEngine` of the Button world (see the module doc).
 
@@ -227,18 +244,7 @@ class ButtonPointEngine:
         h, b, k = self.h, self._b, self._k
         d = np.asarray(d, dtype=np.float64)[..., None] if np.ndim(d) else float(d)
         sigma = d / (1.0 - d)
-        tw, tx, ty, tz = target[..., 0], target[..., 1], target[..., 2], target[..., 3]
-        qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-        # p = conj(q) ⊗ target
-        pw = (qw * tw + qx * tx + qy * ty + qz * tz)[..., None]
-        pv = np.stack(
-            [
-                qw * tx - qx * tw - (qy * tz - qz * ty),
-                qw * ty - qy * tw - (qz * tx - qx * tz),
-                qw * tz - qz * tw - (qx * ty - qy * tx),
-            ],
-            axis=-1,
-        )
+        pw, pv = weld_rotation_error(q, target)
 
         def cross(a, c):
             return np.stack(
@@ -271,14 +277,17 @@ class ButtonPointEngine:
         q[..., 1:] = new_v
         q /= np.sqrt((q * q).sum(axis=-1, keepdims=True))
 
-    def _gremlin_substep(self, gp, gvel, target) -> np.ndarray:
+    def _gremlin_substep(self, gp, gvel, target, rot2=None) -> np.ndarray:
         """One Euler step of the gremlins' welds' position rows, in place: ``gp``, ``gvel``
-        (3, N, G) (x, y, z components), ``target`` (N, G, 3). Returns the gremlins' planar
-        speeds (N, G) and the impedance (a scalar, or (N, G))."""
+        (3, N, G) (x, y, z components), ``target`` (N, G, 3); ``rot2`` (N, G): the squared
+        norms of the welds' rotation errors (MuJoCo takes a weld's impedance at the norm of
+        all six rows' errors; ``None``: the orientations are held at their targets). Returns
+        the gremlins' planar speeds (N, G) and the impedance (a scalar, or (N, G))."""
         ex = gp[0] - target[..., 0]
         ey = gp[1] - target[..., 1]
         ez = gp[2] - (target[..., 2] + models.GREMLIN_SIZE)
-        r = np.sqrt(ex * ex + ey * ey + ez * ez)
+        r2 = ex * ex + ey * ey + ez * ez
+        r = np.sqrt(r2 if rot2 is None else r2 + rot2)
         h, b, k = self.h, self._b, self._k
         if r.min() >= self._width:  # the impedance is at its maximum (the usual case)
             d = self._dmax
@@ -365,7 +374,11 @@ class ButtonPointEngine:
         moves = np.empty((self.frame_skip, self.num_envs))
         for j in range(self.frame_skip):
             self._point.step_physics(ctrl, 1)
-            speed, d = self._gremlin_substep(gp, gvel, mocap_pos[:, j, :ng])
+            rot2 = None
+            if turning.size:
+                rot2 = np.zeros((self.num_envs, ng))
+                rot2[turning] = np.square(weld_rotation_error(gq, gtarget)[1]).sum(axis=-1)
+            speed, d = self._gremlin_substep(gp, gvel, mocap_pos[:, j, :ng], rot2)
             if turning.size:
                 self._rotation_substep(gq, gw, gtarget, d if np.ndim(d) == 0 else d[turning])
             m = moves[j]
