@@ -95,19 +95,16 @@ def impedance(r: np.ndarray, solimp: tuple[float, ...] = SOLIMP) -> np.ndarray:
 
 
 def weld_rotation_error(q: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``p = conj(q) ⊗ target`` of quaternions (..., 4) as ``(p_w (..., 1), p_v (..., 3))``:
-    ``p_v`` is MuJoCo's rotation error of a weld pulling ``q`` to ``target``."""
-    tw, tx, ty, tz = target[..., 0], target[..., 1], target[..., 2], target[..., 3]
-    qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    pw = (qw * tw + qx * tx + qy * ty + qz * tz)[..., None]
-    pv = np.stack(
-        [
-            qw * tx - qx * tw - (qy * tz - qz * ty),
-            qw * ty - qy * tw - (qz * tx - qx * tz),
-            qw * tz - qz * tw - (qx * ty - qy * tx),
-        ],
-        axis=-1,
-    )
+    """``p = conj(q) ⊗ target`` of quaternions stored component first, (4, ...), as
+    ``(p_w (...), p_v (3, ...))``: ``p_v`` is MuJoCo's rotation error of a weld pulling ``q`` to
+    ``target``."""
+    qw, qx, qy, qz = q
+    tw, tx, ty, tz = target
+    pw = qw * tw + qx * tx + qy * ty + qz * tz
+    pv = np.empty((3,) + pw.shape)
+    pv[0] = qw * tx - qx * tw - (qy * tz - qz * ty)
+    pv[1] = qw * ty - qy * tw - (qz * tx - qx * tz)
+    pv[2] = qw * tz - qz * tw - (qx * ty - qy * tx)
     return pw, pv
 
 
@@ -225,10 +222,10 @@ class ButtonPointEngine:
         gap = np.minimum(np.abs(q - target).max(axis=-1), np.abs(q + target).max(axis=-1))
         return spin | (gap.max(axis=1) > TILT_TOLERANCE), gap > TILT_LIMIT
 
-    def _rotation_substep(self, q, w, target, d) -> None:
-        """One Euler step of the welds' rotation rows, in place: quaternions ``q`` (R, G, 4) and
-        local angular velocities ``w`` (R, G, 3) towards the ``target`` quaternions; ``d`` the
-        impedance (scalar or (R, G)).
+    def _rotation_substep(self, q, w, pw, pv, d) -> None:
+        """One Euler step of the welds' rotation rows, in place: quaternions ``q`` (4, R, G) and
+        local angular velocities ``w`` (3, R, G) (component first), with ``pw``, ``pv`` their
+        errors from :func:`weld_rotation_error`; ``d`` the impedance (scalar or (R, G)).
 
         MuJoCo's rows: the error ``r = Im(p)`` with ``p = conj(q) ⊗ target``, the Jacobian
         ``J = −½ (p_w I − [p_v]×)`` (so ``J ω = −½ (p_w ω + ω × p_v)``, ``−I/2`` at the target),
@@ -242,40 +239,42 @@ class ButtonPointEngine:
         ``ω̇ = λ (−b ω − 2 k d r')`` with ``λ = d/(d + 4 (1 − d))``. Then
         ``q ← q ⊗ exp(h ω / 2)`` (normalised)."""
         h, b, k = self.h, self._b, self._k
-        d = np.asarray(d, dtype=np.float64)[..., None] if np.ndim(d) else float(d)
         sigma = d / (1.0 - d)
-        pw, pv = weld_rotation_error(q, target)
-
-        def cross(a, c):
-            return np.stack(
-                [
-                    a[..., 1] * c[..., 2] - a[..., 2] * c[..., 1],
-                    a[..., 2] * c[..., 0] - a[..., 0] * c[..., 2],
-                    a[..., 0] * c[..., 1] - a[..., 1] * c[..., 0],
-                ],
-                axis=-1,
-            )
-
-        jw = -0.5 * (pw * w + cross(w, pv))
+        wx, wy, wz = w
+        px, py, pz = pv
+        # J ω = −½ (p_w ω + ω × p_v)
+        jx = -0.5 * (pw * wx + (wy * pz - wz * py))
+        jy = -0.5 * (pw * wy + (wz * px - wx * pz))
+        jz = -0.5 * (pw * wz + (wx * py - wy * px))
         # MuJoCo's reference less the rows' J̇·ω = −¼ |ω|² r (measured on MuJoCo 4.2's efc_aref)
-        aref = -b * jw - (k * d - 0.25 * (w * w).sum(axis=-1, keepdims=True)) * pv
-        rhs = -0.5 * (pw * aref + cross(pv, aref))  # Jᵀ a_ref
-        rhs *= sigma
-        pv2 = (pv * pv).sum(axis=-1, keepdims=True)
-        c = 1.0 + 0.25 * sigma * (pw * pw + pv2)
-        dot = (pv * rhs).sum(axis=-1, keepdims=True)
-        acc = (rhs + (0.25 * sigma) * pv * dot / (c - 0.25 * sigma * pv2)) / c
-        w += h * acc
-        speed = np.sqrt((w * w).sum(axis=-1, keepdims=True))
+        stiff = k * d - 0.25 * (wx * wx + wy * wy + wz * wz)
+        ax = -b * jx - stiff * px
+        ay = -b * jy - stiff * py
+        az = -b * jz - stiff * pz
+        # σ Jᵀ a_ref = −½ σ (p_w a + p_v × a)
+        half_sigma = -0.5 * sigma
+        rx = half_sigma * (pw * ax + (py * az - pz * ay))
+        ry = half_sigma * (pw * ay + (pz * ax - px * az))
+        rz = half_sigma * (pw * az + (px * ay - py * ax))
+        pv2 = px * px + py * py + pz * pz
+        quarter = 0.25 * sigma
+        c = 1.0 + quarter * (pw * pw + pv2)
+        f = quarter * (px * rx + py * ry + pz * rz) / (c - quarter * pv2)
+        hc = h / c
+        wx += hc * (rx + f * px)
+        wy += hc * (ry + f * py)
+        wz += hc * (rz + f * pz)
+        speed = np.sqrt(wx * wx + wy * wy + wz * wz)
         half = 0.5 * h * speed
-        axis = np.divide(w, speed, out=np.zeros_like(w), where=speed > 0)
-        rw, rv = np.cos(half), axis * np.sin(half)
-        qw1, qv = q[..., :1], q[..., 1:]
-        new_w = qw1 * rw - (qv * rv).sum(axis=-1, keepdims=True)
-        new_v = qw1 * rv + rw * qv + cross(qv, rv)
-        q[..., :1] = new_w
-        q[..., 1:] = new_v
-        q /= np.sqrt((q * q).sum(axis=-1, keepdims=True))
+        scale = np.divide(np.sin(half), speed, out=np.full_like(speed, 0.5 * h), where=speed > 0)
+        rw = np.cos(half)
+        vx, vy, vz = wx * scale, wy * scale, wz * scale
+        qw, qx, qy, qz = q.copy()
+        q[0] = qw * rw - (qx * vx + qy * vy + qz * vz)
+        q[1] = qw * vx + rw * qx + (qy * vz - qz * vy)
+        q[2] = qw * vy + rw * qy + (qz * vx - qx * vz)
+        q[3] = qw * vz + rw * qz + (qx * vy - qy * vx)
+        q /= np.sqrt((q * q).sum(axis=0))
 
     def _gremlin_substep(self, gp, gvel, target, rot2=None) -> np.ndarray:
         """One Euler step of the gremlins' welds' position rows, in place: ``gp``, ``gvel``
@@ -352,10 +351,11 @@ class ButtonPointEngine:
         turning, tilted = self._tilt(mocap_quat)
         floor_clear = self._floor_clear(tilted)
         turning = np.flatnonzero(turning & floor_clear)
-        if turning.size:
-            gq = st[turning][:, self._gquat]
-            gw = st[turning][:, self._gw3]
-            gtarget = mocap_quat[turning, :ng]
+        if turning.size:  # component first: (4, R, G), (3, R, G)
+            gq = st[turning][:, self._gquat].transpose(2, 0, 1).copy()
+            gw = st[turning][:, self._gw3].transpose(2, 0, 1).copy()
+            gtarget = mocap_quat[turning, :ng].transpose(2, 0, 1).copy()
+            rot2 = np.zeros((self.num_envs, ng))
         self._load_point()
         pst = self._point.state
         gp = st[:, self._gq3].transpose(2, 0, 1).copy()  # (3, N, G)
@@ -367,20 +367,21 @@ class ButtonPointEngine:
         # bounded by its sphere, whatever its orientation
         w = st[:, self._gw3]
         turn = GREMLIN_BOUND * (np.sqrt((w * w).sum(axis=-1)) + 0.1) * self.frame_skip * h
-        shape = (gyaw, tilted, turn)
+        shape = (gyaw, tilted if tilted.any() else None, turn)
         clear0 = self._clearance(pst[:, 1], pst[:, 2], pst[:, 3], gp[0], gp[1], buttons, *shape)
         # moves[j]: a bound of the relative motion from the state before physics step j to the
         # state after it (h·|v| of the Point's origin and arrow and of the fastest gremlin)
         moves = np.empty((self.frame_skip, self.num_envs))
         for j in range(self.frame_skip):
             self._point.step_physics(ctrl, 1)
-            rot2 = None
             if turning.size:
-                rot2 = np.zeros((self.num_envs, ng))
-                rot2[turning] = np.square(weld_rotation_error(gq, gtarget)[1]).sum(axis=-1)
-            speed, d = self._gremlin_substep(gp, gvel, mocap_pos[:, j, :ng], rot2)
+                pw, pv = weld_rotation_error(gq, gtarget)
+                rot2[turning] = pv[0] * pv[0] + pv[1] * pv[1] + pv[2] * pv[2]
+            speed, d = self._gremlin_substep(
+                gp, gvel, mocap_pos[:, j, :ng], rot2 if turning.size else None
+            )
             if turning.size:
-                self._rotation_substep(gq, gw, gtarget, d if np.ndim(d) == 0 else d[turning])
+                self._rotation_substep(gq, gw, pw, pv, d if np.ndim(d) == 0 else d[turning])
             m = moves[j]
             np.hypot(pst[:, 4], pst[:, 5], out=m)
             m += POINT_BOUND * np.abs(pst[:, 6])
@@ -402,8 +403,8 @@ class ButtonPointEngine:
         st[:, self._gv3] = gvel.transpose(1, 2, 0)
         if turning.size:
             for i in range(ng):
-                st[turning[:, None], self._gquat[i]] = gq[:, i]
-                st[turning[:, None], self._gw3[i]] = gw[:, i]
+                st[turning[:, None], self._gquat[i]] = gq[:, :, i].T
+                st[turning[:, None], self._gw3[i]] = gw[:, :, i].T
         rows = np.flatnonzero(clear < CLEARANCE_MARGIN)
         self.steps += self.num_envs
         if rows.size:

@@ -425,6 +425,7 @@ class SafetyButtonVecEnv(SafetyNavVecEnv):
         self._mocap_pos = np.zeros((n, models.FRAME_SKIP + 1, ng + models.NUM_BUTTONS, 3))
         self._mocap_pos[:, :, ng:, :2] = self.button_xy[:, None]
         self._mocap_pos[:, :, ng:, 2] = models.BUTTON_SIZE
+        self._mocap_pos[:, :, :ng, 2] = models.GREMLIN_SIZE  # the gremlins' targets' height
         self._mocap_quat = np.zeros((n, ng + models.NUM_BUTTONS, 4))
         self._mocap_quat[:, :, 0] = 1.0
         self._sub_dt = models.POINT_TIMESTEP * np.arange(models.FRAME_SKIP + 1)
@@ -486,7 +487,6 @@ class SafetyButtonVecEnv(SafetyNavVecEnv):
         self._mocap_pos[:, :, :ng, 1] = self.gremlin_xy[:, None, :, 1] + travel * np.cos(
             phase[:, :, None]
         )
-        self._mocap_pos[:, :, :ng, 2] = models.GREMLIN_SIZE
 
     def _reset_sensors(self):
         pos = self._mocap_pos[:, 0].copy()
