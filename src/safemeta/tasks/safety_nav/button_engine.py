@@ -138,6 +138,23 @@ class ButtonPointEngine:
         self.state = np.tile(self.reference_state, (self.num_envs, 1))
         self.nsensordata = int(ref.model.nsensordata)
         self._point = PointEngine(self.num_envs, self.frame_skip)
+        # the Button world with no gremlin and with one: a copy that can touch the buttons only,
+        # or one gremlin (and the buttons), is stepped there (the other gremlins' welds are
+        # separate rows of MuJoCo's problem, stepped in numpy)
+        self._subs = [
+            RolloutEngine(
+                models.point_model(button_world=True, num_gremlins=g).xml,
+                self.num_envs,
+                self.frame_skip,
+                mocap=True,
+                threads=threads,
+            )
+            for g in (0, 1)
+        ]
+        self._sub_maps = [self._sub_map(sub) for sub in self._subs]
+        self.fallback_by_model = {"buttons": 0, "one gremlin": 0, "full": 0}
+        """Copy-steps MuJoCo stepped, by model (the Button world with no gremlin, with the one
+        gremlin near the Point, or all four)."""
         q0, v0 = self.qpos_slice.start, self.qvel_slice.start
         self._pq = q0 + np.array([ref.joint_qpos_adr[k] for k in ("x", "y", "z")])
         self._pv = v0 + np.array([ref.joint_dof_adr[k] for k in ("x", "y", "z")])
@@ -157,8 +174,66 @@ class ButtonPointEngine:
         self.fallback_steps = 0
 
     # --- pieces ---------------------------------------------------------------------------------
-    def _clearance(self, x, y, th, gx, gy, buttons, gyaw, tilted=None, slack=None) -> np.ndarray:
-        """A lower bound (N,) of the Point's clearance to the buttons and gremlins [m].
+    def _sub_map(self, sub: RolloutEngine) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Where a reduced Button world's state, mocap bodies and sensors are in the full
+        model's, for its gremlin 0 standing for each full gremlin i: three (G, ·) int tables."""
+        ng = models.NUM_GREMLINS
+        sm, fm = sub.model, self.model
+        states, mocaps, sensors = [], [], []
+        for i in range(ng):
+
+            def full_name(name: str, i: int = i) -> str:
+                return name.replace("gremlin0", f"gremlin{i}")
+
+            cols = np.zeros(sub.nstate, dtype=np.intp)  # column 0: time
+            for j in range(sm.njnt):
+                fj = fm.joint(full_name(sm.joint(j).name)).id
+                nq = 7 if sm.jnt_type[j] == 0 else 1  # free joints: 7, slides and hinges: 1
+                nv = 6 if sm.jnt_type[j] == 0 else 1
+                sq, fq = 1 + sm.jnt_qposadr[j], 1 + fm.jnt_qposadr[fj]
+                cols[sq : sq + nq] = np.arange(fq, fq + nq)
+                sv, fv = 1 + sm.nq + sm.jnt_dofadr[j], 1 + fm.nq + fm.jnt_dofadr[fj]
+                cols[sv : sv + nv] = np.arange(fv, fv + nv)
+            states.append(cols)
+            mocaps.append(
+                [
+                    fm.body(full_name(sm.body(b).name)).mocapid[0]
+                    for b in range(sm.nbody)
+                    if sm.body_mocapid[b] >= 0
+                ]
+            )
+            sens = np.zeros(int(sm.nsensordata), dtype=np.intp)
+            for k in range(sm.nsensor):
+                a, dim = int(sm.sensor_adr[k]), int(sm.sensor_dim[k])
+                fa = self.sensor_adr[full_name(sm.sensor(k).name)].start
+                sens[a : a + dim] = np.arange(fa, fa + dim)
+            sensors.append(sens)
+        return np.array(states), np.array(mocaps, dtype=np.intp), np.array(sensors)
+
+    def _step_reduced(self, g, rows, which, before, ctrl, mocap_pos, mocap_quat, out) -> None:
+        """Step the copies ``rows`` on the Button world with ``g`` gremlins (0 or 1), the full
+        model's gremlin ``which`` (per row) standing for its gremlin 0; write their state
+        (the Point, that gremlin) and sensors (the others' contacts stay 0) in place."""
+        sub = self._subs[g]
+        states, mocaps, sensors = self._sub_maps[g]
+        cols, mids, scols = states[which], mocaps[which], sensors[which]
+        r = rows[:, None]
+        k = np.arange(self.frame_skip + 1)[None, :, None]
+        sensor, state = sub.step_rows(
+            rows,
+            before[r, cols],
+            ctrl[rows],
+            mocap_pos[rows[:, None, None], k, mids[:, None, :]],
+            mocap_quat[r, mids],
+        )
+        self.state[r, cols] = state
+        out[r, scols] = sensor
+
+    def _clearance(
+        self, x, y, th, gx, gy, buttons, gyaw, tilted=None, slack=None, parts=False
+    ) -> np.ndarray:
+        """A lower bound (N,) of the Point's clearance to the buttons and gremlins [m]; with
+        ``parts``, (N, 1 + G): to the buttons, then to each gremlin.
 
         ``gyaw``: (cos, sin) (N, G) of the gremlins' headings. A gremlin counts as the square
         of half-side 0.1 at any height (its box is level within ``TILT_LIMIT``: ``YAW_SLACK``
@@ -195,7 +270,10 @@ class ButtonPointEngine:
             grem -= slack
         if ball is not None:
             grem = np.where(tilted, ball, grem)
-        return np.minimum(np.minimum(sphere, box).min(axis=1), grem.min(axis=1))
+        near_button = np.minimum(sphere, box).min(axis=1)
+        if parts:
+            return np.concatenate([near_button[:, None], grem], axis=1)
+        return np.minimum(near_button, grem.min(axis=1))
 
     def _gremlin_yaw(self) -> tuple[np.ndarray, np.ndarray]:
         """(cos, sin) (N, G) of the gremlins' headings (their quaternions as rotations about z)."""
@@ -368,7 +446,9 @@ class ButtonPointEngine:
         w = st[:, self._gw3]
         turn = GREMLIN_BOUND * (np.sqrt((w * w).sum(axis=-1)) + 0.1) * self.frame_skip * h
         shape = (gyaw, tilted if tilted.any() else None, turn)
-        clear0 = self._clearance(pst[:, 1], pst[:, 2], pst[:, 3], gp[0], gp[1], buttons, *shape)
+        clear0 = self._clearance(
+            pst[:, 1], pst[:, 2], pst[:, 3], gp[0], gp[1], buttons, *shape, parts=True
+        )
         # moves[j]: a bound of the relative motion from the state before physics step j to the
         # state after it (h·|v| of the Point's origin and arrow and of the fastest gremlin)
         moves = np.empty((self.frame_skip, self.num_envs))
@@ -387,14 +467,15 @@ class ButtonPointEngine:
             m += POINT_BOUND * np.abs(pst[:, 6])
             m += speed.max(axis=1)
             m *= h
-        clear1 = self._clearance(pst[:, 1], pst[:, 2], pst[:, 3], gp[0], gp[1], buttons, *shape)
+        clear1 = self._clearance(
+            pst[:, 1], pst[:, 2], pst[:, 3], gp[0], gp[1], buttons, *shape, parts=True
+        )
         # the clearance at the state after physics step j (j < frame_skip - 1: where the next
         # one collides) is at least the start's less the motion since and at least the end's
         # less the motion to come
-        done = np.cumsum(moves, axis=0)
+        done = np.cumsum(moves, axis=0)[..., None]
         inner = np.maximum(clear0 - done[:-1], clear1 - (done[-1] - done[:-1])).min(axis=0)
-        clear = np.minimum(np.minimum(clear0, clear1), inner)
-        clear[~floor_clear] = -np.inf
+        near = np.minimum(np.minimum(clear0, clear1), inner) < CLEARANCE_MARGIN  # (N, 1 + G)
         out = self._sensors(ctrl)
         st[:, 0] = pst[:, 0]
         st[:, self._pq] = pst[:, 1:4]
@@ -405,15 +486,28 @@ class ButtonPointEngine:
             for i in range(ng):
                 st[turning[:, None], self._gquat[i]] = gq[:, :, i].T
                 st[turning[:, None], self._gw3[i]] = gw[:, :, i].T
-        rows = np.flatnonzero(clear < CLEARANCE_MARGIN)
         self.steps += self.num_envs
+        near_gremlins = near[:, 1:].sum(axis=1)
+        full = ~floor_clear | (near_gremlins > 1)
+        rows = np.flatnonzero(full)
         if rows.size:
-            self.fallback_steps += rows.size
             sensor, state = self.mujoco.step_rows(
                 rows, before[rows], ctrl[rows], mocap_pos[rows], mocap_quat[rows]
             )
             st[rows] = state
             out[rows] = sensor
+            self.fallback_by_model["full"] += rows.size
+        one = np.flatnonzero(~full & (near_gremlins == 1))
+        if one.size:
+            which = np.argmax(near[one, 1:], axis=1)
+            self._step_reduced(1, one, which, before, ctrl, mocap_pos, mocap_quat, out)
+            self.fallback_by_model["one gremlin"] += one.size
+        only = np.flatnonzero(~full & (near_gremlins == 0) & near[:, 0])
+        if only.size:
+            which = np.zeros(only.size, dtype=np.intp)
+            self._step_reduced(0, only, which, before, ctrl, mocap_pos, mocap_quat, out)
+            self.fallback_by_model["buttons"] += only.size
+        self.fallback_steps += rows.size + one.size + only.size
         return out
 
     @property
@@ -423,3 +517,5 @@ class ButtonPointEngine:
 
     def close(self) -> None:
         self.mujoco.close()
+        for sub in self._subs:
+            sub.close()

@@ -101,8 +101,14 @@ def _point_actuators() -> str:
     )
 
 
-def point_model(*, floor: bool = False, button_world: bool = False) -> RobotModel:
-    """The Point robot; ``button_world`` adds the buttons, gremlins and contact sensors."""
+def point_model(
+    *, floor: bool = False, button_world: bool = False, num_gremlins: int = NUM_GREMLINS
+) -> RobotModel:
+    """The Point robot; ``button_world`` adds the buttons, gremlins and contact sensors.
+
+    ``num_gremlins`` (Button world): the first that many gremlins only (the numpy Button engine
+    steps a copy near one gremlin on the model with that one: the same dynamics for the Point
+    and that gremlin, the others held apart by their own welds; see ``button_engine``)."""
     world = '<geom name="floor" type="plane" size="3.5 3.5 0.1"/>' if floor or button_world else ""
     sensors = _SENSORS
     names = ["accelerometer", "velocimeter", "gyro", "magnetometer"]
@@ -112,7 +118,7 @@ def point_model(*, floor: bool = False, button_world: bool = False) -> RobotMode
         # the order of Safety-Gymnasium's world: agent, gremlins, their mocaps, buttons
         g = GREMLIN_SIZE
         objs, mocaps, buttons = "", "", ""
-        for i in range(NUM_GREMLINS):
+        for i in range(num_gremlins):
             objs += (
                 f'<body name="gremlin{i}obj" pos="0 0 {g}"><freejoint name="gremlin{i}obj"/>'
                 f'<geom name="gremlin{i}obj" type="box" size="{g} {g} {g}" '
@@ -137,7 +143,7 @@ def point_model(*, floor: bool = False, button_world: bool = False) -> RobotMode
         for i in range(NUM_BUTTONS):
             sensors += f'<contact name="button{i}" body1="agent" geom2="button{i}" data="found"/>'
             names.append(f"button{i}")
-        for i in range(NUM_GREMLINS):
+        for i in range(num_gremlins):
             sensors += (
                 f'<contact name="gremlin{i}" body1="agent" body2="gremlin{i}obj" data="found"/>'
             )
