@@ -306,6 +306,7 @@ def test_numpy_button_engine_is_mujocos_step_from_the_same_states():
     assert touching.sum() >= 10  # contacts happened, and were MuJoCo's
     assert fast.fallback_steps - handed >= touching.sum()
     assert fast.fallback_steps - handed < n  # ... and most copies stayed in numpy
+    assert fast.fallback_by_model["buttons"] > 0  # stepped on the Button world without gremlins
     np.testing.assert_allclose(got, want, atol=1e-8)
     pos = [fast.qpos_slice.start + i for i in range(3)] + [
         fast.qvel_slice.start + i for i in range(3)
@@ -401,6 +402,9 @@ def test_numpy_button_engine_follows_mujoco_step_by_step_along_an_episode():
     assert gap_agent < 1e-8, gap_agent
     assert gap_all < 1e-4, gap_all
     assert 0.0 < fast.fallback_fraction < 0.5
+    # the pushes were stepped on the world with the one gremlin, the lift-off on the full one
+    assert fast.fallback_by_model["one gremlin"] > 0
+    assert fast.fallback_by_model["full"] > 0
     mj.close()
     fast_env.close()
 
