@@ -452,8 +452,8 @@ class ButtonPointEngine:
         # moves[j]: a bound of the relative motion from the state before physics step j to the
         # state after it (h·|v| of the Point's origin and arrow and of the fastest gremlin)
         moves = np.empty((self.frame_skip, self.num_envs))
-        for j in range(self.frame_skip):
-            self._point.step_physics(ctrl, 1)
+
+        def substep(j, vx, vy, w):  # the gremlins' physics step j, after the Point's
             if turning.size:
                 pw, pv = weld_rotation_error(gq, gtarget)
                 rot2[turning] = pv[0] * pv[0] + pv[1] * pv[1] + pv[2] * pv[2]
@@ -463,10 +463,12 @@ class ButtonPointEngine:
             if turning.size:
                 self._rotation_substep(gq, gw, pw, pv, d if np.ndim(d) == 0 else d[turning])
             m = moves[j]
-            np.hypot(pst[:, 4], pst[:, 5], out=m)
-            m += POINT_BOUND * np.abs(pst[:, 6])
+            np.hypot(vx, vy, out=m)
+            m += POINT_BOUND * np.abs(w)
             m += speed.max(axis=1)
             m *= h
+
+        self._point.step_physics(ctrl, self.frame_skip, after_each=substep)
         clear1 = self._clearance(
             pst[:, 1], pst[:, 2], pst[:, 3], gp[0], gp[1], buttons, *shape, parts=True
         )

@@ -74,13 +74,21 @@ class PointEngine:
         self.reference_state = np.zeros(self.nstate)
         self.state = np.zeros((self.num_envs, self.nstate))
 
-    def _accel(self, th, w, vx, vy, ctrl, implicit: bool):
-        """Generalised accelerations (ẍ, ÿ, ω̇) of every copy (see the module doc)."""
+    @staticmethod
+    def _controls(ctrl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The motor force ``clamp(clamp(a₀, ±1), ±0.05)`` and the servo's clamped command
+        ``clamp(a₁, ±1)`` of every copy (constant over an environment step's physics steps)."""
+        f1 = np.clip(np.clip(ctrl[:, 0], -1.0, 1.0), -FORCE_LIMIT, FORCE_LIMIT)
+        return f1, np.clip(ctrl[:, 1], -1.0, 1.0)
+
+    def _accel(self, th, w, vx, vy, ctrl, implicit: bool, controls=None):
+        """Generalised accelerations (ẍ, ÿ, ω̇) of every copy (see the module doc);
+        ``controls``: :meth:`_controls` of ``ctrl``, if already computed."""
         m, cx, h = self.mass, self.cx, self.h
         dx, dy, dz = DAMPING
         c, s = np.cos(th), np.sin(th)
-        f1 = np.clip(np.clip(ctrl[:, 0], -1.0, 1.0), -FORCE_LIMIT, FORCE_LIMIT)
-        f2 = np.clip(np.clip(ctrl[:, 1], -1.0, 1.0) - GEAR * w, -FORCE_LIMIT, FORCE_LIMIT)
+        f1, a1 = self._controls(ctrl) if controls is None else controls
+        f2 = np.clip(a1 - GEAR * w, -FORCE_LIMIT, FORCE_LIMIT)
         mcw2 = m * cx * w * w
         r0 = GEAR * f1 * c - dx * vx + mcw2 * c
         r1 = GEAR * f1 * s - dy * vy + mcw2 * s
@@ -118,21 +126,27 @@ class PointEngine:
         """Sensor data at the current states with zero controls (reset)."""
         return self._sensors(np.zeros((self.num_envs, 2)))
 
-    def step_physics(self, ctrl: np.ndarray, nsteps: int) -> None:
-        """``nsteps`` Euler physics steps of every copy under ``ctrl`` (N, 2), in place."""
+    def step_physics(self, ctrl: np.ndarray, nsteps: int, after_each=None) -> None:
+        """``nsteps`` Euler physics steps of every copy under ``ctrl`` (N, 2), in place;
+        ``after_each(j, ẋ, ẏ, ω)`` is called after physics step ``j`` with the new velocities
+        (N,) (the positions are written back at the end)."""
         st = self.state
         h = self.h
         x, y, th = st[:, 1].copy(), st[:, 2].copy(), st[:, 3].copy()
         vx, vy, w = st[:, 4].copy(), st[:, 5].copy(), st[:, 6].copy()
-        for _ in range(nsteps):
-            ax, ay, aw = self._accel(th, w, vx, vy, ctrl, implicit=True)
+        time = st[:, 0]
+        controls = self._controls(ctrl)
+        for j in range(nsteps):
+            ax, ay, aw = self._accel(th, w, vx, vy, ctrl, implicit=True, controls=controls)
             vx += h * ax
             vy += h * ay
             w += h * aw
             x += h * vx
             y += h * vy
             th += h * w
-        st[:, 0] += nsteps * h
+            time += h  # as MuJoCo: one step at a time
+            if after_each is not None:
+                after_each(j, vx, vy, w)
         st[:, 1], st[:, 2], st[:, 3] = x, y, th
         st[:, 4], st[:, 5], st[:, 6] = vx, vy, w
 
