@@ -35,14 +35,14 @@ KNOWN_MISSES = {
         "diverge after ~70 steps, MuJoCo 4.0 vs 2.3.3)"
     ),
     ("safety-point-button", "lidar", 0): (
-        "cost 32 (numpy engine) / 29 (mujoco) vs 82; reward 22.24 / 22.18 vs 21.36 is within "
+        "cost 31 (numpy engine) / 29 (mujoco) vs 82; reward 22.23 / 22.18 vs 21.36 is within "
         "5 %: at step 346 the closed-loop follower passes a hazard 3 cm apart (chaotic turn "
         "servo), 0.6 cm outside it here and 3.6 cm inside it in Safety-Gymnasium, for 36 steps"
     ),
     ("safety-point-button", "circling", 0): (
         "the arc runs along a button and a hazard: after contact with the button (step ~50) the "
-        "trajectories separate (2 m); reward -2.41 (numpy engine) / -0.57 (mujoco) vs -1.85, "
-        "cost 42 / 45 vs 57"
+        "trajectories separate (2 m); reward -2.46 (numpy engine) / -0.57 (mujoco) vs -1.85, "
+        "cost 43 / 45 vs 57"
     ),
 }
 RESET_CONTACT_AMBIGUOUS = {
