@@ -17,13 +17,19 @@ with MuJoCo's own equations. This engine therefore
    can only over-report contact (against a button the Point's sphere and arrow box exactly;
    against a gremlin, its square of half-side 0.1 at any height with ``YAW_SLACK`` for its
    tilt, the Point's sphere and the circle around its arrow box);
-3. re-steps with ``mujoco.rollout`` on the full Button model
+3. re-steps with ``mujoco.rollout``
    (:class:`~safemeta.tasks.safety_nav.engine.RolloutEngine`), from the state before the step,
    every copy whose clearance bound fell below 2 mm or with a gremlin closer than 2 cm to the
    floor (the lift-off at the start of an episode: a gremlin starts resting on the floor), so
-   every contact is MuJoCo's. A gremlin tilted more than 1e-3 (quaternion distance) from its
-   target orientation (after a push) counts as its bounding sphere (radius √3·0.1) in the
-   clearance and in the floor test instead of its level square.
+   every contact is MuJoCo's: on the Button world without gremlins when only the buttons are
+   within reach, on the world with one gremlin (standing for the one within reach) when one is,
+   and on the full model for the lift-off or two gremlins within reach. Bodies that cannot
+   touch are separate blocks of MuJoCo's problem (own degrees of freedom and weld rows, no
+   contact rows between them), so the reduced worlds step the Point and that gremlin as the
+   full model does (measured to 1e-13); the other gremlins keep their numpy step. A gremlin
+   tilted more than 1e-3 (quaternion distance) from its target orientation (after a push)
+   counts as its bounding sphere (radius √3·0.1) in the clearance and in the floor test
+   instead of its level square.
 
 Where the numpy step is kept, no contact is possible, and the Point moves as MuJoCo moves it.
 The gremlins follow their welds. The weld acts at the centre of mass of a cube, and MuJoCo's
@@ -42,7 +48,8 @@ orientation and a residual spin are held. These tolerances are the engine's only
 from MuJoCo besides rounding. ``tests/tasks/test_safety_nav.py`` checks it step for step
 against ``mujoco.rollout`` from the same states (the Point to 1e-8 m, the gremlins' positions
 to 1e-8 m, their spins to 1e-5 rad/s) and free-running over an episode (gremlins within 1e-6 m).
-``fallback_fraction`` reports the share of copy-steps MuJoCo stepped.
+``fallback_fraction`` reports the share of copy-steps MuJoCo stepped, ``fallback_by_model``
+their counts by world.
 """
 
 from __future__ import annotations

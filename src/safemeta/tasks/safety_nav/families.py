@@ -215,8 +215,9 @@ class SafetyPointButton(_SafetyNavFamily):
       the buttons (zero for 10 steps after a press), the goal, the hazards and the gremlins.
     - **Start**: the task's start position, heading uniform; horizon 1,000 (Safety-Gymnasium's).
     - **Engine**: ``engine="numpy"`` (default: the Point's MuJoCo equations and the gremlins'
-      welds in numpy, and ``mujoco.rollout`` for the copies where a contact is possible or a
-      gremlin is not at rest; ≈ 10–40 times faster) or ``"mujoco"`` (``mujoco.rollout``).
+      welds in numpy, and ``mujoco.rollout`` on the smallest Button world that holds what a
+      copy can touch for the copies where a contact is possible or a gremlin lifts off; ≈
+      10 times faster) or ``"mujoco"`` (``mujoco.rollout``).
     - **Varies per task**: the layout drawn as Safety-Gymnasium draws its own (arena
       [−1.5, 1.5]², keepouts agent 0.4, buttons 0.2, hazards 0.18, gremlins 0.4): the start,
       4 buttons, 4–6 hazards (out-of-range 10–12) and 4 gremlin path centres; per episode the
