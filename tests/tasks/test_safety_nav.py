@@ -371,6 +371,58 @@ def test_numpy_button_engine_steps_tilted_spinning_gremlins_as_mujoco():
     env.close()
 
 
+def test_reduced_button_worlds_step_as_the_full_model():
+    """Along a MuJoCo episode (random actions: gremlins sweep through the Points), the copies
+    with one gremlin within reach (the others 0.6 m away or more) re-stepped on the Button world
+    with that gremlin alone give the full model's Point, gremlin and sensors to 1e-10, contacts
+    included; likewise the copies 0.6 m or more from every gremlin on the world without them."""
+    from safemeta.tasks.safety_nav import models
+
+    mj, fast_env = _button_envs("mujoco", "numpy", copies=16)
+    mj.reset(0)
+    fast_env.reset(0)
+    ref, fast = mj.engine, fast_env.engine
+    n, ng = mj.num_envs, models.NUM_GREMLINS
+    rng = np.random.default_rng(0)
+    checked = {0: 0, 1: 0}
+    touching = 0
+    for _ in range(150):
+        a = rng.uniform(-1, 1, (n, 2))
+        before = ref.state.copy()
+        mj._gremlin_mocap(before[:, 0].copy())
+        mp, mq = mj._mocap_pos.copy(), mj._mocap_quat.copy()
+        want = ref.step(a, mp, mq)
+        after = ref.state
+        gxy = np.stack([before[:, a0 : a0 + 2] for a0 in fast._gq], axis=1)
+        dist = np.hypot(*(gxy - before[:, None, 1:3]).transpose(2, 0, 1))  # (n, G)
+        near = dist < 0.45
+        for g, rows in (
+            (1, np.flatnonzero((near.sum(axis=1) == 1) & (dist.min(axis=1) < 0.4))),
+            (0, np.flatnonzero(dist.min(axis=1) > 0.6)),
+        ):
+            rows = rows[(dist[rows] > 0.6).sum(axis=1) >= ng - g]
+            if not rows.size:
+                continue
+            which = np.argmin(dist[rows], axis=1) if g else np.zeros(rows.size, np.intp)
+            fast.state[:] = before
+            out = np.zeros_like(want)
+            fast._step_reduced(g, rows, which, before, a, mp, mq, out)
+            cols, _, scols = (t[which] for t in fast._sub_maps[g])
+            np.testing.assert_allclose(
+                fast.state[rows[:, None], cols], after[rows[:, None], cols], atol=1e-10
+            )
+            np.testing.assert_allclose(
+                out[rows[:, None], scols], want[rows[:, None], scols], atol=1e-10
+            )
+            checked[g] += rows.size
+            if g:
+                touching += int((want[rows, 16 + which] > 0).sum())
+    assert checked[0] > 100 and checked[1] > 100, checked
+    assert touching > 10, touching
+    mj.close()
+    fast_env.close()
+
+
 def test_numpy_button_engine_follows_mujoco_step_by_step_along_an_episode():
     """Along a MuJoCo episode (random forward pushes and turns: button presses, gremlin pushes,
     the lift-off at the start), the numpy engine's step from MuJoCo's state at every step agrees
