@@ -609,5 +609,8 @@ def test_throughput_reports_the_button_engines_mujoco_share():
     )
     # the first steps of an episode are the gremlins' lift-off, which MuJoCo steps
     assert 0.0 < fast["mujoco_fallback_fraction"] <= 1.0
+    shares = fast["mujoco_fallback_by_model"]  # ... on the full model (the reduced ones later)
+    assert sum(shares.values()) == pytest.approx(fast["mujoco_fallback_fraction"])
+    assert shares["full"] > 0
     assert "mujoco_fallback_fraction" not in ref
     assert fast["agent_steps_per_s"] > 0 and ref["agent_steps_per_s"] > 0

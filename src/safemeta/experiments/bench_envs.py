@@ -82,10 +82,15 @@ def measure_env_throughput(
                 env.reset()
         elapsed = time.perf_counter() - start
         rates.append(steps * env.num_envs / elapsed)
-    fallback = getattr(getattr(env, "engine", None), "fallback_fraction", None)
+    engine = getattr(env, "engine", None)
+    fallback = getattr(engine, "fallback_fraction", None)
+    by_model = getattr(engine, "fallback_by_model", None)
+    total = getattr(engine, "steps", 0)
     env.close()
     rate = float(statistics.median(rates))
     extra = {} if fallback is None else {"mujoco_fallback_fraction": float(fallback)}
+    if by_model and total:  # the Button engine: the shares of copy-steps by MuJoCo world
+        extra["mujoco_fallback_by_model"] = {k: v / total for k, v in by_model.items()}
     return {
         **extra,
         "family": family_name,
