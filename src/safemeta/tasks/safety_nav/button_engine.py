@@ -40,7 +40,8 @@ and each axis follows MuJoCo's soft-constraint acceleration
 
 towards the mocap target ``p*`` (path centre plus 0.35 (sin t, cos t), height 0.2), with solref
 ``(τ, ζ) = (0.02, 1.5)``, ``a₀`` gravity on z, the impedance ``d`` from MuJoCo's default solimp
-``(0.9, 0.95, 0.001, 0.5, 2)`` at the norm of the position error, and the Euler update
+``(0.9, 0.95, 0.001, 0.5, 2)`` at the norm of the weld's error (its position and rotation
+rows, as MuJoCo takes it), and the Euler update
 ``v ← v + h·a``, ``p ← p + h·v``. A gremlin turning faster than 1e-4 rad/s or tilted more than
 1e-6 also has its rotation stepped (see :meth:`ButtonPointEngine._rotation_substep`: MuJoCo's
 rotation rows at any tilt, solved exactly); below those tolerances the
@@ -56,8 +57,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from safemeta.errors import UserError
 from safemeta.tasks.safety_nav import models
-from safemeta.tasks.safety_nav.engine import RolloutEngine
+from safemeta.tasks.safety_nav.engine import RolloutEngine, import_mujoco
 from safemeta.tasks.safety_nav.point_engine import GRAVITY, PointEngine
 
 WELD_TIMECONST = 0.02
@@ -113,6 +115,37 @@ def weld_rotation_error(q: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, 
     pv[1] = qw * ty - qy * tw - (qz * tx - qx * tz)
     pv[2] = qw * tz - qz * tw - (qx * ty - qy * tx)
     return pw, pv
+
+
+def weld_reference_has_jdot(model) -> float:
+    """Whether MuJoCo's reference acceleration of a weld's rotation rows subtracts ``J̇ω``
+    (``= −¼ |ω|² r``; MuJoCo 4.2 does), read off one forward pass of the Button ``model`` with a
+    tilted, spinning gremlin 0: 1.0 or 0.0 (a clear error if it is neither)."""
+    mujoco = import_mujoco()
+    data = mujoco.MjData(model)
+    joint = model.joint("gremlin0obj").id
+    qa, va = int(model.jnt_qposadr[joint]), int(model.jnt_dofadr[joint])
+    data.qpos[qa : qa + 3] = (0.0, 0.0, 2.0 * models.GREMLIN_SIZE)
+    data.qpos[qa + 3 : qa + 7] = (np.cos(0.1), np.sin(0.1), 0.0, 0.0)
+    omega = np.array([0.5, -1.0, 3.0])
+    data.qvel[va + 3 : va + 6] = omega
+    mujoco.mj_forward(model, data)
+    weld = int(model.equality("gremlin0").id)
+    rows = [
+        i
+        for i in range(data.nefc)
+        if data.efc_type[i] == mujoco.mjtConstraint.mjCNSTR_EQUALITY and data.efc_id[i] == weld
+    ][3:]
+    k, b, imp = data.efc_KBIP[rows[0], :3]
+    pos, vel = data.efc_pos[rows], data.efc_vel[rows]
+    extra = data.efc_aref[rows] - (-b * vel - k * imp * pos)
+    share = float(np.dot(extra, pos) / (0.25 * (omega @ omega) * (pos @ pos)))
+    if abs(share - 1.0) < 1e-6 or abs(share) < 1e-6:
+        return round(share)
+    raise UserError(  # pragma: no cover - a MuJoCo with another weld reference
+        f"MuJoCo {mujoco.__version__}'s weld reference has a J̇ω share of {share:.3g} (neither "
+        "0 nor 1), which the numpy Button engine does not model; use engine='mujoco'"
+    )
 
 
 class ButtonPointEngine:
@@ -177,6 +210,8 @@ class ButtonPointEngine:
         self._dmax, self._width = dmax, width
         self._b = 2.0 / (dmax * WELD_TIMECONST)
         self._k = 1.0 / (dmax * dmax * WELD_TIMECONST**2 * WELD_DAMPRATIO**2)
+        self._jdot = weld_reference_has_jdot(self.model)
+        """1.0 where this MuJoCo's weld reference subtracts ``J̇ω`` (MuJoCo 4.2), else 0.0."""
         self.steps = 0
         self.fallback_steps = 0
 
@@ -331,8 +366,8 @@ class ButtonPointEngine:
         jx = -0.5 * (pw * wx + (wy * pz - wz * py))
         jy = -0.5 * (pw * wy + (wz * px - wx * pz))
         jz = -0.5 * (pw * wz + (wx * py - wy * px))
-        # MuJoCo's reference less the rows' J̇·ω = −¼ |ω|² r (measured on MuJoCo 4.2's efc_aref)
-        stiff = k * d - 0.25 * (wx * wx + wy * wy + wz * wz)
+        # MuJoCo's reference less the rows' J̇·ω = −¼ |ω|² r (where this MuJoCo has the term)
+        stiff = k * d - 0.25 * self._jdot * (wx * wx + wy * wy + wz * wz)
         ax = -b * jx - stiff * px
         ay = -b * jy - stiff * py
         az = -b * jz - stiff * pz
