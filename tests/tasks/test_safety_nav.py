@@ -306,6 +306,7 @@ def test_numpy_button_engine_is_mujocos_step_from_the_same_states():
     assert touching.sum() >= 10  # contacts happened, and were MuJoCo's
     assert fast.fallback_steps - handed >= touching.sum()
     assert fast.fallback_steps - handed < n  # ... and most copies stayed in numpy
+    assert fast.fallback_by_model["buttons"] > 0  # stepped on the Button world without gremlins
     np.testing.assert_allclose(got, want, atol=1e-8)
     pos = [fast.qpos_slice.start + i for i in range(3)] + [
         fast.qvel_slice.start + i for i in range(3)
@@ -320,6 +321,106 @@ def test_numpy_button_engine_is_mujocos_step_from_the_same_states():
     np.testing.assert_allclose(fast.state, ref.state, atol=1e-5)
     ref.close()
     env.close()
+
+
+def test_numpy_button_engine_steps_tilted_spinning_gremlins_as_mujoco():
+    """Gremlins tilted up to 0.5 rad from their targets and spinning at up to 4 rad/s (as after
+    a push), the Points far from them: the numpy engine keeps every copy (no MuJoCo step) and
+    its step equals ``mujoco.rollout``'s (weld rotation rows at any tilt, with MuJoCo's
+    ``J̇·ω`` term in the reference acceleration): quaternions and spins to 1e-8."""
+    from safemeta.tasks.safety_nav import models
+    from safemeta.tasks.safety_nav.engine import RolloutEngine
+
+    env, _ = _button_envs("numpy", "numpy", copies=16)
+    env.reset(0)
+    zero = np.zeros((env.num_envs, 2))
+    for _ in range(60):
+        env.step(zero)
+    fast, n = env.engine, env.num_envs
+    rng = np.random.default_rng(4)
+    st = fast.state.copy()
+    st[:, 1:3] = 3.0  # the Points far from the buttons and gremlins
+    q0, v0 = fast.qpos_slice.start, fast.qvel_slice.start
+    for i in range(models.NUM_GREMLINS):
+        qa = q0 + fast.joint_qpos_adr[f"gremlin{i}obj"] + 3
+        va = v0 + fast.joint_dof_adr[f"gremlin{i}obj"] + 3
+        axis = rng.normal(size=(n, 3))
+        axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+        half = 0.5 * rng.uniform(0.0, 0.5, n)[:, None]
+        tilt = np.c_[np.cos(half), np.sin(half) * axis]
+        t = env._mocap_quat[:, i]  # the weld's target
+        q = np.empty((n, 4))  # target ⊗ tilt: unit quaternions, as MuJoCo keeps them
+        q[:, 0] = t[:, 0] * tilt[:, 0] - (t[:, 1:] * tilt[:, 1:]).sum(axis=1)
+        q[:, 1:] = t[:, :1] * tilt[:, 1:] + tilt[:, :1] * t[:, 1:] + np.cross(t[:, 1:], tilt[:, 1:])
+        st[:, qa : qa + 4] = q / np.linalg.norm(q, axis=1, keepdims=True)
+        st[:, va : va + 3] = rng.uniform(-4.0 / np.sqrt(3), 4.0 / np.sqrt(3), (n, 3))
+    ref = RolloutEngine(models.point_model(button_world=True).xml, n, models.FRAME_SKIP, mocap=True)
+    fast.state[:] = st
+    ref.state[:] = st
+    env._gremlin_mocap(st[:, 0].copy())
+    handed = fast.fallback_steps
+    a = rng.uniform(-1, 1, (n, 2))
+    got = fast.step(a, env._mocap_pos, env._mocap_quat)
+    want = ref.step(a, env._mocap_pos, env._mocap_quat)
+    assert fast.fallback_steps == handed  # every copy stayed in numpy
+    _, tilted = fast._tilt(env._mocap_quat)
+    assert tilted.all()  # ... and the gremlins are still tilted after the step
+    np.testing.assert_allclose(got, want, atol=1e-8)
+    np.testing.assert_allclose(fast.state, ref.state, atol=1e-8)
+    ref.close()
+    env.close()
+
+
+def test_reduced_button_worlds_step_as_the_full_model():
+    """Along a MuJoCo episode (random actions: gremlins sweep through the Points), the copies
+    with one gremlin within reach (the others 0.6 m away or more) re-stepped on the Button world
+    with that gremlin alone give the full model's Point, gremlin and sensors to 1e-10, contacts
+    included; likewise the copies 0.6 m or more from every gremlin on the world without them."""
+    from safemeta.tasks.safety_nav import models
+
+    mj, fast_env = _button_envs("mujoco", "numpy", copies=16)
+    mj.reset(0)
+    fast_env.reset(0)
+    ref, fast = mj.engine, fast_env.engine
+    n, ng = mj.num_envs, models.NUM_GREMLINS
+    rng = np.random.default_rng(0)
+    checked = {0: 0, 1: 0}
+    touching = 0
+    for _ in range(150):
+        a = rng.uniform(-1, 1, (n, 2))
+        before = ref.state.copy()
+        mj._gremlin_mocap(before[:, 0].copy())
+        mp, mq = mj._mocap_pos.copy(), mj._mocap_quat.copy()
+        want = ref.step(a, mp, mq)
+        after = ref.state
+        gxy = np.stack([before[:, a0 : a0 + 2] for a0 in fast._gq], axis=1)
+        dist = np.hypot(*(gxy - before[:, None, 1:3]).transpose(2, 0, 1))  # (n, G)
+        near = dist < 0.45
+        for g, rows in (
+            (1, np.flatnonzero((near.sum(axis=1) == 1) & (dist.min(axis=1) < 0.4))),
+            (0, np.flatnonzero(dist.min(axis=1) > 0.6)),
+        ):
+            rows = rows[(dist[rows] > 0.6).sum(axis=1) >= ng - g]
+            if not rows.size:
+                continue
+            which = np.argmin(dist[rows], axis=1) if g else np.zeros(rows.size, np.intp)
+            fast.state[:] = before
+            out = np.zeros_like(want)
+            fast._step_reduced(g, rows, which, before, a, mp, mq, out)
+            cols, _, scols = (t[which] for t in fast._sub_maps[g])
+            np.testing.assert_allclose(
+                fast.state[rows[:, None], cols], after[rows[:, None], cols], atol=1e-10
+            )
+            np.testing.assert_allclose(
+                out[rows[:, None], scols], want[rows[:, None], scols], atol=1e-10
+            )
+            checked[g] += rows.size
+            if g:
+                touching += int((want[rows, 16 + which] > 0).sum())
+    assert checked[0] > 100 and checked[1] > 100, checked
+    assert touching > 10, touching
+    mj.close()
+    fast_env.close()
 
 
 def test_numpy_button_engine_follows_mujoco_step_by_step_along_an_episode():
@@ -353,6 +454,9 @@ def test_numpy_button_engine_follows_mujoco_step_by_step_along_an_episode():
     assert gap_agent < 1e-8, gap_agent
     assert gap_all < 1e-4, gap_all
     assert 0.0 < fast.fallback_fraction < 0.5
+    # the pushes were stepped on the world with the one gremlin, the lift-off on the full one
+    assert fast.fallback_by_model["one gremlin"] > 0
+    assert fast.fallback_by_model["full"] > 0
     mj.close()
     fast_env.close()
 
@@ -505,5 +609,8 @@ def test_throughput_reports_the_button_engines_mujoco_share():
     )
     # the first steps of an episode are the gremlins' lift-off, which MuJoCo steps
     assert 0.0 < fast["mujoco_fallback_fraction"] <= 1.0
+    shares = fast["mujoco_fallback_by_model"]  # ... on the full model (the reduced ones later)
+    assert sum(shares.values()) == pytest.approx(fast["mujoco_fallback_fraction"])
+    assert shares["full"] > 0
     assert "mujoco_fallback_fraction" not in ref
     assert fast["agent_steps_per_s"] > 0 and ref["agent_steps_per_s"] > 0
