@@ -48,6 +48,10 @@ class _SafetyNavFamily(TaskFamily):
             against MuJoCo). ``safety-car-circle-hazard`` has the MuJoCo engine only.
     """
 
+    # every cost term is Safety-Gymnasium's constrain_indicator (0 or 1 per step; Button's
+    # cost_sum is their maximum): the certificate's declared per-step bounds are [0, 1]
+    indicator_costs = True
+
     splits = ("train", "test", "out-of-range")
     default_thresholds: tuple[float, ...] = ()
     default_horizon = 500
