@@ -308,7 +308,7 @@ def test_item5_interrupt_names_the_iteration_as_the_progress_line_counts(tmp_pat
                                                                          capsys):  # fmt: skip
     import yaml
 
-    from safemeta.experiments import run as run_mod
+    from safemeta.experiments.runs import train as run_mod
 
     real = run_mod.report_iteration
 

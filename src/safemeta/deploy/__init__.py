@@ -24,6 +24,8 @@ Typical use (see the tutorial "Deploy a meta-policy on your task")::
 Needs the ``torch`` extra.
 """
 
+from safemeta.deploy import adapted as _adapted  # noqa: F401 - registers its policy files
+from safemeta.deploy import mixture as _mixture  # noqa: F401 - registers its policy files
 from safemeta.deploy.api import test, train
 from safemeta.deploy.evaluate import evaluate, format_evaluation
 from safemeta.deploy.meta import (

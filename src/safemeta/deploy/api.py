@@ -32,7 +32,7 @@ def _config_data(config_or_path: Any) -> tuple[str | None, dict[str, Any]]:
     if isinstance(config_or_path, Mapping):
         return None, dict(config_or_path)
     from safemeta.config import to_dict
-    from safemeta.experiments.config import TrainConfig
+    from safemeta.experiments.runs.config import TrainConfig
 
     if isinstance(config_or_path, TrainConfig):
         return None, to_dict(config_or_path)
@@ -74,8 +74,9 @@ def train(
             (pass ``resume=True`` or another ``out``).
     """
     from safemeta.deploy.meta import load
-    from safemeta.experiments.run import resolve_config, run_meta_test
-    from safemeta.experiments.run import train as train_run
+    from safemeta.experiments.runs.build import resolve_config
+    from safemeta.experiments.runs.meta_test import run_meta_test
+    from safemeta.experiments.runs.train import train as train_run
 
     if family_module:
         from safemeta.tasks.byo import import_family_modules
@@ -90,7 +91,7 @@ def train(
                 "config and no overrides but iterations=N (the new total)"
             )
         from safemeta.config import from_dict, load_yaml
-        from safemeta.experiments.config import TrainConfig
+        from safemeta.experiments.runs.config import TrainConfig
 
         path = Path(out) / "config.yaml"
         if not path.is_file():
@@ -145,7 +146,7 @@ def test(
         workers: the number of worker processes (``--workers``).
         address: the Ray cluster address (``--address``).
     """
-    from safemeta.experiments.run import run_meta_test
+    from safemeta.experiments.runs.meta_test import run_meta_test
 
     if family_module:
         from safemeta.tasks.byo import import_family_modules

@@ -49,8 +49,8 @@ def confidence_interval(values, confidence: float = 0.95) -> tuple[float, float,
 def family_of(policy, run: str | os.PathLike | None = None):
     """The task family a policy belongs to: the run's (``run``), else rebuilt from its metadata."""
     from safemeta.config import from_dict
-    from safemeta.experiments.config import TrainConfig
-    from safemeta.experiments.run import make_family
+    from safemeta.experiments.runs.build import make_family
+    from safemeta.experiments.runs.config import TrainConfig
 
     if run is not None:
         from safemeta.config import load_yaml
@@ -240,7 +240,7 @@ def _resolve(policy, family, test_seed, task_or_env, split, cost):
             f"the task is a {type(task_or_env).__name__}, but family '{family.name}' has "
             f"{type(template).__name__} tasks"
         )
-    from safemeta.deploy.meta import env_family
+    from safemeta.deploy.env import env_family
 
     meta = policy.metadata
     own = env_family(

@@ -21,19 +21,22 @@ import copy
 import dataclasses
 import os
 import warnings
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from safemeta.deploy.adapted import AdaptedPolicy
 from safemeta.deploy.certified import (
     UncertifiedPolicyError,
     UncertifiedPolicyWarning,
     step_certificate,
     uncertified_message,
 )
+from safemeta.deploy.env import env_family
 from safemeta.deploy.evaluate import confidence_interval
+from safemeta.deploy.mixture import MixturePolicy
 from safemeta.deploy.policy import Policy, _plain
 from safemeta.errors import UserError
 from safemeta.seeding import int_seed
@@ -54,7 +57,7 @@ def load(run_dir: str | os.PathLike, *, family_module: str | Sequence[str] | Non
     ``family_module``: module(s) to import first, for a run whose task family was registered from
     Python (importing them registers it); see ``safemeta test --family-module``.
     """
-    from safemeta.experiments.run import load_run_state
+    from safemeta.experiments.runs.checkpoints import load_run_state
 
     if family_module:
         from safemeta.tasks.byo import import_family_modules
@@ -84,157 +87,6 @@ def _info_dict(info: Any) -> dict[str, Any]:
             continue
         out[str(key)] = plain
     return out
-
-
-class AdaptedPolicy(Policy):
-    """A :class:`~safemeta.deploy.Policy` made by :meth:`MetaPolicy.adapt`, with its diagnostics.
-
-    ``diagnostics`` (also saved in the file, ``metadata["adaptation"]["steps"]``) has one entry
-    per step k = 0..K: ``reward`` and ``costs`` (the mean discounted return and cost of π_k over
-    its ``episodes`` episodes), ``thresholds``, ``within_thresholds`` (every measured cost ≤ d),
-    and for k ≥ 1 the adaptation step that made π_k from π_{k−1}: ``certification``
-    (``accepted`` / ``backtracked`` / ``rejected``), ``predicted_costs`` (the certified
-    prediction of π_k's costs, to compare with the measured ``costs``), ``kl`` and the rule's
-    other diagnostics under ``rule``, and ``certified`` (the step's certificate accepted π_k).
-
-    ``certified`` (also ``metadata["certified"]``) says whether the policy handed over was
-    accepted by a step's certificate; ``metadata["certificate"]`` has which step made it
-    (``policy_step``), the certificate (``kind``), its upper bound on each cost (``bound``) and,
-    when it is not certified, why (``reason``).
-    """
-
-    @property
-    def diagnostics(self) -> list[dict[str, Any]]:
-        return list(self.metadata.get("adaptation", {}).get("steps", []))
-
-    def summary(self) -> str:
-        """One line per adaptation step: reward, costs / thresholds, certification."""
-        lines = [f"{'step':>4}  {'reward':>9}  {'cost / threshold':>24}  certification"]
-        for s in self.diagnostics:
-            ratio = ", ".join(f"{c:.3g}/{d:g}" for c, d in zip(s["costs"], s["thresholds"]))
-            pred = s.get("predicted_costs")
-            pred_s = f" (predicted {', '.join(f'{p:.3g}' for p in pred)})" if pred else ""
-            lines.append(
-                f"{s['step']:>4}  {s['reward']:>9.3f}  {ratio:>24}  "
-                f"{s.get('certification', '-')}{pred_s}"
-            )
-        cert = self.metadata.get("certificate")
-        if isinstance(cert, dict) and cert.get("certified"):
-            bound = ", ".join(f"{b:.3g}" for b in cert.get("bound") or [])
-            lines.append(
-                f"policy: π_{cert.get('policy_step')}, certified by the {cert.get('kind')} "
-                f"certificate (cost bound {bound})"
-            )
-        elif isinstance(cert, dict):
-            handed = cert.get("policy") or "π_0"
-            lines.append(f"policy: {handed}, NOT certified: {cert.get('reason')}")
-        return "\n".join(lines)
-
-
-# --- your own environment as a one-task family ------------------------------------------------
-def _one_task(rng, split, index):
-    return None
-
-
-def _probe_cost_source(env, p: int) -> dict[str, Any]:
-    """Step a fresh copy once to find where its costs are: a 6-tuple, or ``info`` keys."""
-    space = getattr(env, "action_space", None)
-    low = np.asarray(getattr(space, "low", -1.0), dtype=np.float64)
-    high = np.asarray(getattr(space, "high", 1.0), dtype=np.float64)
-    action = np.where(np.isfinite(low) & np.isfinite(high), 0.5 * (low + high), 0.0)
-    try:
-        env.reset(seed=0)
-        out = env.step(action.astype(getattr(space, "dtype", np.float64)))
-    finally:
-        close = getattr(env, "close", None)
-        if callable(close):
-            close()
-    if isinstance(out, tuple) and len(out) == 6:
-        return {"cost_from_step": True}
-    info = out[-1] if isinstance(out, tuple) and out else None
-    if isinstance(info, Mapping):
-        if "cost" in info:
-            return {"cost_info_keys": ("cost",)}
-        keys = sorted(k for k in info if isinstance(k, str) and k.startswith("cost"))
-        if len(keys) == p:
-            return {"cost_info_keys": tuple(keys)}
-    raise UserError(
-        "your environment reports no cost: return it in info['cost'] (a number, or a vector of "
-        f"{p}), or from a 6-tuple step (obs, reward, cost, terminated, truncated, info), or pass "
-        "cost=f(obs, action, next_obs, info) or cost=['info_key', ...]"
-    )
-
-
-def env_family(
-    env: Any,
-    *,
-    thresholds: Sequence[float],
-    horizon: int,
-    gamma: float,
-    cost: Any = None,
-    cost_names: Sequence[str] | None = None,
-    name: str = "your-env",
-):
-    """A one-task family (``safemeta.tasks.byo``) for a Gymnasium env or env factory with costs.
-
-    ``env`` is an environment (each copy that safemeta runs is a ``copy.deepcopy`` of it; the
-    object you pass is never stepped) or a function / class that makes a new one when called
-    with no arguments. ``cost``: ``None`` (detect from one probe step), ``"info"``
-    (``info["cost"]``), ``"step"`` (a 6-tuple ``step``), a list of ``info`` keys, or a function
-    ``cost(obs, action, next_obs, info)``.
-    """
-    from safemeta.tasks.byo import family_from_gymnasium
-
-    if callable(getattr(env, "step", None)) and callable(getattr(env, "reset", None)):
-        if isinstance(env, type):
-            make: Callable[[], Any] = env
-        else:
-            original = env
-
-            def make():
-                try:
-                    return copy.deepcopy(original)
-                except Exception as exc:  # noqa: BLE001 - any failure: ask for a factory
-                    raise UserError(
-                        f"cannot copy your environment ({type(exc).__name__}: {exc}); pass a "
-                        "function that makes a new one instead, e.g. lambda: MyEnv()"
-                    ) from exc
-    elif callable(env):
-        make = env
-    else:
-        raise UserError(
-            f"adapt() takes a task of the run's family, a task index, or a Gymnasium env / env "
-            f"factory with costs; got {type(env).__name__}"
-        )
-    p = len(thresholds)
-    if cost is None:
-        source = _probe_cost_source(make(), p)
-    elif cost == "info":
-        source = {"cost_info_keys": ("cost",)}
-    elif cost == "step":
-        source = {"cost_from_step": True}
-    elif callable(cost):
-        source = {"cost_fn": cost}
-    elif isinstance(cost, (list, tuple)) and all(isinstance(k, str) for k in cost):
-        source = {"cost_info_keys": tuple(cost)}
-    else:
-        raise UserError(
-            f"cost={cost!r}: use None (detect), 'info', 'step', a list of info keys, or a function"
-        )
-    names = tuple(cost_names) if cost_names is not None else None
-    if names is not None and len(names) != p:
-        names = None
-    return family_from_gymnasium(
-        name,
-        _one_task,
-        lambda params: make(),
-        thresholds=list(thresholds),
-        cost_names=names,
-        horizon=int(horizon),
-        gamma=float(gamma),
-        description="your environment, adapted to by safemeta.deploy",
-        **source,
-    )
 
 
 def _spaces_of(family) -> tuple[np.ndarray, np.ndarray]:
@@ -536,8 +388,6 @@ class MetaPolicy:
         meta["certificate"] = record_of
         low, high = _spaces_of(family)
         if getattr(final, "is_episode_mixture", False):  # safe-pce: a per-episode mixture
-            from safemeta.deploy.mixture import MixturePolicy
-
             policy = MixturePolicy.from_actor(
                 final, action_low=low, action_high=high, metadata=meta, seed=seed
             )

@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from safemeta.deploy.meta import AdaptedPolicy
-from safemeta.deploy.policy import POLICY_FORMAT, Policy, _plain, _torch
+from safemeta.deploy.adapted import AdaptedPolicy
+from safemeta.deploy.policy import POLICY_FORMAT, Policy, _plain, _torch, register_state_loader
 from safemeta.errors import UserError
 
 MIXTURE_CLASS = "EpisodeMixture"
@@ -140,3 +140,7 @@ class MixturePolicy(AdaptedPolicy):
     def __repr__(self) -> str:
         w = ", ".join(f"{x:.3g}" for x in self.weights)
         return f"MixturePolicy(components={len(self.components)}, weights=[{w}])"
+
+
+# A policy file of class EpisodeMixture reads back (``Policy.load``) as a MixturePolicy.
+register_state_loader(MIXTURE_CLASS, MixturePolicy.from_mixture_state)

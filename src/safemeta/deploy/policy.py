@@ -19,6 +19,7 @@ import copy
 import io
 import os
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +34,28 @@ __all__ = ["POLICY_FORMAT", "Policy"]
 
 def _torch():
     return require("torch", "torch", "neural policies")
+
+
+#: Loaders of the policy files that a subclass writes in its own layout, by the file's ``class``
+#: entry: ``loader(state, *, seed, where) -> Policy`` (see :func:`register_state_loader`).
+_STATE_LOADERS: dict[str, Callable[..., Policy]] = {}
+#: The subclass a plain policy file is read back as by ``Policy.load``, by a metadata key it
+#: holds (see :func:`register_metadata_class`); the first key found wins.
+_METADATA_CLASSES: dict[str, type[Policy]] = {}
+
+
+def register_state_loader(class_name: str, loader: Callable[..., Policy]) -> None:
+    """Read policy files whose ``class`` entry is ``class_name`` with ``loader``.
+
+    The module of a :class:`Policy` subclass with its own file layout registers it on import
+    (``safemeta.deploy`` imports every such module), so that this module imports none of them.
+    """
+    _STATE_LOADERS[class_name] = loader
+
+
+def register_metadata_class(key: str, cls: type[Policy]) -> None:
+    """Read a plain policy file whose metadata has ``key`` as an instance of ``cls``."""
+    _METADATA_CLASSES[key] = cls
 
 
 def _architecture(module) -> dict[str, Any]:
@@ -256,10 +279,9 @@ class Policy:
                 else ""
             )
             raise UserError(f"{where} is not a {POLICY_FORMAT} file (found {found!r}){hint}")
-        if state.get("class") == "EpisodeMixture":  # a per-episode mixture (safe-pce)
-            from safemeta.deploy.mixture import MixturePolicy
-
-            return MixturePolicy.from_mixture_state(state, seed=seed, where=where)
+        loader = _STATE_LOADERS.get(state.get("class"))
+        if loader is not None:  # a file a subclass wrote (e.g. safe-pce's per-episode mixture)
+            return loader(state, seed=seed, where=where)
         for key in ("class", "architecture", "state_dict", "spaces"):
             if key not in state:
                 raise UserError(f"{where} has no '{key}' entry; it is incomplete or corrupted")
@@ -270,10 +292,8 @@ class Policy:
             raise UserError(f"{where}: the weights do not fit the architecture: {exc}") from exc
         metadata = dict(state.get("metadata") or {})
         target = cls
-        if cls is Policy and "adaptation" in metadata:
-            from safemeta.deploy.meta import AdaptedPolicy
-
-            target = AdaptedPolicy
+        if cls is Policy:  # a subclass's file (e.g. an adapted policy's) reads back as it
+            target = next((c for key, c in _METADATA_CLASSES.items() if key in metadata), cls)
         spaces = state["spaces"]
         return target._from_parts(
             module,

@@ -1,12 +1,12 @@
 """How each kind of cell runs. Every function returns the JSON-ready ``result`` of its cell.
 
 - ``grid`` / ``frontier`` / ``delta``: train + meta-test one run directory
-  (:func:`safemeta.experiments.compare.ensure_run`: resumes from its checkpoint, skips a finished
-  run), then summarise it against the family's *nominal* thresholds d (a run told stricter
+  (:func:`safemeta.experiments.runs.compare.ensure_run`: resumes from its checkpoint, skips a
+  finished run), then summarise it against the family's *nominal* thresholds d (a run told stricter
   thresholds is still measured against d).
 - ``rules`` / ``lambda``: one adaptation rule (setting) from the meta-policy of the scenario's main
   safe-meta-dual run, on the same test tasks through the shared evaluator
-  (:func:`safemeta.experiments.compare.rule_meta_test`).
+  (:func:`safemeta.experiments.runs.compare_rules.rule_meta_test`).
 - ``trajectories``: the same, on test task 0 only, recording π_0 … π_K; then one episode of each
   with the robot's positions (the top-down figure).
 - ``reference``: a single-task constrained optimiser (:data:`~.plan.REFERENCE_RULE`) from a fresh
@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import time
+import traceback
 from pathlib import Path
 from typing import Any
 
@@ -115,13 +116,13 @@ def _training_curve(run_dir: Path) -> dict[str, list]:
 # --- training cells ---------------------------------------------------------------------------
 def run_train(cell, out: Path, log) -> dict[str, Any]:
     from safemeta.config import from_dict
-    from safemeta.experiments.compare import ensure_run
-    from safemeta.experiments.config import TrainConfig
+    from safemeta.experiments.runs.compare import ensure_run
+    from safemeta.experiments.runs.config import TrainConfig
 
     spec = cell.spec
     if spec.get("nominal_thresholds") is None:
         # The family could not be made when the grid was planned: make it now for the message.
-        from safemeta.experiments.run import make_family
+        from safemeta.experiments.runs.build import make_family
 
         make_family(from_dict(TrainConfig, spec["config"]))
     config = from_dict(TrainConfig, spec["config"])
@@ -160,8 +161,8 @@ def _source_run(cell, out: Path) -> Path:
 
 
 def run_rule(cell, out: Path, log) -> dict[str, Any]:
-    from safemeta.experiments.compare import rule_meta_test
-    from safemeta.experiments.run import make_family
+    from safemeta.experiments.runs.build import make_family
+    from safemeta.experiments.runs.compare_rules import rule_meta_test
 
     run_dir = _source_run(cell, out)
     spec = cell.spec
@@ -183,7 +184,7 @@ def run_rule(cell, out: Path, log) -> dict[str, Any]:
 
 def _run_config(run_dir: Path):
     from safemeta.config import from_dict, load_yaml
-    from safemeta.experiments.config import TrainConfig
+    from safemeta.experiments.runs.config import TrainConfig
 
     return from_dict(TrainConfig, load_yaml(run_dir / "config.yaml"))
 
@@ -241,8 +242,8 @@ def task_geometry(task) -> dict[str, Any]:
 def run_trajectories(cell, out: Path, log) -> dict[str, Any]:
     import torch
 
-    from safemeta.experiments.compare import rule_meta_test
-    from safemeta.experiments.run import make_family
+    from safemeta.experiments.runs.build import make_family
+    from safemeta.experiments.runs.compare_rules import rule_meta_test
 
     run_dir = _source_run(cell, out)
     config = _run_config(run_dir)
@@ -320,9 +321,9 @@ def run_reference(cell, out: Path, log) -> dict[str, Any]:
     import torch
 
     from safemeta.config import from_dict
-    from safemeta.experiments.compare import RuleAdapter
-    from safemeta.experiments.config import TrainConfig
-    from safemeta.experiments.run import make_family
+    from safemeta.experiments.runs.build import make_family
+    from safemeta.experiments.runs.compare_rules import RuleAdapter
+    from safemeta.experiments.runs.config import TrainConfig
     from safemeta.meta.evaluator import meta_test
     from safemeta.policies.gaussian import GaussianMLPPolicy
     from safemeta.rollouts.sampler import Sampler
@@ -419,10 +420,9 @@ def run_tabular(cell, out: Path, log) -> dict[str, Any]:
     return {"table": format_table(result), **result}
 
 
-#: Where the ``verify-sampled`` function of issue 10 is looked for: (module, function) pairs, the
-#: first importable one is called as ``fn(instances=, steps=, episodes=, seed=)``. When none
-#: exists, the CLI command ``verify-sampled`` is used if the parser has it; otherwise the cell is
-#: reported as not available.
+#: Where the ``verify-sampled`` function is looked for: (module, function) pairs, the first
+#: importable one is called as ``fn(instances=, steps=, episodes=, seed=)``; when none exists,
+#: the cell is reported as not available.
 VERIFY_SAMPLED_FUNCTIONS = (("safemeta.experiments.verify_sampled", "run_verify_sampled"),)
 
 
@@ -443,30 +443,14 @@ def find_verify_sampled():
 def run_verify_sampled(cell, out: Path, log) -> dict[str, Any]:
     s = cell.spec
     fn = find_verify_sampled()
-    if fn is not None:
-        return dict(
-            fn(instances=s["instances"], steps=s["steps"], episodes=s["episodes"], seed=s["seed"])
-        )
-    from safemeta.cli import build_parser
-
-    parser = build_parser()
-    sub = next(
-        (a for a in parser._actions if getattr(a, "choices", None) and "train" in a.choices), None
-    )
-    if sub is None or "verify-sampled" not in sub.choices:
+    if fn is None:
         raise CellUnavailable(
-            "not available: `safemeta verify-sampled` (issue 10) is not built in this version; "
-            "this cell reruns once it exists"
+            "not available: `safemeta verify-sampled` is not built in this version; this cell "
+            "reruns once it exists"
         )
-    path = out / "cells" / "verify-sampled-output.json"
-    argv = ["verify-sampled", "--instances", str(s["instances"]), "--steps", str(s["steps"])]
-    argv += ["--episodes", *[str(e) for e in s["episodes"]], "--seed", str(s["seed"])]
-    argv += ["--json", str(path)]
-    args = parser.parse_args(argv)
-    code = args.func(args)
-    if code not in (0, None) or not path.is_file():
-        raise UserError(f"safemeta {' '.join(argv)} exited with {code}")
-    return _read_json(path)
+    return dict(
+        fn(instances=s["instances"], steps=s["steps"], episodes=s["episodes"], seed=s["seed"])
+    )
 
 
 def run_bias(cell, out: Path, log) -> dict[str, Any]:
@@ -508,6 +492,18 @@ RUNNERS = {
     "verify-sampled": run_verify_sampled,
     "bias": run_bias,
 }
+
+
+def failure_fields(exc: BaseException, seconds: float) -> dict[str, Any]:
+    """The record fields of a cell that raised ``exc``: ``unavailable`` or ``failed``."""
+    return {
+        "status": "unavailable" if isinstance(exc, CellUnavailable) else "failed",
+        "seconds": seconds,
+        "error": f"{type(exc).__name__}: {' '.join(str(exc).split())}",
+        "traceback": "".join(
+            traceback.format_exception(type(exc), exc, exc.__traceback__, limit=8)
+        )[-4000:],
+    }
 
 
 def run_cell(cell, out: Path, log) -> tuple[dict[str, Any], float]:

@@ -260,15 +260,15 @@ def cell_seconds(cell, budget: Budget) -> tuple[float, bool]:
 def measure_rates(families, algorithms=None, log=print) -> dict[str, dict[str, Any]]:
     """Measure :data:`RATES` entries: one warm-up and one timed meta-iteration per algorithm at
     10 tasks × 10 episodes (one torch thread), and one adaptation step per rule on the same
-    batches (``safemeta.experiments.bench_algorithms``). An algorithm that fails is recorded
+    batches (``safemeta.experiments.bench.algorithms``). An algorithm that fails is recorded
     under ``errors`` instead of stopping the measurement."""
     import time
 
     import torch
 
-    from safemeta.experiments.bench_algorithms import bench_adaptation_steps
+    from safemeta.experiments.bench.algorithms import bench_adaptation_steps
     from safemeta.experiments.reproduce.plan import ALGORITHMS
-    from safemeta.experiments.run import build, resolve_config
+    from safemeta.experiments.runs.build import build, resolve_config
 
     algorithms = tuple(algorithms or ALGORITHMS)
     out: dict[str, dict[str, Any]] = {}

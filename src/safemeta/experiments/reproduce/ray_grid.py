@@ -122,13 +122,12 @@ def run_remote(cell, inputs: bytes) -> dict[str, Any]:
     """The body of a cell's Ray task: run the cell in a scratch ``OUT`` holding ``inputs``.
 
     Returns ``{"status": "ok", "result", "seconds", "outputs", "log", "node", "started"}``, or
-    for a cell that raised the failure fields of :func:`~.runner.failure_fields` instead of
+    for a cell that raised the failure fields of :func:`~.cells.failure_fields` instead of
     ``result`` / ``outputs`` (so Ray retries only a dead worker or node, never a failing cell).
     """
     import ray
 
-    from safemeta.experiments.reproduce.cells import run_cell
-    from safemeta.experiments.reproduce.runner import failure_fields
+    from safemeta.experiments.reproduce.cells import failure_fields, run_cell
 
     started = time.time()
     node = ray.get_runtime_context().get_node_id()
@@ -222,7 +221,7 @@ def run_cells_on_ray(
                 try:
                     payload = ray.get(ref)
                 except ray.exceptions.RayError as exc:  # its node died more than `retries` times
-                    from safemeta.experiments.reproduce.runner import failure_fields
+                    from safemeta.experiments.reproduce.cells import failure_fields
 
                     record.update(failure_fields(exc, time.perf_counter() - t0))
                 else:

@@ -52,7 +52,7 @@ _COLORS = {a: f"C{i}" for i, a in enumerate(ALGORITHMS)}
 
 
 def _plt():
-    from safemeta.experiments.report import _plt as plt
+    from safemeta.experiments.runs.report import _plt as plt
 
     return plt()
 

@@ -22,13 +22,13 @@ import platform
 import subprocess
 import sys
 import time
-import traceback
 from pathlib import Path
 from typing import Any
 
 from safemeta._io import atomic_write_json
 from safemeta.errors import UserError
 from safemeta.experiments.reproduce import estimate as est
+from safemeta.experiments.reproduce.cells import failure_fields
 from safemeta.experiments.reproduce.plan import BUDGETS, KINDS, Cell, plan_cells
 
 
@@ -54,20 +54,6 @@ def is_done(record: dict[str, Any] | None, cell: Cell) -> bool:
     return (
         bool(record) and record.get("status") == "ok" and record.get("spec_hash") == cell.spec_hash
     )
-
-
-def failure_fields(exc: BaseException, seconds: float) -> dict[str, Any]:
-    """The record fields of a cell that raised ``exc``: ``unavailable`` or ``failed``."""
-    from safemeta.experiments.reproduce.cells import CellUnavailable
-
-    return {
-        "status": "unavailable" if isinstance(exc, CellUnavailable) else "failed",
-        "seconds": seconds,
-        "error": f"{type(exc).__name__}: {' '.join(str(exc).split())}",
-        "traceback": "".join(
-            traceback.format_exception(type(exc), exc, exc.__traceback__, limit=8)
-        )[-4000:],
-    }
 
 
 def format_seconds(s: float) -> str:
@@ -216,8 +202,8 @@ def reproduce(
     log(text)
     if dry_run:
         return {"estimate": estimate, "cells": {c.id: "planned" for c in cells}, "report": None}
-    from safemeta.experiments.compare import _lock
     from safemeta.experiments.reproduce.cells import run_cell
+    from safemeta.experiments.runs.compare import _lock
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "cells").mkdir(exist_ok=True)

@@ -46,13 +46,13 @@ def _machine() -> dict[str, Any]:
 
 
 def bench_envs(quick: bool = False) -> dict[str, Any]:
-    from safemeta.experiments.bench_envs import measure_env_throughput
+    from safemeta.experiments.bench.envs import measure_env_throughput
 
     out: dict[str, Any] = {}
     for name in ("point-circle", "car-circle-hazard", "point-button"):
         out[name] = measure_env_throughput(name, num_envs=1024, repeats=2 if quick else 3)
     try:
-        from safemeta.experiments.bench_envs_mujoco import measure_wrapper_overhead
+        from safemeta.experiments.bench.envs_mujoco import measure_wrapper_overhead
 
         out["half-cheetah-vel_wrapper"] = measure_wrapper_overhead(
             steps=2000 if quick else 5000, repeats=3 if quick else 5
@@ -65,7 +65,7 @@ def bench_envs(quick: bool = False) -> dict[str, Any]:
     overhead = out["half-cheetah-vel_wrapper"].get("overhead")
     if overhead is not None:  # the wrapper's cost over the raw Gymnasium env (issue 5: ≤ 10%)
         out["targets"]["half-cheetah-vel_wrapper_overhead<=0.10"] = bool(overhead <= 0.10)
-    from safemeta.experiments.bench_envs import bench_faithful  # issue 11: the MuJoCo families
+    from safemeta.experiments.bench.envs import bench_faithful  # issue 11: the MuJoCo families
 
     out["faithful"] = bench_faithful(quick)
     out["targets"].update(out["faithful"].get("targets", {}))
@@ -153,16 +153,15 @@ def bench_adaptation(tasks: str = "point-circle", quick: bool = False) -> dict[s
 
 
 def bench_demo(quick: bool = False, tasks: str = "point-circle") -> dict[str, Any]:
-    from safemeta.cli import main
+    """Wall time of ``safemeta demo --quick`` (and of the full demo unless ``quick``): the
+    demo's function (:func:`safemeta.experiments.runs.demo.run_demo`), as the command runs it."""
+    from safemeta.experiments.runs.demo import run_demo
 
     out = {}
     for variant in ["--quick"] if quick else ["--quick", ""]:
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
-            args = ["demo", "--tasks", tasks, "--out", f"{tmp}/demo"] + (
-                [variant] if variant else []
-            )
-            rc = main(args)
+            rc = run_demo(tasks, bool(variant), out=f"{tmp}/demo")
             seconds = time.perf_counter() - t0
         key = "demo_quick" if variant else "demo"
         limit = 180 if variant else 600
