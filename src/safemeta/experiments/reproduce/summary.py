@@ -1,0 +1,132 @@
+"""What the reproduction report gathers from the cell records: the paper's claims and each
+algorithm's numbers (pure functions of the records).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+PAPER = {
+    "meta_test": "The method's max cost over test tasks stays below the threshold at every "
+    "adaptation step k = 0..K (anytime safety) while its reward rises and ends highest; MAML and "
+    "Meta-CRPO start unsafe; Meta-CPO and Meta-CRPO violate at intermediate steps.",
+    "training": "Meta-training curves are not a claim of the paper; they show whether the "
+    "budget trained the meta-policies at all and whether the meta-policy stayed below d.",
+    "frontier": "Not in the paper (the comparison the reviewers asked for): with every "
+    "algorithm at several settings of its own safety knob, the method should reach a higher "
+    "reward at the same worst cost.",
+    "timing": "Up to 70% faster meta-training and 50% faster meta-testing than the baselines; "
+    "Meta-CPO is the slowest (over 10× on Humanoid).",
+    "delta": "Larger δ gives a higher reward, and the violation stays within δ (the paper's "
+    "Fig. 6, on Half-Cheetah and Car-Circle-Hazard).",
+    "lambda": "λ = λ_c tuned so that the per-step KL ≈ 0.03 works; results are not very "
+    "sensitive to λ near that value.",
+    "rules": "The closed-form dual step is what buys anytime safety: primal–dual rules (CRPO, "
+    "PPO-Lagrangian) and CPO violate at individual steps where the dual step does not.",
+    "topdown": "Not a claim: a picture of what the adapted policies do on one test task.",
+}
+
+
+# --- gathering --------------------------------------------------------------------------------
+class Data:
+    """The finished cells, grouped the way the report reads them."""
+
+    def __init__(self, cells, records: dict[str, dict | None]):
+        self.cells = cells
+        self.records = records
+        self.ok: dict[str, dict] = {
+            c.id: records[c.id]
+            for c in cells
+            if records.get(c.id) and records[c.id]["status"] == "ok"
+        }
+        self.scenarios: list[str] = []
+        for c in cells:
+            if c.scenario != "tabular" and c.scenario not in self.scenarios:
+                self.scenarios.append(c.scenario)
+
+    def of(self, kind: str, scenario: str | None = None) -> list[tuple[Any, dict]]:
+        return [
+            (c, self.ok[c.id]["result"])
+            for c in self.cells
+            if c.kind == kind and c.id in self.ok and (scenario is None or c.scenario == scenario)
+        ]
+
+    def runs(self, scenario: str, algo: str, default_only: bool = True) -> list[dict]:
+        out = []
+        for c, r in self.of("grid", scenario):
+            if c.spec["algo"] == algo:
+                out.append(r)
+        if not default_only:
+            for c, r in self.of("frontier", scenario):
+                if c.spec["algo"] == algo:
+                    out.append(r)
+        return out
+
+    def settings(self, scenario: str, algo: str) -> dict[float, list[dict]]:
+        """knob value → results over seeds (grid and frontier cells)."""
+        out: dict[float, list[dict]] = {}
+        for kind in ("grid", "frontier"):
+            for c, r in self.of(kind, scenario):
+                if c.spec["algo"] == algo:
+                    out.setdefault(float(c.spec["knob"]["value"]), []).append(r)
+        return dict(sorted(out.items()))
+
+    def reference(self, scenario: str) -> dict | None:
+        refs = self.of("reference", scenario)
+        return refs[0][1] if refs else None
+
+
+def _arr(results: list[dict], key: str) -> np.ndarray:
+    return np.asarray([[s[key] for s in r["steps"]] for r in results], dtype=np.float64)
+
+
+def worst_cost_ratio(results: list[dict]) -> float:
+    """max over seeds' mean, steps, constraints of (max cost over tasks) / d."""
+    cm = _arr(results, "cost_max")  # (seeds, K+1, p)
+    d = np.asarray(results[0]["thresholds"], dtype=np.float64)
+    return float((cm.mean(axis=0) / d).max())
+
+
+def algo_summary(results: list[dict], ref: dict | None) -> dict[str, Any]:
+    """Numbers of one (scenario, algorithm) over seeds: rewards, costs, violations, gap, times."""
+    rew = _arr(results, "reward_mean")
+    viol = _arr(results, "violations").astype(int)
+    cm = _arr(results, "cost_max")
+    d = np.asarray(results[0]["thresholds"], dtype=np.float64)
+    n_tasks = results[0]["num_tasks"]
+    out: dict[str, Any] = {
+        "seeds": len(results),
+        "num_tasks": n_tasks,
+        "reward_mean": rew.mean(axis=0).tolist(),
+        "reward_std": rew.std(axis=0).tolist(),
+        "cost_max_mean": cm.mean(axis=0).tolist(),
+        "cost_max_std": cm.std(axis=0).tolist(),
+        "violations_per_step": viol.sum(axis=0).tolist(),
+        "violation_checks_per_step": n_tasks * len(results),
+        "steps_with_violation": [int(k) for k in np.flatnonzero(viol.sum(axis=0) > 0)],
+        "worst_cost_over_d": float((cm.max(axis=0) / d).max()),
+        "train_seconds_per_iteration": float(
+            np.nanmean([r.get("train_seconds_per_iteration", np.nan) for r in results])
+        ),
+        "test_seconds_per_step": float(
+            np.nanmean([r.get("test_seconds_per_step", np.nan) for r in results])
+        ),
+        "kl_mean": float(_arr(results, "kl")[:, 1:].mean()) if rew.shape[1] > 1 else 0.0,
+    }
+    if ref is not None:
+        safe = [i for i, t in enumerate(ref["per_task"]) if not t["unsafe"]]
+        out["reference_safe_tasks"] = len(safe)
+        if safe:
+            j_ref = float(np.mean([ref["per_task"][i]["reward"] for i in safe]))
+            j_k = float(
+                np.mean(
+                    [np.mean([r["steps"][-1]["task_rewards"][i] for i in safe]) for r in results]
+                )
+            )
+            out["reference_reward"] = j_ref
+            out["reward_K_on_reference_tasks"] = j_k
+            out["optimality_ratio"] = j_k / j_ref if j_ref > 0 else None
+            out["optimality_gap_relative"] = (j_ref - j_k) / abs(j_ref) if j_ref else None
+    return out
