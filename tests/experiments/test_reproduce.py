@@ -34,7 +34,8 @@ def test_every_algorithm_gets_the_same_budget_and_its_own_knob():
         cfgs = [c.spec["config"] for c in train if c.scenario == scenario]
         for key in BUDGET_KEYS[:-1]:
             assert len({json.dumps(cfg[key], sort_keys=True) for cfg in cfgs}) == 1, key
-        for algo, knob in KNOBS.items():
+        for algo in plan.ALGORITHMS:  # the default grid's learners
+            knob = KNOBS[algo]
             mine = [c for c in train if c.scenario == scenario and c.spec["algo"] == algo]
             assert sorted({c.spec["knob"]["value"] for c in mine}) == sorted(knob.values)
             main_seeds = [c for c in mine if c.kind == "grid"]
@@ -243,7 +244,7 @@ def test_grid_resumes_after_interruption_reports_failures_and_skips_finished(
         "Not in this grid: safety-car-circle-hazard" in (out / "report" / "report.md").read_text()
     )
     assert (
-        set(algos) == set(KNOBS)
+        set(algos) == set(plan.ALGORITHMS)
         and "reference_reward" in algos["safe-meta-dual"]
         or (r["unsafe_tasks"] == len(r["per_task"]))
     )

@@ -29,6 +29,13 @@ def add_commands(sub, *, positive_int, nonneg_int) -> None:
         help="comma list of scenarios (task families), or 'all' (the paper's seven; default)",
     )
     p.add_argument(
+        "--algos",
+        default=None,
+        metavar="A,B,...",
+        help="learners of the grid (default: the paper's safe-meta-dual, maml, meta-cpo, "
+        "meta-crpo; any learner with a safety knob in the plan, e.g. safe-pce)",
+    )
+    p.add_argument(
         "--budget",
         default="small",
         choices=list(BUDGETS),
@@ -103,9 +110,11 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 def _reproduce(args: argparse.Namespace) -> int:
     from safemeta.errors import UserError
     from safemeta.experiments.reproduce import parse_only, parse_scenarios, reproduce
+    from safemeta.experiments.reproduce.plan import parse_algorithms
 
     scenarios = parse_scenarios(args.scenarios)
     only = parse_only(args.only)
+    algorithms = parse_algorithms(args.algos)
     shard = None
     if args.shard is not None:
         try:
@@ -132,6 +141,7 @@ def _reproduce(args: argparse.Namespace) -> int:
         report_only=args.report_only,
         backend=args.backend,
         address=args.address,
+        algorithms=algorithms,
     )
     if args.dry_run:
         return 0

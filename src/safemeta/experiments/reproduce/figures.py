@@ -85,7 +85,7 @@ def data_thresholds(summaries, data: Data, scenario: str):
 
 def fig_training(data: Data, scenario: str, fig_dir: Path) -> Path | None:
     curves = {}
-    for algo in ALGORITHMS:
+    for algo in data.algorithms:
         runs = [r for r in data.runs(scenario, algo) if r.get("curve", {}).get("iteration")]
         if runs:
             curves[algo] = runs
@@ -115,7 +115,7 @@ def fig_training(data: Data, scenario: str, fig_dir: Path) -> Path | None:
 
 def frontier_points(data: Data, scenario: str) -> dict[str, list[dict]]:
     out = {}
-    for algo in ALGORITHMS:
+    for algo in data.algorithms:
         pts = []
         for value, results in data.settings(scenario, algo).items():
             pts.append(
@@ -145,7 +145,9 @@ def fig_frontier(frontiers: dict[str, dict], fig_dir: Path) -> Path | None:
         for algo, pts in frontiers[s].items():
             x = [p["worst_cost_over_d"] for p in pts]
             y = [p["reward_K"] for p in pts]
-            ax.plot(x, y, marker="o", label=f"{algo} ({KNOBS[algo].label})", color=_COLORS[algo])
+            ax.plot(
+                x, y, marker="o", label=f"{algo} ({KNOBS[algo].label})", color=_COLORS.get(algo)
+            )
             for p in pts:
                 ax.annotate(
                     f"{p['knob']:g}",
@@ -169,14 +171,19 @@ def fig_timing(timing: dict[str, dict], fig_dir: Path) -> Path | None:
         return None
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(max(6.0, 1.6 * len(scen) + 3), 3.4))
-    width = 0.8 / len(ALGORITHMS)
+    algos = list(ALGORITHMS) + sorted(
+        {a for s in scen for a in timing[s]} - set(ALGORITHMS)
+    )  # the paper's learners, then any other of the grid
+    width = 0.8 / len(algos)
     for ax, key, title in (
         (axes[0], "train", "meta-training s / iteration"),
         (axes[1], "test", "meta-test s / adaptation step"),
     ):
-        for j, algo in enumerate(ALGORITHMS):
+        for j, algo in enumerate(algos):
             vals = [timing[s].get(algo, {}).get(key, np.nan) for s in scen]
-            ax.bar(np.arange(len(scen)) + j * width, vals, width, label=algo, color=_COLORS[algo])
+            ax.bar(
+                np.arange(len(scen)) + j * width, vals, width, label=algo, color=_COLORS.get(algo)
+            )
         ax.axhline(1.0, color="k", linestyle="--", linewidth=0.8)
         ax.set_xticks(np.arange(len(scen)) + 0.4 - width / 2)
         ax.set_xticklabels(scen, rotation=20, fontsize=7, ha="right")

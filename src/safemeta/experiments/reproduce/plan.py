@@ -111,7 +111,30 @@ KNOBS: dict[str, Knob] = {
     "meta-crpo": Knob(
         key="threshold_tightening", values=(0.0, 0.1, 0.3), default=0.0, label="tightening m"
     ),
+    # Ni & Kamgarpour's learner (issue 21): the δ of its test-phase intervals (smaller: wider
+    # intervals, so the mixture weight rises later and more safely).
+    "safe-pce": Knob(
+        key="adaptation.test_delta", values=(0.01, 0.05, 0.2), default=0.05, label="test_delta"
+    ),
 }
+
+#: The learners a grid may run (``reproduce --algos``): those with a safety knob in :data:`KNOBS`.
+#: The paper's grid is :data:`ALGORITHMS`.
+LEARNERS = tuple(KNOBS)
+
+
+def parse_algorithms(text: str | None) -> tuple[str, ...]:
+    """The learners of ``--algos A,B`` (``None``: the paper's :data:`ALGORITHMS`)."""
+    if text is None:
+        return ALGORITHMS
+    names = tuple(dict.fromkeys(x.strip() for x in text.split(",") if x.strip()))
+    unknown = [n for n in names if n not in KNOBS]
+    if unknown or not names:
+        raise UserError(
+            f"--algos: {', '.join(unknown) or '(none)'} cannot run in the reproduction grid; "
+            f"choose from {', '.join(LEARNERS)} (each needs a safety knob in the plan)"
+        )
+    return names
 
 
 @dataclasses.dataclass(frozen=True)
@@ -144,6 +167,10 @@ class Budget:
     #: until its cost interval is violating or safe, at most ``max_eval_episodes``
     decide: bool = False
     max_eval_episodes: int | None = None
+    #: per-learner config overrides of this budget, ``((algo, {section: {key: value}}), ...)``:
+    #: the sizes of a learner's own phases (``safe-pce``: cover, experts, π_s, values) so that
+    #: they finish within ``iterations`` (its samples still come out of the same budget)
+    learner_overrides: tuple[tuple[str, dict[str, Any]], ...] = ()
 
     def episodes(self, scenario: str) -> int:
         return self.episodes_navigation if is_navigation(scenario) else self.episodes_locomotion
@@ -172,6 +199,20 @@ BUDGETS: dict[str, Budget] = {
         hidden_sizes=(16,),
         horizon=30,
         checkpoint_every=1,
+        learner_overrides=(
+            (
+                "safe-pce",
+                {
+                    "adaptation": {
+                        "cover_tasks": 20,
+                        "max_cover": 1,
+                        "expert_steps": 1,
+                        "safe_steps": 1,
+                        "value_episodes": 2,
+                    }
+                },
+            ),
+        ),
     ),
     # Sized to about 6 hours of estimated compute on 2 CPU cores for the seven scenarios (the
     # estimate printed before a run; the reproduce tutorial has the numbers).
@@ -323,7 +364,10 @@ def _config_has(algo: str, section: str, name: str) -> bool:
         from safemeta.adaptation.base import get_rule
         from safemeta.meta.base import get_learner
 
-        _, cls = get_rule(get_learner(algo).rule_name)
+        learner = get_learner(algo)
+        cls = getattr(learner, "config_class", None)  # a learner with its own options (safe-pce)
+        if cls is None and learner.rule_name is not None:
+            _, cls = get_rule(learner.rule_name)
     elif section == "meta":
         from safemeta.meta.base import MetaConfig as cls
     else:
@@ -380,6 +424,7 @@ def train_config_dict(
     }
     if budget.horizon is not None:
         base["task_overrides"] = {"horizon": budget.horizon}
+    base = merge(base, dict(budget.learner_overrides).get(algo, {}))
     return merge(base, overrides)
 
 
@@ -408,8 +453,19 @@ def plan_cells(
     budget: Budget,
     seeds: int | None = None,
     only: tuple[str, ...] = KINDS,
+    algorithms: tuple[str, ...] = ALGORITHMS,
 ) -> list[Cell]:
-    """Every cell of the grid, in run order (training first, then what reads the runs)."""
+    """Every cell of the grid, in run order (training first, then what reads the runs).
+
+    ``algorithms``: the learners of the grid and frontier cells (default: the paper's); each
+    needs its knob in :data:`KNOBS` (see :func:`parse_algorithms`).
+    """
+    unknown = [a for a in algorithms if a not in KNOBS]
+    if unknown:
+        raise UserError(
+            f"no safety knob for {', '.join(unknown)} in the reproduction plan; choose from "
+            f"{', '.join(LEARNERS)}"
+        )
     seeds = budget.seeds if seeds is None else int(seeds)
     if seeds < 1:
         raise UserError(f"--seeds must be >= 1, got {seeds}")
@@ -418,7 +474,7 @@ def plan_cells(
     for scenario in scenarios:
         d = nominal_thresholds(scenario, budget)
         d_for_knobs = d if d is not None else [1.0]
-        for algo in ALGORITHMS:
+        for algo in algorithms:
             knob = KNOBS[algo]
             key, label, fallback = knob_key(algo)
             for value in knob.values:

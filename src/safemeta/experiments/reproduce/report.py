@@ -31,7 +31,6 @@ from safemeta.experiments.reproduce.figures import (  # noqa: F401 - the former 
     frontier_points,
 )
 from safemeta.experiments.reproduce.plan import (
-    ALGORITHMS,
     KNOBS,
     REFERENCE_ALGO,
     SCENARIOS,
@@ -321,7 +320,7 @@ def write_report(cells, records: dict[str, dict | None], meta: dict, out_dir: Pa
     for scenario in data.scenarios:
         ref = data.reference(scenario)
         summaries = {}
-        for algo in ALGORITHMS:
+        for algo in data.algorithms:
             runs = data.runs(scenario, algo)
             if runs:
                 summaries[algo] = algo_summary(runs, ref)
@@ -441,10 +440,13 @@ def write_report(cells, records: dict[str, dict | None], meta: dict, out_dir: Pa
     if plots:
         page.figure(fig_timing(timing, fig_dir), "timing", _timing_words(timing))
     page.table(
-        ["scenario"] + [f"{a} train / test" for a in ALGORITHMS],
+        ["scenario"] + [f"{a} train / test" for a in data.algorithms],
         [
             [s]
-            + [f"×{t[a]['train']:.2f} / ×{t[a]['test']:.2f}" if a in t else "–" for a in ALGORITHMS]
+            + [
+                f"×{t[a]['train']:.2f} / ×{t[a]['test']:.2f}" if a in t else "–"
+                for a in data.algorithms
+            ]
             for s, t in timing.items()
         ],
     )

@@ -29,7 +29,7 @@ from safemeta._io import atomic_write_json
 from safemeta.errors import UserError
 from safemeta.experiments.reproduce import estimate as est
 from safemeta.experiments.reproduce.cells import failure_fields
-from safemeta.experiments.reproduce.plan import BUDGETS, KINDS, Cell, plan_cells
+from safemeta.experiments.reproduce.plan import ALGORITHMS, BUDGETS, KINDS, Cell, plan_cells
 
 
 def _stderr(msg: str) -> None:
@@ -162,6 +162,7 @@ def reproduce(
     report_only: bool = False,
     backend: str = "local",
     address: str | None = None,
+    algorithms: tuple[str, ...] | None = None,
 ) -> dict[str, Any]:
     """Run (or resume) the grid and write the report; see the module docstring.
 
@@ -175,6 +176,9 @@ def reproduce(
     its own lock; the report is written by every run from whatever cells have finished.
     ``report_only``: run no cell, only write the report (e.g. after interrupting the shards).
 
+    ``algorithms``: the learners of the grid (``None``: the paper's four; e.g. add
+    ``safe-pce``), see :func:`~.plan.parse_algorithms`.
+
     ``backend``: ``local`` (one cell after the other in this process) or ``ray`` (every cell a
     Ray task on the cluster at ``address``: ``None`` starts a private local one, ``auto`` or
     ``HOST:PORT`` joins a running one; see :mod:`.ray_grid`). The records, run directories
@@ -187,7 +191,7 @@ def reproduce(
     if budget not in BUDGETS:
         raise UserError(f"unknown budget '{budget}'; choose from {', '.join(BUDGETS)}")
     b = BUDGETS[budget]
-    cells = plan_cells(scenarios, b, seeds, only)
+    cells = plan_cells(scenarios, b, seeds, only, algorithms=algorithms or ALGORITHMS)
     mine = cells
     if shard is not None:
         i, n = shard

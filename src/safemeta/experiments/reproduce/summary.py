@@ -8,6 +8,8 @@ from typing import Any
 
 import numpy as np
 
+from safemeta.experiments.reproduce.plan import ALGORITHMS
+
 PAPER = {
     "meta_test": "The method's max cost over test tasks stays below the threshold at every "
     "adaptation step k = 0..K (anytime safety) while its reward rises and ends highest; MAML and "
@@ -45,6 +47,12 @@ class Data:
         for c in cells:
             if c.scenario != "tabular" and c.scenario not in self.scenarios:
                 self.scenarios.append(c.scenario)
+        #: the paper's learners, then any other learner of the grid (``reproduce --algos``)
+        self.algorithms: list[str] = list(ALGORITHMS)
+        for c in cells:
+            algo = c.spec.get("algo") if c.kind in ("grid", "frontier") else None
+            if algo is not None and algo not in self.algorithms:
+                self.algorithms.append(algo)
 
     def of(self, kind: str, scenario: str | None = None) -> list[tuple[Any, dict]]:
         return [

@@ -7,7 +7,6 @@ import math
 import numpy as np
 
 from safemeta.experiments.reproduce.plan import (
-    ALGORITHMS,
     DELTA_FRACTIONS,
     KNOBS,
     REFERENCE_ALGO,
@@ -94,7 +93,7 @@ def scenario_words(scenario: str, summaries: dict[str, dict], frontier, timing) 
 
 def _training_words(data: Data, scenario: str) -> str:
     parts = []
-    for algo in ALGORITHMS:
+    for algo in data.algorithms:
         runs = [r for r in data.runs(scenario, algo) if r.get("curve", {}).get("iteration")]
         if not runs:
             continue
