@@ -26,6 +26,7 @@ from safemeta.experiments.commands.common import Parser as _Parser
 from safemeta.experiments.commands.common import nonneg_int as _nonneg_int
 from safemeta.experiments.commands.common import positive_int as _positive_int
 from safemeta.experiments.commands.listing import _list_names, cmd_list
+from safemeta.experiments.commands.parser import add_experiment_commands as _add_experiment_commands
 from safemeta.experiments.commands.parser import build_parser
 from safemeta.experiments.commands.verify_tabular import cmd_verify_tabular
 
@@ -35,6 +36,7 @@ __all__ = [
     "EXIT_OK",
     "EXIT_USER_ERROR",
     "_Parser",
+    "_add_experiment_commands",
     "_list_names",
     "_nonneg_int",
     "_positive_int",

@@ -34,7 +34,7 @@ from safemeta.deploy.certified import (
     step_certificate,
     uncertified_message,
 )
-from safemeta.deploy.env import env_family
+from safemeta.deploy.env import _one_task, _probe_cost_source, env_family  # noqa: F401
 from safemeta.deploy.evaluate import confidence_interval
 from safemeta.deploy.mixture import MixturePolicy
 from safemeta.deploy.policy import Policy, _plain
