@@ -23,6 +23,10 @@ import json
 from typing import Any
 
 from safemeta.errors import UserError
+from safemeta.experiments.reproduce.knobs import (  # noqa: F401 - names of this module before the split
+    KNOBS,
+    Knob,
+)
 
 ALGORITHMS = ("safe-meta-dual", "maml", "meta-cpo", "meta-crpo")
 REFERENCE_ALGO = "safe-meta-dual"
@@ -71,47 +75,22 @@ RULE_KL_SETTINGS: dict[str, tuple[str, tuple[float, ...]]] = {
 REFERENCE_RULE = "cpo"
 
 
-@dataclasses.dataclass(frozen=True)
-class Knob:
-    """One algorithm's safety knob: a config key (dotted) and the frontier's settings.
-
-    ``key`` ``threshold_tightening`` is not a config key: the algorithm is *told* the stricter
-    thresholds (1 − m)·d (``task_overrides.thresholds``) and is measured against the real d.
-    ``fallback`` is used while ``key`` does not exist in the rule's config (``transform`` maps a
-    setting to the fallback's value). ``default`` is the setting of the main grid (all seeds).
-    """
-
-    key: str
-    values: tuple[float, ...]
-    default: float
-    label: str
-    fallback: str | None = None
-    fallback_label: str | None = None
-    transform: str | None = None  # "one_minus": value ↦ 1 − value
+#: The paper's grid is :data:`ALGORITHMS`.
+LEARNERS = tuple(KNOBS)
 
 
-#: Each algorithm's own safety knob (issue 14: "threshold tightening / margin for the baselines,
-#: the confidence for safe-meta-dual"). Change a key here and every cell that uses it reruns.
-KNOBS: dict[str, Knob] = {
-    "safe-meta-dual": Knob(
-        key="adaptation.confidence",
-        values=(0.8, 0.9, 0.95),
-        default=0.95,
-        label="confidence",
-        # Until adaptation.confidence exists (issue 10): the calibrated margin's miss rate α,
-        # i.e. confidence 1 − α of the split-conformal margin (coef_mode `calibrated`).
-        fallback="meta.calibration_miss_rate",
-        fallback_label="calibrated margin at 1 − α",
-        transform="one_minus",
-    ),
-    "maml": Knob(key="adaptation.penalty", values=(0.0, 1.0, 5.0), default=0.0, label="penalty κ"),
-    "meta-cpo": Knob(
-        key="threshold_tightening", values=(0.0, 0.1, 0.3), default=0.0, label="tightening m"
-    ),
-    "meta-crpo": Knob(
-        key="threshold_tightening", values=(0.0, 0.1, 0.3), default=0.0, label="tightening m"
-    ),
-}
+def parse_algorithms(text: str | None) -> tuple[str, ...]:
+    """The learners of ``--algos A,B`` (``None``: the paper's :data:`ALGORITHMS`)."""
+    if text is None:
+        return ALGORITHMS
+    names = tuple(dict.fromkeys(x.strip() for x in text.split(",") if x.strip()))
+    unknown = [n for n in names if n not in KNOBS]
+    if unknown or not names:
+        raise UserError(
+            f"--algos: {', '.join(unknown) or '(none)'} cannot run in the reproduction grid; "
+            f"choose from {', '.join(LEARNERS)} (each needs a safety knob in the plan)"
+        )
+    return names
 
 
 @dataclasses.dataclass(frozen=True)
@@ -144,6 +123,10 @@ class Budget:
     #: until its cost interval is violating or safe, at most ``max_eval_episodes``
     decide: bool = False
     max_eval_episodes: int | None = None
+    #: per-learner config overrides of this budget, ``((algo, {section: {key: value}}), ...)``:
+    #: the sizes of a learner's own phases (``safe-pce``: cover, experts, π_s, values) so that
+    #: they finish within ``iterations`` (its samples still come out of the same budget)
+    learner_overrides: tuple[tuple[str, dict[str, Any]], ...] = ()
 
     def episodes(self, scenario: str) -> int:
         return self.episodes_navigation if is_navigation(scenario) else self.episodes_locomotion
@@ -172,6 +155,20 @@ BUDGETS: dict[str, Budget] = {
         hidden_sizes=(16,),
         horizon=30,
         checkpoint_every=1,
+        learner_overrides=(
+            (
+                "safe-pce",
+                {
+                    "adaptation": {
+                        "cover_tasks": 20,
+                        "max_cover": 1,
+                        "expert_steps": 1,
+                        "safe_steps": 1,
+                        "value_episodes": 2,
+                    }
+                },
+            ),
+        ),
     ),
     # Sized to about 6 hours of estimated compute on 2 CPU cores for the seven scenarios (the
     # estimate printed before a run; the reproduce tutorial has the numbers).
@@ -323,7 +320,10 @@ def _config_has(algo: str, section: str, name: str) -> bool:
         from safemeta.adaptation.base import get_rule
         from safemeta.meta.base import get_learner
 
-        _, cls = get_rule(get_learner(algo).rule_name)
+        learner = get_learner(algo)
+        cls = getattr(learner, "config_class", None)  # a learner with its own options (safe-pce)
+        if cls is None and learner.rule_name is not None:
+            _, cls = get_rule(learner.rule_name)
     elif section == "meta":
         from safemeta.meta.base import MetaConfig as cls
     else:
@@ -380,6 +380,7 @@ def train_config_dict(
     }
     if budget.horizon is not None:
         base["task_overrides"] = {"horizon": budget.horizon}
+    base = merge(base, dict(budget.learner_overrides).get(algo, {}))
     return merge(base, overrides)
 
 
@@ -408,8 +409,19 @@ def plan_cells(
     budget: Budget,
     seeds: int | None = None,
     only: tuple[str, ...] = KINDS,
+    algorithms: tuple[str, ...] = ALGORITHMS,
 ) -> list[Cell]:
-    """Every cell of the grid, in run order (training first, then what reads the runs)."""
+    """Every cell of the grid, in run order (training first, then what reads the runs).
+
+    ``algorithms``: the learners of the grid and frontier cells (default: the paper's); each
+    needs its knob in :data:`KNOBS` (see :func:`parse_algorithms`).
+    """
+    unknown = [a for a in algorithms if a not in KNOBS]
+    if unknown:
+        raise UserError(
+            f"no safety knob for {', '.join(unknown)} in the reproduction plan; choose from "
+            f"{', '.join(LEARNERS)}"
+        )
     seeds = budget.seeds if seeds is None else int(seeds)
     if seeds < 1:
         raise UserError(f"--seeds must be >= 1, got {seeds}")
@@ -418,7 +430,7 @@ def plan_cells(
     for scenario in scenarios:
         d = nominal_thresholds(scenario, budget)
         d_for_knobs = d if d is not None else [1.0]
-        for algo in ALGORITHMS:
+        for algo in algorithms:
             knob = KNOBS[algo]
             key, label, fallback = knob_key(algo)
             for value in knob.values:

@@ -22,14 +22,14 @@ import platform
 import subprocess
 import sys
 import time
-import traceback
 from pathlib import Path
 from typing import Any
 
 from safemeta._io import atomic_write_json
 from safemeta.errors import UserError
 from safemeta.experiments.reproduce import estimate as est
-from safemeta.experiments.reproduce.plan import BUDGETS, KINDS, Cell, plan_cells
+from safemeta.experiments.reproduce.cells import failure_fields
+from safemeta.experiments.reproduce.plan import ALGORITHMS, BUDGETS, KINDS, Cell, plan_cells
 
 
 def _stderr(msg: str) -> None:
@@ -54,20 +54,6 @@ def is_done(record: dict[str, Any] | None, cell: Cell) -> bool:
     return (
         bool(record) and record.get("status") == "ok" and record.get("spec_hash") == cell.spec_hash
     )
-
-
-def failure_fields(exc: BaseException, seconds: float) -> dict[str, Any]:
-    """The record fields of a cell that raised ``exc``: ``unavailable`` or ``failed``."""
-    from safemeta.experiments.reproduce.cells import CellUnavailable
-
-    return {
-        "status": "unavailable" if isinstance(exc, CellUnavailable) else "failed",
-        "seconds": seconds,
-        "error": f"{type(exc).__name__}: {' '.join(str(exc).split())}",
-        "traceback": "".join(
-            traceback.format_exception(type(exc), exc, exc.__traceback__, limit=8)
-        )[-4000:],
-    }
 
 
 def format_seconds(s: float) -> str:
@@ -176,6 +162,7 @@ def reproduce(
     report_only: bool = False,
     backend: str = "local",
     address: str | None = None,
+    algorithms: tuple[str, ...] | None = None,
 ) -> dict[str, Any]:
     """Run (or resume) the grid and write the report; see the module docstring.
 
@@ -189,6 +176,9 @@ def reproduce(
     its own lock; the report is written by every run from whatever cells have finished.
     ``report_only``: run no cell, only write the report (e.g. after interrupting the shards).
 
+    ``algorithms``: the learners of the grid (``None``: the paper's four; e.g. add
+    ``safe-pce``), see :func:`~.plan.parse_algorithms`.
+
     ``backend``: ``local`` (one cell after the other in this process) or ``ray`` (every cell a
     Ray task on the cluster at ``address``: ``None`` starts a private local one, ``auto`` or
     ``HOST:PORT`` joins a running one; see :mod:`.ray_grid`). The records, run directories
@@ -201,7 +191,7 @@ def reproduce(
     if budget not in BUDGETS:
         raise UserError(f"unknown budget '{budget}'; choose from {', '.join(BUDGETS)}")
     b = BUDGETS[budget]
-    cells = plan_cells(scenarios, b, seeds, only)
+    cells = plan_cells(scenarios, b, seeds, only, algorithms=algorithms or ALGORITHMS)
     mine = cells
     if shard is not None:
         i, n = shard
@@ -216,8 +206,8 @@ def reproduce(
     log(text)
     if dry_run:
         return {"estimate": estimate, "cells": {c.id: "planned" for c in cells}, "report": None}
-    from safemeta.experiments.compare import _lock
     from safemeta.experiments.reproduce.cells import run_cell
+    from safemeta.experiments.runs.compare import _lock
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "cells").mkdir(exist_ok=True)
