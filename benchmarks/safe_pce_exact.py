@@ -14,6 +14,13 @@ phase Σ_k [J_best − J(π_k)]₊ per task, J_best = the best exact reward of a
 policy of either algorithm on that task (a shared reference: the true constrained optimum of the
 policy class is not computed).
 
+Also reported (issue 20): the median over tasks of the share of the gap to each task's exact
+constrained optimum J* closed by the K steps, (J(π_K) − J(π_0)) / (J* − J(π_0))
+(``benchmarks/exact_optimum.py``: the optimum over all policies, so a lower bound of the share
+against the policy class's own optimum), and, for ``safe-meta-dual``, the task-level statement of
+the final meta-policy on fresh training tasks (``--statement-tasks``; never used to step).
+``--meta`` passes ``meta.*`` options as JSON, e.g. ``--meta '{"meta_cost_margin": 0.3}'``.
+
 Usage: python benchmarks/safe_pce_exact.py --seeds 3 --tasks 40 --out runs/pce-exact.json
 """
 
@@ -35,6 +42,9 @@ from safemeta.experiments.run import build
 from safemeta.meta.evaluator import meta_test
 from safemeta.meta.policy_cover import EpisodeMixture
 from safemeta.seeding import int_seed
+
+sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parent))
+from exact_optimum import task_optimum  # noqa: E402
 
 
 def gaussian_moments(policy, obs: np.ndarray):
@@ -77,6 +87,14 @@ def clopper_pearson(k: int, n: int, level: float = 0.95):
     return lo, hi
 
 
+def gap_closed(J, jstar):
+    """(J(π_K) − J(π_0)) / (J* − J(π_0)) per task (NaN where J* is not above J(π_0))."""
+    j0, jk = J[:, 0], J[:, -1]
+    den = jstar - j0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(np.isfinite(den) & (den > 1e-12), (jk - j0) / den, np.nan)
+
+
 class Recorder:
     """Wraps a learner: records every π_k handed out by adapt (and π_0)."""
 
@@ -106,6 +124,7 @@ def run(family_name, algo, seed, args, overrides):
             "iterations": args.iterations,
             "tasks_per_iteration": args.k,
             "episodes_per_task": args.e,
+            "meta": json.loads(args.meta),
             "adaptation": (
                 {
                     "mode": args.mode,
@@ -153,12 +172,17 @@ def run(family_name, algo, seed, args, overrides):
         for i, (task, pol) in enumerate(zip(tests, pols)):
             J[i, k], C[i, k] = exact_policy(family, task, pol)
     extra = {}
+    if algo == "safe-meta-dual" and args.statement_tasks > 0 and hasattr(learner, "task_statement"):
+        fresh = family.sample_train(args.statement_tasks, seed=int_seed(seed, "statement"))
+        extra["statement"] = learner.task_statement(fresh)
     if algo == "safe-pce":
         extra = learner.training_report()
         extra.pop("values", None)
+    jstar = np.array([task_optimum(family, t) for t in tests])
     return {
         "J": J,
         "C": C,
+        "Jstar": jstar,
         "d": d,
         "train_episodes": episodes,
         "train_s": train_s,
@@ -184,6 +208,8 @@ def main(argv=None):
     ap.add_argument("--code-alpha-bound", type=float, default=2.0)
     ap.add_argument("--algos", default="safe-pce,safe-meta-dual")
     ap.add_argument("--slack", type=float, nargs=2, default=(0.1, 0.3))
+    ap.add_argument("--meta", default="{}", help="meta.* options as a JSON mapping")
+    ap.add_argument("--statement-tasks", type=int, default=40)
     ap.add_argument("--out", default="runs/pce-exact.json")
     args = ap.parse_args(argv)
     overrides = {"slack": list(args.slack)}
@@ -219,7 +245,10 @@ def main(argv=None):
                     for r, b in zip(rs, per_seed_best)
                 ]
             )
+            gap = np.concatenate([gap_closed(r["J"], r["Jstar"]) for r in rs])
             res[a] = {
+                "gap_closed_median": float(np.nanmedian(gap)),
+                "gap_closed_quartiles": [float(np.nanquantile(gap, q)) for q in (0.25, 0.75)],
                 "unsafe_tasks": k,
                 "tasks": n,
                 "unsafe_fraction": k / n,
@@ -235,11 +264,17 @@ def main(argv=None):
                 "train_seconds": [r["train_s"] for r in rs],
                 "test_seconds": [r["test_s"] for r in rs],
                 "reports": [r["report"] for r in rs],
+                "per_task": [
+                    {"J": r["J"].tolist(), "C": r["C"].tolist(), "Jstar": r["Jstar"].tolist()}
+                    for r in rs
+                ],
             }
             print(
                 fam,
                 a,
-                json.dumps({kk: v for kk, v in res[a].items() if kk != "reports"}),
+                json.dumps(
+                    {kk: v for kk, v in res[a].items() if kk not in ("reports", "per_task")}
+                ),
                 flush=True,
             )
         out["results"][fam] = res
