@@ -151,6 +151,12 @@ def run(family_name, algo, seed, args, overrides):
             m.get("training_episodes", 2 * cfg.tasks_per_iteration * cfg.episodes_per_task)
         )
     train_s = time.perf_counter() - t0
+    extra = {}
+    if algo == "safe-meta-dual" and args.statement_tasks > 0 and hasattr(learner, "task_statement"):
+        # fresh training-distribution tasks, never used to step: the task-level statement
+        fresh = family.sample_train(args.statement_tasks, seed=int_seed(seed, "statement"))
+        extra["statement"] = learner.task_statement(fresh)
+        extra["statement"].pop("upper_bounds")
     sampler.close()
     tests = family.sample_test(args.tasks, seed=1000 + seed)
     rec = Recorder(learner)
@@ -171,12 +177,8 @@ def run(family_name, algo, seed, args, overrides):
     for k, pols in enumerate(rec.history):
         for i, (task, pol) in enumerate(zip(tests, pols)):
             J[i, k], C[i, k] = exact_policy(family, task, pol)
-    extra = {}
-    if algo == "safe-meta-dual" and args.statement_tasks > 0 and hasattr(learner, "task_statement"):
-        fresh = family.sample_train(args.statement_tasks, seed=int_seed(seed, "statement"))
-        extra["statement"] = learner.task_statement(fresh)
     if algo == "safe-pce":
-        extra = learner.training_report()
+        extra.update(learner.training_report())
         extra.pop("values", None)
     jstar = np.array([task_optimum(family, t) for t in tests])
     return {

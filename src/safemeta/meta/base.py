@@ -38,8 +38,11 @@ class MetaConfig:
         "bound of a new task's Ĵ_c, the mean over the iteration's tasks plus the quantile of "
         "leave-one-out task residuals, above its limit; `any` while too few residuals are "
         "known). `any` is the default by measurement: `conformal` let held-out tasks exceed d "
-        "(see docs/limits.md).",
-        choices=("any", "mean", "conformal"),
+        "(see docs/limits.md). `task-conformal` (safe-meta-dual; the task-level statement, "
+        "docs/concepts.md): as `conformal`, but each task's score is the Student-t upper "
+        "confidence bound of its Ĵ_c (its estimation noise counted) and the level is "
+        "`task_miss_rate` (half to the quantile over tasks, half to the per-task bounds).",
+        choices=("any", "mean", "conformal", "task-conformal"),
     )
     meta_cost_margin: float = option(
         0.3,
@@ -54,6 +57,15 @@ class MetaConfig:
         0.05,
         "α of the `conformal` switch: the target probability that π_φ's cost on a new task "
         "exceeds the bound (spent over the p constraints).",
+        low=0.0,
+        high=1.0,
+        low_open=True,
+        high_open=True,
+    )
+    task_miss_rate: float = option(
+        0.05,
+        "α_task of the task-level statement P_τ(J_{c_i,τ}(π_φ) > d_i for some i) ≤ α_task "
+        "(the `task-conformal` switch, and `SafeMetaDual.task_statement` on held-out tasks).",
         low=0.0,
         high=1.0,
         low_open=True,

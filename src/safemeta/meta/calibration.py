@@ -116,3 +116,74 @@ class MarginCalibrator:
         self.window = int(state["window"])
         gaps = np.asarray(state["gaps"], dtype=np.float64)
         self.gaps = gaps.reshape(-1, self.num_costs)[-self.window :]
+
+
+# --- the task-level statement (issue 20 item 1) ---------------------------------------------
+
+
+def task_upper_bounds(episode_costs, level: float) -> np.ndarray:
+    """Per-task one-sided upper confidence bounds on J_{c_i,τ}(π) from E episodes of π on τ.
+
+    ``episode_costs``: ``(E, p)`` (one task) or a list of such arrays (one per task, E may
+    differ). Returns ``(p,)`` or ``(n, p)``: the Student-t bound Ĵ + t_{1−level, E−1}·s/√E of
+    each constraint (s: the sample standard deviation over episodes), so that
+    P(J_{c_i,τ} > bound) ≈ level for each (τ, i) (exact for Gaussian episode costs, by the CLT
+    otherwise). +∞ with fewer than 2 episodes (no estimate of the noise).
+    """
+    from scipy.stats import t as student_t
+
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    if isinstance(episode_costs, (list, tuple)):
+        return np.stack([task_upper_bounds(e, level) for e in episode_costs])
+    x = np.asarray(episode_costs, np.float64)
+    if x.ndim == 1:
+        x = x[:, None]
+    n = x.shape[0]
+    if n < 2:
+        return np.full(x.shape[1], np.inf)
+    half = student_t.ppf(1.0 - level, n - 1) * x.std(axis=0, ddof=1) / np.sqrt(n)
+    return x.mean(axis=0) + half
+
+
+def task_levels(miss_rate: float, num_costs: int) -> tuple[float, float]:
+    """(α_conf, β) per constraint of the task-level statement at α_task = ``miss_rate``:
+    half of α_task goes to the conformal quantile over tasks, half to the per-task upper
+    bounds, each spent over the p constraints, so that Σ_i (α_conf + β) = α_task."""
+    if not 0.0 < miss_rate < 1.0:
+        raise ValueError(f"miss_rate must be in (0, 1), got {miss_rate}")
+    each = 0.5 * float(miss_rate) / max(int(num_costs), 1)
+    return each, each
+
+
+def task_statement(episode_costs, thresholds, miss_rate: float = 0.05) -> dict:
+    """The task-level statement of a fixed policy π from n held-out tasks.
+
+    For each of n tasks drawn from P(Γ) (never used to choose π) with E episodes of π each, the
+    per-task upper bound U_τ (:func:`task_upper_bounds` at β) counts that task's estimation
+    noise; q_i, the split-conformal quantile of the U_{τ,i} at α_conf (:func:`task_levels`), then
+    bounds a new task's cost:
+
+        P_{τ∼P(Γ)}(J_{c_i,τ}(π) > q_i for some i) ≤ Σ_i [P(J_{c_i,τ} > U_{τ,i}) + P(U_{τ,i} > q_i)]
+                                               ≤ p·(β + α_conf) = α_task,
+
+    (U of a new task and the n given are exchangeable). ``holds`` is q_i ≤ d_i for every i:
+    then P_τ(J_{c_i,τ}(π) > d_i for some i) ≤ α_task.
+
+    Returns a dict: ``miss_rate``, ``tasks`` n, ``bound`` q (p,) (+∞ when n is too small for
+    α_conf), ``thresholds``, ``holds``, ``min_tasks`` (the fewest tasks giving a finite q),
+    ``upper_bounds`` (n, p).
+    """
+    d = np.asarray(thresholds, np.float64).reshape(-1)
+    alpha_conf, beta = task_levels(miss_rate, d.size)
+    ucb = task_upper_bounds(list(episode_costs), beta).reshape(-1, d.size)
+    q = np.array([conformal_quantile(ucb[:, i], alpha_conf) for i in range(d.size)])
+    return {
+        "miss_rate": float(miss_rate),
+        "tasks": int(ucb.shape[0]),
+        "bound": [float(v) for v in q],
+        "thresholds": d.tolist(),
+        "holds": bool(np.all(q <= d)),
+        "min_tasks": min_scores(alpha_conf),
+        "upper_bounds": ucb.tolist(),
+    }

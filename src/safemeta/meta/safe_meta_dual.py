@@ -40,7 +40,12 @@ from safemeta.adaptation.base import (
 from safemeta.config import to_dict
 from safemeta.errors import InfeasibleError
 from safemeta.meta.base import LearnerBase, MetaConfig, register_learner
-from safemeta.meta.calibration import MarginCalibrator
+from safemeta.meta.calibration import (
+    MarginCalibrator,
+    task_levels,
+    task_statement,
+    task_upper_bounds,
+)
 from safemeta.policies.params import flat_grad
 from safemeta.policies.trust_region import trpo_step
 
@@ -116,6 +121,12 @@ class SafeMetaDual(LearnerBase):
         # residuals of the meta-policy's cost per task (the `conformal` switch)
         self.meta_calibrator = MarginCalibrator(
             family.num_costs, self.meta.meta_cost_miss_rate, self.meta.meta_cost_window
+        )
+        # residuals of the per-task upper bounds (the `task-conformal` switch, at α_conf)
+        self.task_calibrator = MarginCalibrator(
+            family.num_costs,
+            task_levels(self.meta.task_miss_rate, family.num_costs)[0] * family.num_costs,
+            self.meta.meta_cost_window,
         )
         self._violation_streak = 0
         self._best_violation = np.inf
@@ -218,9 +229,9 @@ class SafeMetaDual(LearnerBase):
 
         t = time.perf_counter()
         limit = (1.0 - self.meta.meta_cost_margin) * self.thresholds
-        rule, meta_margin = self._meta_rule(meta_costs)
+        rule, meta_margin = self._meta_rule(meta_costs, datas)
         excess = meta_costs - limit  # (K, p)
-        if rule == "conformal":
+        if rule in ("conformal", "task-conformal"):
             excess = (meta_costs.mean(axis=0) + meta_margin - limit)[None, :]
         elif rule == "mean":
             excess = excess.mean(axis=0, keepdims=True)
@@ -267,11 +278,11 @@ class SafeMetaDual(LearnerBase):
             meta_rule=rule,
             meta_margin=[float(x) for x in meta_margin],
             meta_cost_bound=(meta_costs.mean(axis=0) + meta_margin).tolist()
-            if rule == "conformal"
+            if rule in ("conformal", "task-conformal")
             else meta_costs.max(axis=0).tolist(),
         )
 
-    def _meta_rule(self, meta_costs):
+    def _meta_rule(self, meta_costs, datas=None):
         """(rule, m_meta (p,)) of Algorithm 2's switch for this iteration.
 
         ``conformal``: the leave-one-out residuals r_k = Ĵ_c(π_φ; τ_k) − mean_{k'≠k} Ĵ_c(π_φ; τ_k')
@@ -281,19 +292,51 @@ class SafeMetaDual(LearnerBase):
         tasks is slightly narrower than a residual from the mean of K − 1). While m_meta is
         still +∞ (fewer residuals than α needs) the switch is ``any`` (the max of K
         exchangeable costs bounds a new one with probability K/(K+1)).
+
+        ``task-conformal``: the same with each task's score U_k − mean_{k'≠k} Ĵ_c(π_φ; τ_k'),
+        U_k the Student-t upper confidence bound of Ĵ_c(π_φ; τ_k) from its E episodes at β
+        (:func:`~safemeta.meta.calibration.task_upper_bounds`: the task's estimation noise
+        counted), and the quantile at α_conf, (α_conf, β) = ``task_levels(task_miss_rate, p)``.
+        The K costs are measured before this iteration's step, so each task is fresh for the
+        π_φ they bound. ``any`` while too few scores are known.
         """
         p = meta_costs.shape[1]
         rule = self.meta.violation_rule
-        if rule != "conformal":
+        if rule not in ("conformal", "task-conformal"):
             return rule, np.zeros(p)
         K = meta_costs.shape[0]
+        calibrator = self.meta_calibrator
+        scores = meta_costs
+        if rule == "task-conformal":
+            calibrator = self.task_calibrator
+            beta = task_levels(self.meta.task_miss_rate, p)[1]
+            scores = task_upper_bounds(
+                [d.episode_costs.double().cpu().numpy() for d in datas], beta
+            ).reshape(K, p)
         if K >= 2:
             loo = (meta_costs.sum(axis=0, keepdims=True) - meta_costs) / (K - 1)
-            self.meta_calibrator.update(loo, meta_costs)
-        m = self.meta_calibrator.margin()
+            calibrator.update(loo, scores)
+        m = calibrator.margin()
         if not np.all(np.isfinite(m)):
             return "any", np.zeros(p)
-        return "conformal", m
+        return rule, m
+
+    def task_statement(self, tasks, sampler=None) -> dict:
+        """The task-level statement of the current meta-policy π_φ on ``tasks``: held-out draws
+        from the training distribution that were never used to step (see
+        :func:`safemeta.meta.calibration.task_statement`, at ``meta.task_miss_rate``).
+
+        Samples E episodes of π_φ on each task with ``sampler`` (default: the learner's); the
+        policy is not changed. ``holds`` true means P_τ(J_{c_i,τ}(π_φ) > d_i for some i) ≤
+        α_task under the stated assumptions (docs/concepts.md).
+        """
+        tasks = list(tasks)
+        if not tasks:
+            raise ValueError("task_statement needs at least one held-out task; pass tasks")
+        sampler = sampler or self.sampler
+        batches = sampler.sample(tasks, [self.policy] * len(tasks))
+        costs = [b.episode_costs().double().cpu().numpy() for b in batches]
+        return task_statement(costs, self.thresholds, self.meta.task_miss_rate)
 
     # --- the two branches ------------------------------------------------------------------
     def _meta_cost_surrogate(self, policy, datas, meta_costs):
@@ -337,7 +380,7 @@ class SafeMetaDual(LearnerBase):
             for i in range(len(limit))
             if meta_costs[k, i] > limit[i]
         ]
-        if rule in ("mean", "conformal"):
+        if rule in ("mean", "conformal", "task-conformal"):
             m = np.zeros(len(limit)) if meta_margin is None else meta_margin
             viol = np.flatnonzero(meta_costs.mean(axis=0) + m > limit)
             pairs = [(k, i) for k in range(len(datas)) for i in viol]
@@ -379,7 +422,7 @@ class SafeMetaDual(LearnerBase):
 
         def accept_fn(policy):
             pred = self._meta_cost_surrogate(policy, datas, meta_costs)
-            if rule == "conformal":
+            if rule in ("conformal", "task-conformal"):
                 cap = np.maximum(limit - meta_margin, meta_costs.mean(axis=0))
                 return bool(np.all(pred.mean(axis=0) <= cap))
             return bool(np.all(pred <= np.maximum(limit, meta_costs)))
@@ -392,6 +435,7 @@ class SafeMetaDual(LearnerBase):
             "policy": self.policy.state_dict(),
             "calibrator": self.calibrator.state_dict(),
             "meta_calibrator": self.meta_calibrator.state_dict(),
+            "task_calibrator": self.task_calibrator.state_dict(),
             "violation_streak": self._violation_streak,
             "best_violation": float(self._best_violation),
             "adaptation": to_dict(self.adaptation),
@@ -402,6 +446,8 @@ class SafeMetaDual(LearnerBase):
         self.calibrator.load_state_dict(state["calibrator"])
         if "meta_calibrator" in state:  # checkpoints before issue 10 have none
             self.meta_calibrator.load_state_dict(state["meta_calibrator"])
+        if "task_calibrator" in state:  # checkpoints before issue 20 have none
+            self.task_calibrator.load_state_dict(state["task_calibrator"])
         self._violation_streak = int(state["violation_streak"])
         self._best_violation = float(state["best_violation"])
 
