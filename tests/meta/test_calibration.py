@@ -1,4 +1,5 @@
-"""The calibrated margin: the exact split-conformal quantile, its coverage, the window, p > 1."""
+"""The calibrated margin: the exact split-conformal quantile, its coverage, the window, p > 1;
+the task-level statement: per-task upper bounds and its coverage over tasks (issue 20)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,9 @@ from safemeta.meta.calibration import (
     conformal_quantile,
     conformal_rank,
     min_scores,
+    task_levels,
+    task_statement,
+    task_upper_bounds,
 )
 from safemeta.tabular.verify import conformal_quantile as tabular_conformal_quantile
 
@@ -143,3 +147,70 @@ def test_scores_of_any_shape_are_flattened_and_small_windows_work():
     one = MarginCalibrator(1, miss_rate=0.5, window=1)
     one.update(np.zeros((3, 1)), np.array([[3.0], [1.0], [2.0]]))
     assert one.gaps.tolist() == [[2.0]] and one.margin() == pytest.approx([2.0])
+
+
+# --- the task-level statement ---------------------------------------------------------------
+
+
+def test_task_upper_bound_is_the_student_t_bound_by_hand():
+    from scipy.stats import t as student_t
+
+    x = np.array([[0.1, 2.0], [0.4, 1.0], [0.3, 4.0], [0.9, 3.0]])
+    u = task_upper_bounds(x, 0.025)
+    for i in range(2):
+        col = x[:, i]
+        sd = math.sqrt(sum((v - col.mean()) ** 2 for v in col) / 3)
+        assert u[i] == pytest.approx(col.mean() + student_t.ppf(0.975, 3) * sd / 2, abs=1e-12)
+    # one task, 1-d episodes; a list of tasks with different E; fewer than 2 episodes: +∞
+    assert task_upper_bounds(x[:, 0], 0.025) == pytest.approx(u[:1])
+    both = task_upper_bounds([x, x[:3]], 0.025)
+    assert both.shape == (2, 2) and np.allclose(both[0], u)
+    assert np.all(np.isinf(task_upper_bounds(np.ones((1, 2)), 0.1)))
+    with pytest.raises(ValueError, match="level"):
+        task_upper_bounds(x, 0.0)
+
+
+def test_task_levels_split_the_miss_rate_over_quantile_bounds_and_constraints():
+    assert task_levels(0.05, 1) == (0.025, 0.025)
+    a, b = task_levels(0.1, 4)
+    assert a == pytest.approx(0.0125) and b == pytest.approx(0.0125)
+    assert 4 * (a + b) == pytest.approx(0.1)
+    with pytest.raises(ValueError, match="miss_rate"):
+        task_levels(1.0, 1)
+
+
+def test_task_statement_is_the_conformal_rank_of_the_upper_bounds():
+    rng = np.random.default_rng(3)
+    eps = [rng.normal(0.5 + 0.1 * k / 40, 0.2, size=(10, 1)) for k in range(40)]
+    st = task_statement(eps, [1.0], 0.05)
+    u = task_upper_bounds(eps, 0.025)[:, 0]
+    assert st["bound"] == [pytest.approx(_by_hand(u, 0.025))]
+    assert st["bound"] == [pytest.approx(u.max())]  # rank ⌈41·0.975⌉ = 40 of 40
+    assert st["holds"] is True and st["tasks"] == 40 and st["min_tasks"] == 39
+    assert task_statement(eps, [0.5], 0.05)["holds"] is False
+    # too few tasks for α_conf: no finite bound, the statement does not hold
+    short = task_statement(eps[:38], [100.0], 0.05)
+    assert short["bound"] == [math.inf] and short["holds"] is False
+
+
+def test_task_statement_covers_a_new_tasks_true_cost():
+    """P_τ(J_τ > q) ≤ α_task, measured: 2000 repetitions of (40 calibration tasks with 10 noisy
+    episodes each, one new task), true costs J_τ ~ N(0.6, 0.1²) or skewed 0.4 + Exp(0.1),
+    episode noise sd 0.3. The miss count must pass a one-sided binomial test at α_task
+    (p-value ≥ 1e-3)."""
+    from scipy.stats import binom
+
+    rng = np.random.default_rng(0)
+    reps, n, e = 2000, 40, 10
+    draws = (lambda s: rng.normal(0.6, 0.1, s), lambda s: 0.4 + rng.exponential(0.1, s))
+    for draw in draws:
+        J = draw((reps, n + 1))
+        eps = J[:, :n, None] + 0.3 * rng.normal(size=(reps, n, e))
+        # every task's bound at once: the columns of an (E, reps·n) array
+        u = task_upper_bounds(eps.reshape(-1, e).T, 0.025).reshape(reps, n)
+        q = np.array([conformal_quantile(row, 0.025) for row in u])
+        for r in range(3):  # the same as task_statement on one repetition
+            st = task_statement(list(eps[r, :, :, None]), [10.0], 0.05)
+            assert st["bound"] == [pytest.approx(q[r])] and st["holds"]
+        misses = int(np.sum(J[:, n] > q))
+        assert binom.sf(misses - 1, reps, 0.05) >= 1e-3, misses

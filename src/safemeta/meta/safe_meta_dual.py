@@ -128,6 +128,7 @@ class SafeMetaDual(LearnerBase):
             task_levels(self.meta.task_miss_rate, family.num_costs)[0] * family.num_costs,
             self.meta.meta_cost_window,
         )
+        self._task_scores = None  # this iteration's per-task upper bounds (task-conformal)
         self._violation_streak = 0
         self._best_violation = np.inf
         self._resolve_phases()
@@ -313,6 +314,7 @@ class SafeMetaDual(LearnerBase):
             scores = task_upper_bounds(
                 [d.episode_costs.double().cpu().numpy() for d in datas], beta
             ).reshape(K, p)
+        self._task_scores = scores if rule == "task-conformal" else None
         if K >= 2:
             loo = (meta_costs.sum(axis=0, keepdims=True) - meta_costs) / (K - 1)
             calibrator.update(loo, scores)
@@ -372,8 +374,10 @@ class SafeMetaDual(LearnerBase):
 
     def _constraint_step(self, datas, meta_costs, limit, rule="any", meta_margin=None):
         """Lower the violated surrogate costs (normalised by d) of the meta-policy: every
-        violating (task, constraint) pair (``any``), or the mean over tasks of every violated
-        constraint (``mean``, ``conformal``)."""
+        violating (task, constraint) pair (``any``), the mean over tasks of every violated
+        constraint (``mean``, ``conformal``), or, for ``task-conformal``, of the tasks whose
+        upper bound U_k is above the limit (the tail the quantile measures; every task when
+        none is)."""
         pairs = [
             (k, i)
             for k in range(len(datas))
@@ -384,6 +388,11 @@ class SafeMetaDual(LearnerBase):
             m = np.zeros(len(limit)) if meta_margin is None else meta_margin
             viol = np.flatnonzero(meta_costs.mean(axis=0) + m > limit)
             pairs = [(k, i) for k in range(len(datas)) for i in viol]
+            if rule == "task-conformal" and self._task_scores is not None:
+                # the bound is an upper quantile over tasks: lower the tail, i.e. the tasks
+                # whose own upper bound is above the limit (all tasks when none is)
+                tail = [(k, i) for k, i in pairs if self._task_scores[k, i] > limit[i]]
+                pairs = tail or pairs
         prepared = []
         for k, i in pairs:
             data = datas[k]
