@@ -427,3 +427,89 @@ def test_each_phase_has_one_rule_config_resolved_at_construction(bandit):
     same = _learner(bandit, sampler, training_certification="adaptation")
     assert same.training_adaptation == same.test_adaptation
     assert same.training_adaptation.certification == "high-confidence"
+
+
+# --- the task-conformal switch and the task-level statement (issue 20) ------------------------
+def _t_bound(x, level):
+    """Student-t upper bound of the mean of ``x`` (E,), written out here."""
+    from scipy.stats import t as student_t
+
+    x = np.asarray(x, np.float64)
+    sd = math.sqrt(float(((x - x.mean()) ** 2).sum()) / (x.size - 1))
+    return float(x.mean() + student_t.ppf(1 - level, x.size - 1) * sd / math.sqrt(x.size))
+
+
+def test_task_conformal_switch_bounds_a_new_task_by_the_mean_plus_the_quantile_of_bounds(bandit):
+    """Scores U_k − mean_{k'≠k} c_k' (U_k: the t-bound of task k's episode costs at β = 0.025);
+    once 39 are known (α_conf = 0.025) the switch compares mean_k c_k + q(scores) with d."""
+    sampler = bandit.Sampler(20, _reward(), _cost())
+    learner = _learner(bandit, sampler, violation_rule="task-conformal", max_kl=1e-4)
+    b0 = _bias(learner.policy)
+    tasks = bandit.tasks(*[0.3 - b0 + 0.04 * i for i in range(10)])
+    scores, plain = [], []
+    for it in range(5):
+        m = learner.iteration(tasks, it)
+        c = np.array(m["meta_cost_per_task"])[:, 0]
+        D = _datas_of_call(sampler, 2 * it)
+        u = np.array([_t_bound(d.episode_costs[:, 0].numpy(), 0.025) for d in D])
+        scores.extend((u - (c.sum() - c) / (len(c) - 1)).tolist())
+        plain.extend((c - (c.sum() - c) / (len(c) - 1)).tolist())
+        assert np.allclose(learner.task_calibrator.gaps[:, 0], scores)
+        if it < 3:  # ≤ 30 scores < 39: the "any" rule on the point estimates
+            assert m["meta_rule"] == "any" and m["meta_margin"] == [0.0]
+        else:
+            q = max(_conformal(scores, 0.025), 0.0)
+            assert m["meta_rule"] == "task-conformal"
+            assert m["meta_margin"] == [pytest.approx(q)]
+            assert m["meta_cost_bound"] == [pytest.approx(c.mean() + q)]
+            assert m["branch"] == ("constraint" if c.mean() + q > 1.0 else "objective")
+            # the noise counted: above the same quantile of the point estimates' residuals
+            assert q > _conformal(plain, 0.025) + 1e-3
+    # the checkpoint keeps the scores; one without them (before issue 20) still loads
+    state = learner.state_dict()
+    fresh = _learner(
+        bandit, bandit.Sampler(20, _reward(), _cost()), violation_rule="task-conformal"
+    )
+    fresh.load_state_dict(state)
+    assert np.array_equal(fresh.task_calibrator.gaps, learner.task_calibrator.gaps)
+    state.pop("task_calibrator")
+    _learner(bandit, bandit.Sampler(20, _reward(), _cost())).load_state_dict(state)
+
+
+def test_task_conformal_constraint_step_lowers_the_tasks_above_the_limit(bandit):
+    """Bound above d: the step is taken on the tasks whose own upper bound is above d. Here the
+    one such task's cost falls as the action rises (c = base − a) while the nine others' rise
+    (c = base + a): the step must raise the mean action (lowering the mean over all ten tasks
+    would lower it)."""
+
+    def cost(call, x, a, task):
+        return task.base + (-1.0 if task.base > 1.0 else 1.0) * a[:, 0]
+
+    sampler = bandit.Sampler(50, _reward(), cost)
+    learner = _learner(bandit, sampler, violation_rule="task-conformal")
+    b0 = _bias(learner.policy)
+    learner.task_calibrator.update(np.zeros((40, 1)), np.full((40, 1), 0.5))  # q = 0.5
+    m = learner.iteration(bandit.tasks(*([0.2] * 9 + [1.5])), 0)
+    assert m["meta_rule"] == "task-conformal" and m["branch"] == "constraint"
+    D = _datas_of_call(sampler, 0)
+    assert learner._task_scores[9, 0] > 1.0 > learner._task_scores[:9, 0].max()
+    assert _bias(learner.policy) > b0 + 1e-3
+    assert _is_cost(learner.policy, D[9]) < _is_cost(_policy(), D[9]) - 1e-3
+
+
+def test_task_statement_of_the_meta_policy_from_fresh_tasks(bandit):
+    from safemeta.meta.calibration import conformal_quantile
+
+    sampler = bandit.Sampler(10, _reward(), _cost())
+    learner = _learner(bandit, sampler, thresholds=(1.0,))
+    b0 = _bias(learner.policy)
+    before = [p.detach().clone() for p in learner.policy.parameters()]
+    tasks = bandit.tasks(*[0.2 - b0 + 0.01 * i for i in range(40)])
+    st = learner.task_statement(tasks)
+    batches = [b for _, _, _, b in sampler.record]
+    u = [_t_bound(b.episode_costs()[:, 0].numpy(), 0.025) for b in batches]
+    assert st["bound"] == [pytest.approx(conformal_quantile(u, 0.025))]
+    assert st["holds"] is (st["bound"][0] <= 1.0) and st["tasks"] == 40
+    assert all(torch.equal(a, b) for a, b in zip(before, learner.policy.parameters()))
+    with pytest.raises(ValueError, match="at least one"):
+        learner.task_statement([])
