@@ -121,3 +121,41 @@ def test_meta_crpo_moves_initialisation_toward_task_solutions():
     assert 0 < rec["step_fraction"] < 1 and rec["kl"] <= 1e-3
     with pytest.raises(UserError, match="distance"):
         MetaCRPO(family, policy.clone(), None, distance="cosine")
+
+
+def test_meta_cpo_task_margin_is_the_task_conformal_quantile_of_safe_meta_dual():
+    """meta-cpo's mean-cost limit is lowered by the task-conformal margin: max − mean of the
+    point estimates (the `any` rule) until 39 scores are known, then the quantile (rank
+    ⌈(n+1)·0.975⌉) of U_k − mean_{k'≠k} Ĵ_k, U_k each task's t-bound (by hand here); 0 for
+    the other rules; the scores survive a checkpoint."""
+    from scipy.stats import t as student_t
+
+    from safemeta.meta.base import MetaConfig
+    from safemeta.meta.meta_cpo import MetaCPO
+
+    family, base, _ = build(_config("meta-cpo"))
+    learner = MetaCPO(family, base.policy, None, None, MetaConfig(violation_rule="task-conformal"))
+    rng = np.random.default_rng(0)
+    scores = []
+    for it in range(5):
+        eps = [rng.normal(3.0 + k, 1.0, size=(6, 1)) for k in range(10)]
+        datas = [
+            types.SimpleNamespace(
+                cost_returns=torch.as_tensor(e.mean(0)), episode_costs=torch.as_tensor(e)
+            )
+            for e in eps
+        ]
+        c = np.array([e.mean() for e in eps])
+        u = np.array([e.mean() + student_t.ppf(0.975, 5) * e.std(ddof=1) / 6**0.5 for e in eps])
+        scores.extend((u - (c.sum() - c) / 9).tolist())
+        m = learner.task_margin(datas)
+        if it < 3:
+            assert m == pytest.approx([c.max() - c.mean()])
+        else:
+            s = np.sort(scores)
+            assert m == pytest.approx([s[int(np.ceil((len(s) + 1) * 0.975)) - 1]])
+    fresh = MetaCPO(family, base.policy, None, None, MetaConfig(violation_rule="task-conformal"))
+    fresh.load_state_dict(learner.state_dict())
+    assert np.array_equal(fresh.task_calibrator.gaps, learner.task_calibrator.gaps)
+    other = MetaCPO(family, base.policy, None, None, MetaConfig(violation_rule="any"))
+    assert np.array_equal(other.task_margin(datas), [0.0])

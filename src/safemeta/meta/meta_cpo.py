@@ -13,7 +13,9 @@ Each meta-iteration, on K training tasks:
 5. outer step: the averaged meta-gradient ĝ is turned into a trust-region step on the
    meta-policy and projected onto the linearised safe half-space of the meta-policy,
    {Δ : b̄ᵀΔ + c̄ ≤ 0} with b̄ = mean_k ∇_φ C_k(φ), c̄ = mean_k Ĵ_c(π_φ; τ_k) − (1 − margin)·d
-   (``meta.meta_cost_margin``, the same margin ``safe-meta-dual`` keeps): that is, the CPO
+   (``meta.meta_cost_margin``, the same margin ``safe-meta-dual`` keeps; with
+   ``meta.violation_rule: task-conformal`` the limit is lowered further by the data-driven margin
+   of ``safe-meta-dual``'s switch, :meth:`MetaCPO.task_margin`): that is, the CPO
    sub-problem again, with ĝ, b̄, c̄ and the meta-policy's Fisher matrix (recovery when the
    half-space misses the trust region), then a line search on the KL and the surrogate cost.
 
@@ -63,6 +65,7 @@ from safemeta.adaptation.cpo import (
 )
 from safemeta.adaptation.pg import functional_policy, policy_with
 from safemeta.meta.base import register_learner
+from safemeta.meta.calibration import MarginCalibrator, task_levels, task_upper_bounds
 from safemeta.meta.maml import BaselineLearner, step_record
 from safemeta.policies.params import flat_grad, flat_params
 from safemeta.policies.trust_region import conjugate_gradient
@@ -226,6 +229,7 @@ class MetaCPO(BaselineLearner):
         b = sum(d.B for d in dirns) / K  # (n, p)
         costs = np.mean([d.costs for d in dirns], axis=0)  # mean_k Ĵ_c(π_φ; τ_k)
         limit = (1.0 - self.meta.meta_cost_margin) * self.thresholds
+        limit = limit - self.task_margin(datas)
         excess = costs - limit
         iters = self.meta.cg_iters
         v = conjugate_gradient(fvp, grad, iters=iters)
@@ -279,6 +283,42 @@ class MetaCPO(BaselineLearner):
             meta_cost=costs,
         )
         return record, sol.case
+
+    def task_margin(self, datas) -> np.ndarray:
+        """m (p,) subtracted from the mean-cost limit: 0 unless ``meta.violation_rule`` is
+        ``task-conformal``; then, as ``safe-meta-dual``'s switch, the split-conformal quantile
+        (α_conf) of the scores U_k − mean_{k'≠k} Ĵ_c(π_φ; τ_k') (U_k: task k's Student-t upper
+        bound at β, ``task_levels(task_miss_rate, p)``) over the last ``meta_cost_window``
+        tasks, and max_k Ĵ_c − mean_k Ĵ_c (the `any` rule) while too few scores are known."""
+        p = len(self.thresholds)
+        if self.meta.violation_rule != "task-conformal":
+            return np.zeros(p)
+        alpha_conf, beta = task_levels(self.meta.task_miss_rate, p)
+        if getattr(self, "task_calibrator", None) is None:
+            self.task_calibrator = MarginCalibrator(p, alpha_conf * p, self.meta.meta_cost_window)
+        costs = np.stack([d.cost_returns.double().numpy() for d in datas])  # (K, p)
+        K = costs.shape[0]
+        u = task_upper_bounds([d.episode_costs.double().numpy() for d in datas], beta)
+        if K >= 2:
+            loo = (costs.sum(axis=0, keepdims=True) - costs) / (K - 1)
+            self.task_calibrator.update(loo, u.reshape(K, p))
+        m = self.task_calibrator.margin()
+        if not np.all(np.isfinite(m)):
+            return costs.max(axis=0) - costs.mean(axis=0)
+        return m
+
+    def state_dict(self) -> dict[str, Any]:
+        state = super().state_dict()
+        if getattr(self, "task_calibrator", None) is not None:
+            state["task_calibrator"] = self.task_calibrator.state_dict()
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        if "task_calibrator" in state:  # checkpoints before issue 20 have none
+            p = len(self.thresholds)
+            self.task_calibrator = MarginCalibrator(p, 0.5, 1)
+            self.task_calibrator.load_state_dict(state["task_calibrator"])
 
 
 class _InnerInfo:
