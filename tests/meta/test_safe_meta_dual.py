@@ -34,7 +34,7 @@ def _bias(policy) -> float:
 
 def _learner(bandit, sampler, thresholds=(1.0,), adaptation=None, **meta):
     family = bandit.family(thresholds)
-    cfg = MetaConfig(**{"meta_cost_margin": 0.0, **meta})
+    cfg = MetaConfig(**{"meta_cost_margin": 0.0, "violation_rule": "any", **meta})
     return SafeMetaDual(family, _policy(), sampler, adaptation or {"coef_mode": "tuned"}, cfg)
 
 
