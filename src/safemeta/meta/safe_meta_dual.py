@@ -8,10 +8,13 @@ Each iteration, on K training tasks:
 2. π_{τ_k} = A^s(π_φ, Λ, Δ, τ_k): the ``dual`` step of problem (1) (method.md §2.3);
 3. D'_k: episodes of π_{τ_k} on τ_k → Â^{π_{τ_k}} (and the realised cost of π_{τ_k}, which
    calibrates the safety margin of the ``calibrated`` mode);
-4. constraint first (CRPO-style switch): if the meta-policy violates (``violation_rule``: the
-   split-conformal bound of a new task's cost, the mean over tasks plus a conformal quantile of
-   leave-one-out task residuals, or any task, or the mean, above (1 − meta_cost_margin)·d), a TRPO
-   step that lowers the violated surrogate costs; otherwise a TRPO step along the
+4. constraint first (CRPO-style switch): if the meta-policy violates (``violation_rule``: by
+   default ``task-conformal``, the split-conformal bound of a new task's cost, the mean over
+   tasks plus a conformal quantile of leave-one-out scores built from each task's upper
+   confidence bound (its estimation noise counted; docs/concepts.md, the task-level
+   statement); or ``conformal`` (the same without the noise), any task, or the mean, above
+   (1 − meta_cost_margin)·d), a TRPO step that lowers the violated surrogate costs; otherwise a
+   TRPO step along the
    **Hessian-free meta-gradient** (the paper's eq. 6)
 
        ĝ = mean_k mean_{n ∈ D'_k} ∇_φ log π_φ(a_n|s_n) · Â^{π_{τ_k}}_n ,
@@ -19,6 +22,9 @@ Each iteration, on K training tasks:
    with B, u*, η treated as constants (only first derivatives: the cost of one policy gradient).
    The line search of the objective step also keeps the meta-policy's predicted cost on every
    task below its limit, so that meta-training data keep coming from safe policies.
+
+The task-level statement of the final meta-policy, P_τ(J_{c_i,τ}(π_φ) > d_i) ≤ α_task, is made
+by :meth:`SafeMetaDual.task_statement` on fresh tasks that no step used.
 """
 
 from __future__ import annotations
