@@ -109,3 +109,41 @@ def test_bandit_closed_form_equals_numeric_qp(seed):
         j, jc = fam.exact_returns(task, mu, sd)
         if jc[0] <= d:
             assert j <= j_star + 1e-9
+
+
+def test_task_statement_of_a_meta_policy_against_exact_costs_on_context_bandit():
+    """The statement made from 40 tasks × 10 sampled episodes (the real sampler, discounted
+    costs) against the exact J_c of the same policy on 2000 fresh tasks: the exact share of
+    tasks above the bound q is at most α_task-ish (its mean over calibration draws is ≤ 1/41 at
+    rank 40 of 40; a share above 15% has probability < 0.2%), and q is not below the exact
+    median (the bound is an upper bound)."""
+    import copy
+
+    import torch
+
+    from safemeta.config import from_dict
+    from safemeta.experiments.config import TrainConfig
+    from safemeta.experiments.run import build
+
+    cfg = from_dict(
+        TrainConfig,
+        {
+            "algo": "safe-meta-dual",
+            "tasks": "context-bandit",
+            "task_overrides": {"slack": [0.1, 0.3]},
+            "episodes_per_task": 10,
+            "seed": 0,
+        },
+    )
+    family, learner, sampler = build(cfg)
+    st = learner.task_statement(family.sample_train(40, seed=5))
+    sampler.close()
+    p64 = copy.deepcopy(learner.policy).double()
+    with torch.no_grad():
+        mean, log_std = p64(torch.as_tensor(family.context_grid()[:, None]))
+    mu, sd = mean[:, 0].numpy(), np.exp(log_std[:, 0].numpy())
+    jc = np.array([family.exact_returns(t, mu, sd)[1][0] for t in family.sample_test(2000, 9)])
+    q = st["bound"][0]
+    assert np.mean(jc > q) <= 0.15
+    assert q >= np.median(jc)
+    assert st["holds"] == bool(q <= family.thresholds[0])
