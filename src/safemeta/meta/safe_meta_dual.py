@@ -259,7 +259,8 @@ class SafeMetaDual(LearnerBase):
                     f"(worst excess {worst:.4g}): no common safe policy was found, so the "
                     "paper's Assumption 1 appears to fail for this task family and thresholds; "
                     "raise the thresholds, lower meta.meta_cost_margin or raise "
-                    "meta.meta_cost_miss_rate"
+                    "meta.task_miss_rate (task-conformal) or meta.meta_cost_miss_rate "
+                    "(conformal)"
                 )
         else:
             branch = "objective"

@@ -86,7 +86,8 @@ def iteration_warnings(
         out.append(
             f"the meta-policy's conformal margin of cost {i} is {meta_margin[i]:.4g} > d/2 = "
             f"{d[i] / 2:.4g}: its cost varies that much from task to task, so π_φ is kept below "
-            f"d − {meta_margin[i]:.4g} on average; raise meta.meta_cost_miss_rate or set "
+            f"d − {meta_margin[i]:.4g} on average; raise meta.task_miss_rate (the "
+            "task-conformal switch) or meta.meta_cost_miss_rate (conformal), or set "
             "meta.violation_rule: any"
         )
     msg = stall_warning(
