@@ -14,6 +14,10 @@ that P(some constraint's gap exceeds its margin) ≤ α for one step. With too f
 valid yet. What the learner does then is its decision (``safe-meta-dual``: meta-training adapts
 without a margin while it collects its first gaps; a meta-test takes no step).
 
+:func:`task_statement` (issue 20) uses the same quantile over *tasks*: the split-conformal
+quantile of per-task upper confidence bounds on a fixed policy's cost bounds its cost on a new
+task, P_τ(J_{c_i,τ}(π) > q_i for some i) ≤ α_task (docs/concepts.md, the task-level statement).
+
 The ``calibrated`` coefficient mode tightens every constraint to d_i + δ_i − m_i. The margin is
 fitted on meta-training data only: the meta-test never adds gaps (its evaluation episodes are
 measurements, not data of the learner).
@@ -167,8 +171,8 @@ def task_statement(episode_costs, thresholds, miss_rate: float = 0.05) -> dict:
         P_{τ∼P(Γ)}(J_{c_i,τ}(π) > q_i for some i) ≤ Σ_i [P(J_{c_i,τ} > U_{τ,i}) + P(U_{τ,i} > q_i)]
                                                ≤ p·(β + α_conf) = α_task,
 
-    (U of a new task and the n given are exchangeable). ``holds`` is q_i ≤ d_i for every i:
-    then P_τ(J_{c_i,τ}(π) > d_i for some i) ≤ α_task.
+    (U of a new task and the n given are exchangeable). ``holds`` is q_i ≤ d_i for every i, so
+    P(``holds`` and J_{c_i,τ}(π) > d_i for some i) ≤ α_task (over the new task and the n).
 
     Returns a dict: ``miss_rate``, ``tasks`` n, ``bound`` q (p,) (+∞ when n is too small for
     α_conf), ``thresholds``, ``holds``, ``min_tasks`` (the fewest tasks giving a finite q),
