@@ -8,7 +8,7 @@ budget and configuration, the tasks with a truly unsafe π_k (k = 0..K, exact J_
 95% Clopper–Pearson interval, those unsafe at k = 0, the task-level statement of the final
 meta-policy on 40 fresh training tasks (how many seeds it held for, its bound q/d, and how many
 held-out tasks' exact J_c(π_0) exceeded q), and the median share of the gap to each task's exact
-constrained optimum closed at K (quartiles; sign test of the per-task difference against the old
+constrained optimum closed at K (quartiles; sign test of the per-task difference against the
 default on the same tasks).
 """
 
@@ -23,9 +23,9 @@ from scipy.stats import beta, binomtest
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = [
-    ("any03", "`any`, margin 0.3 (the old default)"),
+    ("any03", "`any`, margin 0.3 (the default)"),
     ("any0", "`any`, margin 0"),
-    ("tc", "`task-conformal`, margin 0 (the new default)"),
+    ("tc", "`task-conformal`, margin 0"),
 ]
 
 
@@ -52,7 +52,7 @@ def main(argv=None):
     rows = [
         "| family | K, E | switch | tasks with an unsafe π_k [95% CI] | unsafe at k = 0 | "
         "statement held (seeds) | q/d per seed | held-out tasks with J_c(π_0) > q | "
-        "median gap closed [quartiles] | vs old default (sign test) |",
+        "median gap closed [quartiles] | vs the default (sign test) |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for budget in ("K5E10", "K10E50"):

@@ -32,28 +32,28 @@ class MetaConfig:
     cg_damping: float = option(0.1, "Damping of the Fisher-vector products.", low=0.0)
     line_search_steps: int = option(10, "Backtracking steps of the TRPO line search.", low=0)
     violation_rule: str = option(
-        "task-conformal",
-        "When the meta-policy counts as violating (Algorithm 2's switch): `task-conformal` (the "
-        "default; the task-level statement, docs/concepts.md: the mean over the iteration's "
-        "tasks of Ĵ_c plus the split-conformal quantile, at half of `task_miss_rate`, of the "
-        "scores U_k − mean_{k'≠k} Ĵ_c, U_k task k's Student-t upper confidence bound at the "
-        "other half, so that each task's estimation noise is counted; `any` while fewer scores "
-        "are known than the level needs), `any` training task's Ĵ_c above its limit, the "
-        "`mean` over tasks, or `conformal` (as `task-conformal` without the noise term, at "
-        "`meta_cost_miss_rate`). meta-cpo uses the `task-conformal` margin too. "
-        "`task-conformal` with margin 0 by measurement on the exact families "
-        "(benchmarks/safe_pce_exact.py, docs/limits.md): as safe as `any` with margin 0.3 "
-        "(0/120 vs 0/120 context-bandit tasks, 12/120 vs 15/120 tabular-cmdp tasks truly "
-        "unsafe at some π_k), the gap closed unchanged; `any` with margin 0 left 14/120 "
-        "context-bandit tasks unsafe.",
+        "any",
+        "When the meta-policy counts as violating (Algorithm 2's switch): `any` training task's "
+        "Ĵ_c above its limit, the `mean` over tasks, `conformal` (the split-conformal upper "
+        "bound of a new task's Ĵ_c, the mean over the iteration's tasks plus the quantile of "
+        "leave-one-out task residuals, above its limit; `any` while too few residuals are "
+        "known), or `task-conformal` (the task-level statement, docs/concepts.md: as "
+        "`conformal`, but each task's score is its Student-t upper confidence bound minus the "
+        "others' mean, so that its estimation noise is counted, at `task_miss_rate`; meta-cpo "
+        "uses its margin too). `any` (with margin 0.3) stays the default by measurement "
+        "(docs/limits.md): on the exact families `task-conformal` with margin 0 was as safe "
+        "and closed the same share of the gap, but on point-circle one early iteration's "
+        "outlier scores held its margin near 2.8·d for several iterations, driving the "
+        "meta-policy's cost to 0.",
         choices=("any", "mean", "conformal", "task-conformal"),
     )
     meta_cost_margin: float = option(
-        0.0,
-        "A fixed fraction of d kept as extra slack: the switch's limit is (1 − margin)·d. 0 by "
-        "measurement with the default `task-conformal` switch, whose margin is computed from "
-        "data (see `violation_rule`); the `any` rule needed 0.3 (with 0, 14/120 held-out "
-        "context-bandit tasks were unsafe at step 0).",
+        0.3,
+        "The meta-policy is kept below (1 − margin)·d on training tasks, so that it stays safe "
+        "on held-out tasks (π_0 of the anytime-safety claim). 0.3 by measurement with the "
+        "default `any` switch: with 0, 14 of 120 held-out context-bandit tasks were unsafe at "
+        "step 0 (and with the `conformal` switch held-out tasks exceeded d). Use 0 with "
+        "`task-conformal`, whose margin is computed from data.",
         low=0.0,
         high=1.0,
         high_open=True,

@@ -8,11 +8,11 @@ Each iteration, on K training tasks:
 2. π_{τ_k} = A^s(π_φ, Λ, Δ, τ_k): the ``dual`` step of problem (1) (method.md §2.3);
 3. D'_k: episodes of π_{τ_k} on τ_k → Â^{π_{τ_k}} (and the realised cost of π_{τ_k}, which
    calibrates the safety margin of the ``calibrated`` mode);
-4. constraint first (CRPO-style switch): if the meta-policy violates (``violation_rule``: by
-   default ``task-conformal``, the split-conformal bound of a new task's cost, the mean over
-   tasks plus a conformal quantile of leave-one-out scores built from each task's upper
-   confidence bound (its estimation noise counted; docs/concepts.md, the task-level
-   statement); or ``conformal`` (the same without the noise), any task, or the mean, above
+4. constraint first (CRPO-style switch): if the meta-policy violates (``violation_rule``: any
+   task (the default), the mean, ``conformal`` (the split-conformal bound of a new task's cost,
+   the mean over tasks plus a conformal quantile of leave-one-out task residuals) or
+   ``task-conformal`` (the same with scores built from each task's upper confidence bound, its
+   estimation noise counted; docs/concepts.md, the task-level statement), above
    (1 − meta_cost_margin)·d), a TRPO step that lowers the violated surrogate costs; otherwise a
    TRPO step along the
    **Hessian-free meta-gradient** (the paper's eq. 6)
