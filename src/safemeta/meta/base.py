@@ -34,18 +34,26 @@ class MetaConfig:
     violation_rule: str = option(
         "any",
         "When the meta-policy counts as violating (Algorithm 2's switch): `any` training task's "
-        "Ĵ_c above its limit, the `mean` over tasks, or `conformal` (the split-conformal upper "
+        "Ĵ_c above its limit, the `mean` over tasks, `conformal` (the split-conformal upper "
         "bound of a new task's Ĵ_c, the mean over the iteration's tasks plus the quantile of "
         "leave-one-out task residuals, above its limit; `any` while too few residuals are "
-        "known). `any` is the default by measurement: `conformal` let held-out tasks exceed d "
-        "(see docs/limits.md).",
-        choices=("any", "mean", "conformal"),
+        "known), or `task-conformal` (the task-level statement, docs/concepts.md: as "
+        "`conformal`, but each task's score is its Student-t upper confidence bound minus the "
+        "others' mean, so that its estimation noise is counted, at `task_miss_rate`; meta-cpo "
+        "uses its margin too). `any` (with margin 0.3) stays the default by measurement "
+        "(docs/limits.md): on the exact families `task-conformal` with margin 0 was as safe "
+        "and closed the same share of the gap, but on point-circle one early iteration's "
+        "outlier scores held its margin near 2.8·d for several iterations, driving the "
+        "meta-policy's cost to 0.",
+        choices=("any", "mean", "conformal", "task-conformal"),
     )
     meta_cost_margin: float = option(
         0.3,
         "The meta-policy is kept below (1 − margin)·d on training tasks, so that it stays safe "
-        "on held-out tasks (π_0 of the anytime-safety claim). 0.3 by measurement: with 0 (and "
-        "the `conformal` switch) held-out tasks exceeded d at step 0.",
+        "on held-out tasks (π_0 of the anytime-safety claim). 0.3 by measurement with the "
+        "default `any` switch: with 0, 14 of 120 held-out context-bandit tasks were unsafe at "
+        "step 0 (and with the `conformal` switch held-out tasks exceeded d). Use 0 with "
+        "`task-conformal`, whose margin is computed from data.",
         low=0.0,
         high=1.0,
         high_open=True,
@@ -54,6 +62,15 @@ class MetaConfig:
         0.05,
         "α of the `conformal` switch: the target probability that π_φ's cost on a new task "
         "exceeds the bound (spent over the p constraints).",
+        low=0.0,
+        high=1.0,
+        low_open=True,
+        high_open=True,
+    )
+    task_miss_rate: float = option(
+        0.05,
+        "α_task of the task-level statement P_τ(J_{c_i,τ}(π_φ) > d_i for some i) ≤ α_task "
+        "(the `task-conformal` switch, and `SafeMetaDual.task_statement` on held-out tasks).",
         low=0.0,
         high=1.0,
         low_open=True,

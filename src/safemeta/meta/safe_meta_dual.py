@@ -8,10 +8,13 @@ Each iteration, on K training tasks:
 2. π_{τ_k} = A^s(π_φ, Λ, Δ, τ_k): the ``dual`` step of problem (1) (method.md §2.3);
 3. D'_k: episodes of π_{τ_k} on τ_k → Â^{π_{τ_k}} (and the realised cost of π_{τ_k}, which
    calibrates the safety margin of the ``calibrated`` mode);
-4. constraint first (CRPO-style switch): if the meta-policy violates (``violation_rule``: the
-   split-conformal bound of a new task's cost, the mean over tasks plus a conformal quantile of
-   leave-one-out task residuals, or any task, or the mean, above (1 − meta_cost_margin)·d), a TRPO
-   step that lowers the violated surrogate costs; otherwise a TRPO step along the
+4. constraint first (CRPO-style switch): if the meta-policy violates (``violation_rule``: any
+   task (the default), the mean, ``conformal`` (the split-conformal bound of a new task's cost,
+   the mean over tasks plus a conformal quantile of leave-one-out task residuals) or
+   ``task-conformal`` (the same with scores built from each task's upper confidence bound, its
+   estimation noise counted; docs/concepts.md, the task-level statement), above
+   (1 − meta_cost_margin)·d), a TRPO step that lowers the violated surrogate costs; otherwise a
+   TRPO step along the
    **Hessian-free meta-gradient** (the paper's eq. 6)
 
        ĝ = mean_k mean_{n ∈ D'_k} ∇_φ log π_φ(a_n|s_n) · Â^{π_{τ_k}}_n ,
@@ -19,6 +22,9 @@ Each iteration, on K training tasks:
    with B, u*, η treated as constants (only first derivatives: the cost of one policy gradient).
    The line search of the objective step also keeps the meta-policy's predicted cost on every
    task below its limit, so that meta-training data keep coming from safe policies.
+
+The task-level statement of the final meta-policy, P_τ(J_{c_i,τ}(π_φ) > d_i) ≤ α_task, is made
+by :meth:`SafeMetaDual.task_statement` on fresh tasks that no step used.
 """
 
 from __future__ import annotations
@@ -40,7 +46,12 @@ from safemeta.adaptation.base import (
 from safemeta.config import to_dict
 from safemeta.errors import InfeasibleError
 from safemeta.meta.base import LearnerBase, MetaConfig, register_learner
-from safemeta.meta.calibration import MarginCalibrator
+from safemeta.meta.calibration import (
+    MarginCalibrator,
+    task_levels,
+    task_statement,
+    task_upper_bounds,
+)
 from safemeta.policies.params import flat_grad
 from safemeta.policies.trust_region import trpo_step
 
@@ -117,6 +128,13 @@ class SafeMetaDual(LearnerBase):
         self.meta_calibrator = MarginCalibrator(
             family.num_costs, self.meta.meta_cost_miss_rate, self.meta.meta_cost_window
         )
+        # residuals of the per-task upper bounds (the `task-conformal` switch, at α_conf)
+        self.task_calibrator = MarginCalibrator(
+            family.num_costs,
+            task_levels(self.meta.task_miss_rate, family.num_costs)[0] * family.num_costs,
+            self.meta.meta_cost_window,
+        )
+        self._task_scores = None  # this iteration's per-task upper bounds (task-conformal)
         self._violation_streak = 0
         self._best_violation = np.inf
         self._resolve_phases()
@@ -218,9 +236,9 @@ class SafeMetaDual(LearnerBase):
 
         t = time.perf_counter()
         limit = (1.0 - self.meta.meta_cost_margin) * self.thresholds
-        rule, meta_margin = self._meta_rule(meta_costs)
+        rule, meta_margin = self._meta_rule(meta_costs, datas)
         excess = meta_costs - limit  # (K, p)
-        if rule == "conformal":
+        if rule in ("conformal", "task-conformal"):
             excess = (meta_costs.mean(axis=0) + meta_margin - limit)[None, :]
         elif rule == "mean":
             excess = excess.mean(axis=0, keepdims=True)
@@ -241,7 +259,8 @@ class SafeMetaDual(LearnerBase):
                     f"(worst excess {worst:.4g}): no common safe policy was found, so the "
                     "paper's Assumption 1 appears to fail for this task family and thresholds; "
                     "raise the thresholds, lower meta.meta_cost_margin or raise "
-                    "meta.meta_cost_miss_rate"
+                    "meta.task_miss_rate (task-conformal) or meta.meta_cost_miss_rate "
+                    "(conformal)"
                 )
         else:
             branch = "objective"
@@ -267,11 +286,11 @@ class SafeMetaDual(LearnerBase):
             meta_rule=rule,
             meta_margin=[float(x) for x in meta_margin],
             meta_cost_bound=(meta_costs.mean(axis=0) + meta_margin).tolist()
-            if rule == "conformal"
+            if rule in ("conformal", "task-conformal")
             else meta_costs.max(axis=0).tolist(),
         )
 
-    def _meta_rule(self, meta_costs):
+    def _meta_rule(self, meta_costs, datas=None):
         """(rule, m_meta (p,)) of Algorithm 2's switch for this iteration.
 
         ``conformal``: the leave-one-out residuals r_k = Ĵ_c(π_φ; τ_k) − mean_{k'≠k} Ĵ_c(π_φ; τ_k')
@@ -281,19 +300,52 @@ class SafeMetaDual(LearnerBase):
         tasks is slightly narrower than a residual from the mean of K − 1). While m_meta is
         still +∞ (fewer residuals than α needs) the switch is ``any`` (the max of K
         exchangeable costs bounds a new one with probability K/(K+1)).
+
+        ``task-conformal``: the same with each task's score U_k − mean_{k'≠k} Ĵ_c(π_φ; τ_k'),
+        U_k the Student-t upper confidence bound of Ĵ_c(π_φ; τ_k) from its E episodes at β
+        (:func:`~safemeta.meta.calibration.task_upper_bounds`: the task's estimation noise
+        counted), and the quantile at α_conf, (α_conf, β) = ``task_levels(task_miss_rate, p)``.
+        The K costs are measured before this iteration's step, so each task is fresh for the
+        π_φ they bound. ``any`` while too few scores are known.
         """
         p = meta_costs.shape[1]
         rule = self.meta.violation_rule
-        if rule != "conformal":
+        if rule not in ("conformal", "task-conformal"):
             return rule, np.zeros(p)
         K = meta_costs.shape[0]
+        calibrator = self.meta_calibrator
+        scores = meta_costs
+        if rule == "task-conformal":
+            calibrator = self.task_calibrator
+            beta = task_levels(self.meta.task_miss_rate, p)[1]
+            scores = task_upper_bounds(
+                [d.episode_costs.double().cpu().numpy() for d in datas], beta
+            ).reshape(K, p)
+        self._task_scores = scores if rule == "task-conformal" else None
         if K >= 2:
             loo = (meta_costs.sum(axis=0, keepdims=True) - meta_costs) / (K - 1)
-            self.meta_calibrator.update(loo, meta_costs)
-        m = self.meta_calibrator.margin()
+            calibrator.update(loo, scores)
+        m = calibrator.margin()
         if not np.all(np.isfinite(m)):
             return "any", np.zeros(p)
-        return "conformal", m
+        return rule, m
+
+    def task_statement(self, tasks, sampler=None) -> dict:
+        """The task-level statement of the current meta-policy π_φ on ``tasks``: held-out draws
+        from the training distribution that were never used to step (see
+        :func:`safemeta.meta.calibration.task_statement`, at ``meta.task_miss_rate``).
+
+        Samples E episodes of π_φ on each task with ``sampler`` (default: the learner's); the
+        policy is not changed. ``holds`` true means P_τ(J_{c_i,τ}(π_φ) > d_i for some i) ≤
+        α_task under the stated assumptions (docs/concepts.md).
+        """
+        tasks = list(tasks)
+        if not tasks:
+            raise ValueError("task_statement needs at least one held-out task; pass tasks")
+        sampler = sampler or self.sampler
+        batches = sampler.sample(tasks, [self.policy] * len(tasks))
+        costs = [b.episode_costs().double().cpu().numpy() for b in batches]
+        return task_statement(costs, self.thresholds, self.meta.task_miss_rate)
 
     # --- the two branches ------------------------------------------------------------------
     def _meta_cost_surrogate(self, policy, datas, meta_costs):
@@ -329,18 +381,25 @@ class SafeMetaDual(LearnerBase):
 
     def _constraint_step(self, datas, meta_costs, limit, rule="any", meta_margin=None):
         """Lower the violated surrogate costs (normalised by d) of the meta-policy: every
-        violating (task, constraint) pair (``any``), or the mean over tasks of every violated
-        constraint (``mean``, ``conformal``)."""
+        violating (task, constraint) pair (``any``), the mean over tasks of every violated
+        constraint (``mean``, ``conformal``), or, for ``task-conformal``, of the tasks whose
+        upper bound U_k is above the limit (the tail the quantile measures; every task when
+        none is)."""
         pairs = [
             (k, i)
             for k in range(len(datas))
             for i in range(len(limit))
             if meta_costs[k, i] > limit[i]
         ]
-        if rule in ("mean", "conformal"):
+        if rule in ("mean", "conformal", "task-conformal"):
             m = np.zeros(len(limit)) if meta_margin is None else meta_margin
             viol = np.flatnonzero(meta_costs.mean(axis=0) + m > limit)
             pairs = [(k, i) for k in range(len(datas)) for i in viol]
+            if rule == "task-conformal" and self._task_scores is not None:
+                # the bound is an upper quantile over tasks: lower the tail, i.e. the tasks
+                # whose own upper bound is above the limit (all tasks when none is)
+                tail = [(k, i) for k, i in pairs if self._task_scores[k, i] > limit[i]]
+                pairs = tail or pairs
         prepared = []
         for k, i in pairs:
             data = datas[k]
@@ -379,7 +438,7 @@ class SafeMetaDual(LearnerBase):
 
         def accept_fn(policy):
             pred = self._meta_cost_surrogate(policy, datas, meta_costs)
-            if rule == "conformal":
+            if rule in ("conformal", "task-conformal"):
                 cap = np.maximum(limit - meta_margin, meta_costs.mean(axis=0))
                 return bool(np.all(pred.mean(axis=0) <= cap))
             return bool(np.all(pred <= np.maximum(limit, meta_costs)))
@@ -392,6 +451,7 @@ class SafeMetaDual(LearnerBase):
             "policy": self.policy.state_dict(),
             "calibrator": self.calibrator.state_dict(),
             "meta_calibrator": self.meta_calibrator.state_dict(),
+            "task_calibrator": self.task_calibrator.state_dict(),
             "violation_streak": self._violation_streak,
             "best_violation": float(self._best_violation),
             "adaptation": to_dict(self.adaptation),
@@ -402,6 +462,8 @@ class SafeMetaDual(LearnerBase):
         self.calibrator.load_state_dict(state["calibrator"])
         if "meta_calibrator" in state:  # checkpoints before issue 10 have none
             self.meta_calibrator.load_state_dict(state["meta_calibrator"])
+        if "task_calibrator" in state:  # checkpoints before issue 20 have none
+            self.task_calibrator.load_state_dict(state["task_calibrator"])
         self._violation_streak = int(state["violation_streak"])
         self._best_violation = float(state["best_violation"])
 
