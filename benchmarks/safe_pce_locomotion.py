@@ -184,7 +184,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="runs/pce-loco", help="compare directories: OUT/<family>")
     ap.add_argument("--config-dir", default=str(HERE / "configs"))
     ap.add_argument("--authors-seeds", type=int, default=1, help="seeds at the authors' budget")
-    ap.add_argument("--authors-algos", default=",".join(ALGOS))
+    ap.add_argument("--authors-algos", default="safe-pce,safe-meta-dual")
     ap.add_argument("--authors-tasks", type=int, default=5)
     ap.add_argument("--authors-steps", type=int, default=4)
     ap.add_argument("--authors-explore", type=int, default=100)
