@@ -176,6 +176,47 @@ def summarise_compare(out: Path, family: str, algos, seeds: int) -> dict:
     return {"budget": summary["budget"], "algorithms": res, "reference": summary["reference"]}
 
 
+def _pct(ci) -> str:
+    return f"[{100 * ci[0]:.0f}%, {100 * ci[1]:.0f}%]"
+
+
+def format_markdown(doc: dict) -> str:
+    """The tutorial's tables from the JSON: per family and test budget, one row per learner."""
+    lines = []
+    for fam, entry in doc["results"].items():
+        for budget in ("few_shot", "authors"):
+            if budget not in entry:
+                continue
+            algos = entry[budget]["algorithms"]
+            first = next(iter(algos.values()))
+            K = len(first["steps"]) - 1
+            lines.append(f"`{fam}`, {budget.replace('_', '-')} test budget:")
+            lines.append("")
+            head = ["learner", "reward k=0 → k=" + str(K)]
+            head += [f"k={k}: viol./undec./safe, rate" for k in range(K + 1)]
+            head += ["tasks violating at some k"]
+            lines.append("| " + " | ".join(head) + " |")
+            lines.append("|" + "---|" * len(head))
+            for algo, a in algos.items():
+                st = a["steps"]
+                cells = [f"`{algo}`", f"{st[0]['reward_mean']:.1f} → {st[-1]['reward_mean']:.1f}"]
+                for row in st:
+                    v = row["verdicts"]
+                    cells.append(
+                        f"{v['violating']}/{v['undecided']}/{v['safe']}, "
+                        f"{_pct(row['violating_fraction_ci95'])}"
+                    )
+                t = a["tasks_any_violating"]
+                cells.append(
+                    f"{t['violating_at_some_step']}/{t['tasks']} "
+                    f"(+{t['undecided_at_some_step_never_violating']} undec.), "
+                    f"{_pct(t['fraction_ci95'])}"
+                )
+                lines.append("| " + " | ".join(cells) + " |")
+            lines.append("")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--families", default="hopper-vel,half-cheetah-vel")
@@ -191,7 +232,13 @@ def main(argv=None) -> int:
     ap.add_argument("--authors-eval", type=int, default=20)
     ap.add_argument("--skip-authors", action="store_true")
     ap.add_argument("--json", default="benchmarks/results/safe_pce/locomotion.json")
+    ap.add_argument(
+        "--markdown", action="store_true", help="print the tables of --json and exit (no runs)"
+    )
     args = ap.parse_args(argv)
+    if args.markdown:
+        print(format_markdown(json.loads(Path(args.json).read_text())))
+        return 0
     from safemeta.experiments.compare import compare_algorithms, run_dir_for
 
     algos = args.algos.split(",")

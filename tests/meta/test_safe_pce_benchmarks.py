@@ -70,6 +70,10 @@ def test_step_table_counts_over_seeds_and_brackets_the_rate():
     # task 1 of a violates at k=0, task 2 of a at k=1; task 0 of b is undecided at k=1
     assert tasks["tasks"] == 6 and tasks["violating_at_some_step"] == 2
     assert tasks["undecided_at_some_step_never_violating"] == 1
+    algos = {"x": {"steps": rows, "tasks_any_violating": tasks}}
+    doc = {"results": {"fam": {"few_shot": {"algorithms": algos}}}}
+    (row,) = [line for line in loco.format_markdown(doc).splitlines() if line.startswith("| `x`")]
+    assert "2.0 → 4.0" in row and "1/1/4, " in row and "2/6 (+1 undec.)" in row
 
 
 def test_timing_interleaves_both_learners_and_reports_consistent_ratios(tmp_path):
