@@ -231,6 +231,11 @@ def main(argv=None) -> int:
     ap.add_argument("--authors-explore", type=int, default=100)
     ap.add_argument("--authors-eval", type=int, default=20)
     ap.add_argument("--skip-authors", action="store_true")
+    ap.add_argument(
+        "--authors-only",
+        action="store_true",
+        help="only the authors' budget, on runs a previous invocation trained (no compare)",
+    )
     ap.add_argument("--json", default="benchmarks/results/safe_pce/locomotion.json")
     ap.add_argument(
         "--markdown", action="store_true", help="print the tables of --json and exit (no runs)"
@@ -248,20 +253,23 @@ def main(argv=None) -> int:
     doc.setdefault("results", {})
     for fam in args.families.split(","):
         out = Path(args.out) / fam
-        t0 = time.perf_counter()
-        compare_algorithms(
-            fam,
-            algos,
-            seeds=args.seeds,
-            out=out,
-            config_file=str(Path(args.config_dir) / f"safe_pce_{fam}.yaml"),
-        )
         entry = doc["results"].setdefault(fam, {})
-        entry["few_shot"] = summarise_compare(out, fam, algos, args.seeds)
-        entry["few_shot"]["compare_wall_seconds"] = time.perf_counter() - t0
-        print(fam, "few-shot", json.dumps(entry["few_shot"]["algorithms"]["safe-pce"]["steps"]))
-        out_json.parent.mkdir(parents=True, exist_ok=True)
-        out_json.write_text(json.dumps(doc, indent=1))
+        if not args.authors_only:
+            t0 = time.perf_counter()
+            compare_algorithms(
+                fam,
+                algos,
+                seeds=args.seeds,
+                out=out,
+                config_file=str(Path(args.config_dir) / f"safe_pce_{fam}.yaml"),
+            )
+            entry["few_shot"] = summarise_compare(out, fam, algos, args.seeds)
+            entry["few_shot"]["compare_wall_seconds"] = time.perf_counter() - t0
+            entry["few_shot"]["command_args"] = vars(args)
+            steps = entry["few_shot"]["algorithms"]["safe-pce"]["steps"]
+            print(fam, "few-shot", json.dumps(steps))
+            out_json.parent.mkdir(parents=True, exist_ok=True)
+            out_json.write_text(json.dumps(doc, indent=1))
         if args.skip_authors:
             continue
         authors = {}
@@ -289,8 +297,10 @@ def main(argv=None) -> int:
             "explore_episodes": args.authors_explore,
             "eval_episodes": args.authors_eval,
             "seeds": args.authors_seeds,
+            "command_args": vars(args),
             "algorithms": authors,
         }
+        out_json.parent.mkdir(parents=True, exist_ok=True)
         out_json.write_text(json.dumps(doc, indent=1))
     return 0
 
