@@ -21,9 +21,9 @@ undecided)] (95% Clopper–Pearson, each verdict itself at the evaluator's 95%),
 compare's time per meta-iteration and per test step relative to safe-meta-dual, and safe-pce's
 test-phase diagnostics (α, candidate, eliminations per step).
 
-Usage (about 30 minutes on 2 busy cores with the shipped configs)::
+Usage (about an hour on 2 busy cores with the shipped configs and one seed)::
 
-    python benchmarks/safe_pce_locomotion.py --seeds 2 --out runs/pce-loco \
+    python benchmarks/safe_pce_locomotion.py --seeds 1 --out runs/pce-loco \
         --json benchmarks/results/safe_pce/locomotion.json
 """
 
