@@ -13,11 +13,7 @@ when the command is re-run with the same settings.
 
 from __future__ import annotations
 
-import contextlib
-import os
-import statistics
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +23,6 @@ from safemeta._io import atomic_write_json, atomic_write_text
 from safemeta.config import from_dict, load_yaml, merge, to_dict
 from safemeta.errors import ConfigError, UserError
 from safemeta.experiments.runs.compare import _read_json
-
 
 # --- the adaptation-rule experiment ------------------------------------------------------------
 
