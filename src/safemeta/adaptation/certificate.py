@@ -246,11 +246,20 @@ def cost_range_for(flat, p: int, bound: str) -> np.ndarray | None:
                 "bound: student-t-approx"
             )
         return None
+    return flat_pairs(flat, p, "cost_range", "constraint(s)")
+
+
+def flat_pairs(flat, p: int, key: str, what: str = "cost(s)") -> np.ndarray:
+    """A flattened option [low_1, high_1, low_2, high_2, ...] as (p, 2) pairs, checked: a
+    :class:`~safemeta.errors.UserError` naming ``key`` when it is not 2p finite numbers with
+    low <= high."""
+    from safemeta.errors import UserError
+
     r = np.asarray(flat, np.float64).reshape(-1)
     if r.size != 2 * p or not np.all(np.isfinite(r)) or np.any(r[0::2] > r[1::2]):
         raise UserError(
-            f"cost_range must be {2 * p} finite numbers low_1, high_1, ... (low <= high) for "
-            f"{p} constraint(s), got {list(flat)!r}"
+            f"{key} must be {2 * p} finite numbers low_1, high_1, ... (low <= high) for "
+            f"{p} {what}, got {list(flat)!r}"
         )
     return r.reshape(p, 2)
 
@@ -418,6 +427,17 @@ def importance_cost_terms(
     Returns:
         ``(X, value_range)``: X ``(n, p)`` float64 and its range ``(p, 2)``.
     """
+    w, cc, disc, hi, lo = _importance_parts(log_ratios, costs, mask, gamma, step_bounds, rho_max)
+    x = _importance_x(w, cc, disc, hi)
+    h = float(disc.sum())
+    value_range = np.stack([h * (hi - rho_max * (hi - lo)), h * hi], axis=1)
+    return x, value_range
+
+
+def _importance_parts(log_ratios, costs, mask, gamma: float, step_bounds, rho_max: float):
+    """What both importance variables are made of, checked: the truncated weights w (T, n),
+    the costs cc (T, n, p) with zeros after the end, the discounts γ^t (T,) and
+    c̄ = max(hi, 0), c = min(lo, 0) per cost (p,)."""
     lr = np.asarray(log_ratios, np.float64)
     c = np.asarray(costs, np.float64)
     m = np.asarray(mask, np.float64)
@@ -439,15 +459,15 @@ def importance_cost_terms(
     # the log-ratio of a dead step is 0 (absorbing state, ratio 1): ρ_{0:t} is frozen
     cum = np.cumsum(np.where(alive, lr, 0.0), axis=0)
     w = np.exp(np.minimum(cum, math.log(rho_max))) if np.isfinite(rho_max) else np.exp(cum)
-    hi = np.maximum(b[:, 1], 0.0)
-    lo = np.minimum(b[:, 0], 0.0)
     cc = np.where(alive[:, :, None], c, 0.0)
     disc = np.power(float(gamma), np.arange(T, dtype=np.float64))
+    return w, cc, disc, np.maximum(b[:, 1], 0.0), np.minimum(b[:, 0], 0.0)
+
+
+def _importance_x(w, cc, disc, hi) -> np.ndarray:
+    """X = Σ_t γ^t [w_t c_t + c̄ (1 − w_t)] per episode and cost, (n, p)."""
     per_step = w[:, :, None] * cc + hi[None, None, :] * (1.0 - w[:, :, None])
-    x = np.einsum("t,tnp->np", disc, per_step)
-    h = float(disc.sum())
-    value_range = np.stack([h * (hi - rho_max * (hi - lo)), h * hi], axis=1)
-    return x, value_range
+    return np.einsum("t,tnp->np", disc, per_step)
 
 
 def importance_change_terms(
@@ -466,18 +486,10 @@ def importance_change_terms(
     [−h (ρ_max − 1)(c̄_i − c_i), h (c̄_i − c_i)] (c_i = min(lo_i, 0), c̄_i = max(hi_i, 0)).
     Same arguments as :func:`importance_cost_terms`.
     """
-    x, _ = importance_cost_terms(log_ratios, costs, mask, gamma, step_bounds, rho_max)
-    c = np.asarray(costs, np.float64)
-    if c.ndim == 2:
-        c = c[:, :, None]
-    alive = np.asarray(mask, np.float64) > 0
-    T = c.shape[0]
-    disc = np.power(float(gamma), np.arange(T, dtype=np.float64))
-    y = np.einsum("t,tnp->np", disc, np.where(alive[:, :, None], c, 0.0))
-    b = np.asarray(step_bounds, np.float64).reshape(-1, 2)
-    if b.shape[0] == 1 and c.shape[2] > 1:
-        b = np.repeat(b, c.shape[2], axis=0)
-    span = np.maximum(b[:, 1], 0.0) - np.minimum(b[:, 0], 0.0)
+    w, cc, disc, hi, lo = _importance_parts(log_ratios, costs, mask, gamma, step_bounds, rho_max)
+    x = _importance_x(w, cc, disc, hi)
+    y = np.einsum("t,tnp->np", disc, cc)
+    span = hi - lo
     h = float(disc.sum())
     value_range = np.stack([-h * (rho_max - 1.0) * span, h * span], axis=1)
     return x - y, value_range

@@ -360,21 +360,23 @@ def _with_cost_range(label: str, family, options: dict[str, Any] | None) -> dict
     return out
 
 
-def rule_bound(label: str, confidence: float = 0.95, options=None) -> str | None:
-    """The bound a label's certificate uses (``student-t-approx`` is approximate), or None."""
+def _high_confidence_option(label: str, name: str, confidence: float, options) -> str | None:
+    """Option ``name`` of a label's high-confidence certificate, or None without one."""
     _, cfg = rule_config(label, confidence, options)
     if cfg is None or getattr(cfg, "certification", None) != "high-confidence":
         return None
-    return cfg.high_confidence.bound
+    return getattr(cfg.high_confidence, name)
+
+
+def rule_bound(label: str, confidence: float = 0.95, options=None) -> str | None:
+    """The bound a label's certificate uses (``student-t-approx`` is approximate), or None."""
+    return _high_confidence_option(label, "bound", confidence, options)
 
 
 def rule_cost_test(label: str, confidence: float = 0.95, options=None) -> str | None:
     """The test a label's certificate makes (``importance``, or the approximate
     ``surrogate-approx``), or None for rules without the high-confidence certificate."""
-    _, cfg = rule_config(label, confidence, options)
-    if cfg is None or getattr(cfg, "certification", None) != "high-confidence":
-        return None
-    return cfg.high_confidence.cost_test
+    return _high_confidence_option(label, "cost_test", confidence, options)
 
 
 def _params(policy) -> np.ndarray:

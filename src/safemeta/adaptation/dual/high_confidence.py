@@ -27,6 +27,7 @@ from safemeta.adaptation.certificate import (
     cost_range_for,
     episode_cost_range,
     fixed_sequence,
+    flat_pairs,
     importance_change_terms,
     mean_upper,
     safety_test,
@@ -212,13 +213,7 @@ def step_cost_bounds(hc, data: AdaptationData) -> np.ndarray:
     bound — the measured range of the batch's costs."""
     p = data.num_costs
     if len(hc.cost_bounds):
-        b = np.asarray(hc.cost_bounds, np.float64).reshape(-1)
-        if b.size != 2 * p or not np.all(np.isfinite(b)) or np.any(b[0::2] > b[1::2]):
-            raise UserError(
-                f"adaptation.high_confidence.cost_bounds must be {2 * p} finite numbers "
-                f"low_1, high_1, ... (low <= high) for {p} cost(s), got {list(hc.cost_bounds)!r}"
-            )
-        return b.reshape(p, 2)
+        return flat_pairs(hc.cost_bounds, p, "adaptation.high_confidence.cost_bounds")
     src = data.source
     if src is None:
         raise UserError(
@@ -247,23 +242,12 @@ def _log_ratio_grid(ratio: np.ndarray, part: AdaptationData, horizon: int) -> np
     return grid
 
 
-def importance_terms(
-    ratio: np.ndarray,
-    test: AdaptationData,
-    source,
-    first_episode: int,
-    gamma: float,
-    step_bounds: np.ndarray,
-    rho_max: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """The ``importance`` test's change terms D (n_test, p) and their range (p, 2) of one
-    candidate on the episodes of ``test`` (source episodes ``first_episode`` on), from its
-    per-sample ratios on them (:func:`importance_change_terms`)."""
-    rows = slice(first_episode, first_episode + test.num_episodes)
+def _episode_costs_on_grid(source, first_episode: int, n: int):
+    """The per-step costs (T, n, p) and alive mask (T, n) of source episodes
+    ``first_episode`` .. ``first_episode + n − 1`` (the importance test's episodes)."""
+    rows = slice(first_episode, first_episode + n)
     costs = source.costs[:, rows].detach().double().cpu().numpy()
-    mask = source.mask[:, rows].detach().cpu().numpy()
-    log_ratio = _log_ratio_grid(ratio, test, source.horizon)
-    return importance_change_terms(log_ratio, costs, mask, gamma, step_bounds, rho_max)
+    return costs, source.mask[:, rows].detach().cpu().numpy()
 
 
 def high_confidence_step(
@@ -356,11 +340,10 @@ def high_confidence_gen(
         ep_costs = ep_costs[n_fit:]
     n_cost = ep_costs.shape[0]
     importance = hc.cost_test == "importance"
-    bounds = None
-    if importance:
-        bounds = step_cost_bounds(hc, data)
-    elif len(hc.cost_bounds) or (data.source is not None and data.source.cost_bounds is not None):
-        bounds = step_cost_bounds(hc, data)  # declared: the episode range follows from them
+    # the per-step cost bounds: needed by the importance test; declared ones (config or
+    # family) also give the surrogate test its episode range
+    declared = len(hc.cost_bounds) or getattr(data.source, "cost_bounds", None) is not None
+    bounds = step_cost_bounds(hc, data) if importance or declared else None
     if bounds is not None and not len(hc.cost_range):
         horizon = (
             data.source.horizon
@@ -465,13 +448,16 @@ def high_confidence_gen(
     scales = step_scales(cfg)
 
     tested: dict[float, tuple[np.ndarray, np.ndarray]] = {}  # β -> held-out (ratio, KL)
+    if importance:  # the held-out episodes' costs, once for every β
+        test_costs, test_mask = _episode_costs_on_grid(data.source, n_fit, test.num_episodes)
 
     def test_scale(beta: float):
         set_flat_params(cand, phi + beta * (theta - phi))
         tested[beta] = _ratio_kl(cand, test, old_test)
         if importance:  # critic-free: truncated importance sampling of the true change
-            terms, terms_range = importance_terms(
-                tested[beta][0], test, data.source, n_fit, data.gamma, bounds, hc.rho_max
+            log_ratio = _log_ratio_grid(tested[beta][0], test, data.source.horizon)
+            terms, terms_range = importance_change_terms(
+                log_ratio, test_costs, test_mask, data.gamma, bounds, hc.rho_max
             )
             return safety_test(
                 terms, cost_bound, limits, a_change, cost_range, hc.bound, terms_range
