@@ -156,3 +156,23 @@ def test_change_terms_are_x_minus_the_episode_cost_and_stay_in_their_range(seed)
     # no change (ratios 1): D = 0 exactly
     d0, _ = importance_change_terms(np.zeros((T, n)), costs, mask, 0.9, bounds, 2.0)
     assert np.all(d0 == 0)
+
+
+def test_entries_after_an_episodes_end_are_ignored():
+    """The weight is frozen after the end (a cost-free absorbing state, ratio 1): whatever the
+    log-ratios and costs stored there, X and D are unchanged."""
+    from safemeta.adaptation.certificate import importance_change_terms
+
+    rng = np.random.default_rng(7)
+    T, n = 8, 20
+    lr = rng.normal(0.0, 0.5, size=(T, n))
+    lengths = rng.integers(1, T, size=n)
+    mask = (np.arange(T)[:, None] < lengths[None, :]).astype(float)
+    costs = rng.uniform(0.0, 1.0, size=(T, n, 1))
+    noisy_lr = np.where(mask > 0, lr, rng.normal(0.0, 3.0, size=(T, n)))
+    noisy_c = np.where(mask[:, :, None] > 0, costs, 5.0)
+    clean = (np.where(mask > 0, lr, 0.0), costs * mask[:, :, None])
+    for f in (importance_cost_terms, importance_change_terms):
+        a, _ = f(*clean, mask, 0.95, [0.0, 1.0], 2.0)
+        b, _ = f(noisy_lr, noisy_c, mask, 0.95, [0.0, 1.0], 2.0)
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
