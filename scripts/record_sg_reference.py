@@ -114,7 +114,7 @@ def _episode(env, family: str, controller, seed: int, rng_seed: int, horizon: in
 
 def record() -> tuple[dict[str, np.ndarray], dict]:
     arrays: dict[str, np.ndarray] = {}
-    meta: dict = {"obs_steps": list(OBS_STEPS), "cases": []}
+    meta: dict = {"obs_steps": list(OBS_STEPS), "cases": [], "versions": versions()}
     for family, env_id, tname, task in fixture_tasks():
         robot = "car" if "car" in family else "point"
         button = family == "safety-point-button"
@@ -163,19 +163,104 @@ def save(path: Path, arrays: dict, meta: dict) -> None:
     tmp.replace(path)
 
 
+PACKAGES = ("safety-gymnasium", "gymnasium", "mujoco", "numpy", "gymnasium-robotics")
+"""The packages whose versions define Safety-Gymnasium's semantics (in the fixture's metadata)."""
+SEPARATED_M = 1e-3
+"""Trajectories count as separated once the robots' positions differ by more than this (m)."""
+PREFIX_REWARD_ATOL = 1e-2
+"""Per-step reward gap allowed before separation (measured across two CPUs: at most 4.5e-3)."""
+PREFIX_COST_FLIPS = 2
+"""Steps whose cost may differ before separation: a robot within 1 mm of a button or hazard edge is
+inside on one CPU and outside on the other (measured: 2 steps, Button circling)."""
+CAR_ACCELEROMETER = slice(0, 3)
+"""The Car starts with its wheels exactly touching the floor: whether the first forward pass sees a
+contact is decided by rounding (measured: accelerometer 4.3 m/s^2 on one CPU, 1e-17 on another)."""
+
+
+def versions() -> dict[str, str]:
+    from importlib import metadata
+
+    return {name: metadata.version(name) for name in PACKAGES}
+
+
 def compare(path: Path, arrays: dict, meta: dict) -> list[str]:
-    """Differences between the fixture at ``path`` and a fresh recording (empty: no drift)."""
+    """Differences between the fixture at ``path`` and a fresh recording (empty: no drift).
+
+    Safety-Gymnasium's rollouts are not reproducible bit for bit across CPUs: the Point's turn
+    servo is numerically unstable at its time step and the Car's wheel contacts are decided by
+    rounding, so two machines with the same packages separate after 1 to 180 steps (measured on
+    the 2026-12-15 fixture against a recording on an AMD EPYC, 2026-12-20). Drift is therefore
+    judged on what rounding cannot change:
+
+    - the package versions recorded with the fixture (the only way the semantics can change);
+    - the metadata, the arrays' names and shapes, every start (robot position and heading, Button
+      goal and gremlin rotations) to 1e-9 and the first goal exactly;
+    - the reset observation to 1e-5 (the Car's accelerometer excepted, see above);
+    - while the two robots' positions agree to 1 mm: each step's reward to 1e-2 and the cost sum
+      on all but ``PREFIX_COST_FLIPS`` steps (a robot at a hazard's or button's edge);
+    - the seeded random controller's per-step mean reward and cost, per family, within three
+      standard errors (the target the safety-* families are held to).
+
+    Reward and cost sums of the closed-loop controllers are printed, not judged (chaotic).
+    """
     old = np.load(path)
     problems = []
-    if json.loads(str(old["__meta__"])) != json.loads(json.dumps(meta)):
+    old_meta = json.loads(str(old["__meta__"]))
+    recorded = old_meta.pop("versions", None)
+    if recorded is not None and recorded != meta.get("versions"):
+        problems.append(f"package versions differ: fixture {recorded}, here {meta.get('versions')}")
+    if old_meta != {k: v for k, v in json.loads(json.dumps(meta)).items() if k != "versions"}:
         problems.append("the metadata (tasks, cases) differ")
     names = set(old.files) - {"__meta__"}
     if names != set(arrays):
         problems.append(f"different arrays: {sorted(names ^ set(arrays))[:5]}")
-    for k in sorted(names & set(arrays)):
-        a, b = old[k], arrays[k]
-        if a.shape != b.shape or not np.allclose(a, b, rtol=1e-5, atol=1e-6):
-            problems.append(f"{k} drifted (shape {a.shape} vs {b.shape})")
+        return problems
+    for k in sorted(names):
+        if old[k].shape != arrays[k].shape and not k.endswith("/goals"):
+            problems.append(f"{k}: shape {old[k].shape} vs {arrays[k].shape}")
+    if problems:
+        return problems
+    pooled: dict[tuple[str, str], tuple[list, list]] = {}
+    for case in meta["cases"]:
+        p = "{family}/{task}/{controller}/{episode}".format(**case)
+        a = {k[len(p) + 1 :]: old[k] for k in names if k.startswith(p + "/")}
+        b = {k[len(p) + 1 :]: arrays[k] for k in names if k.startswith(p + "/")}
+        for k in ("start", "gremlin_rots"):
+            if not np.allclose(a[k], b[k], rtol=0, atol=1e-9):
+                problems.append(f"{p}/{k}: {a[k]} vs {b[k]}")
+        if a["goals"][:1].tolist() != b["goals"][:1].tolist():
+            problems.append(f"{p}: first goal {a['goals'][:1]} vs {b['goals'][:1]}")
+        cols = np.ones(a["obs"].shape[1], dtype=bool)
+        if "car" in case["family"]:
+            cols[CAR_ACCELEROMETER] = False
+        if not np.allclose(a["obs"][0][cols], b["obs"][0][cols], rtol=1e-5, atol=1e-5):
+            problems.append(f"{p}: reset observation differs")
+        gap = np.abs(a["xy"] - b["xy"]).max(axis=1)
+        n = int(np.argmax(gap > SEPARATED_M)) if (gap > SEPARATED_M).any() else gap.size
+        dr = np.abs(a["reward"][:n] - b["reward"][:n]).max(initial=0.0)
+        dc = int(np.count_nonzero(a["cost_sum"][:n] != b["cost_sum"][:n]))
+        if dr > PREFIX_REWARD_ATOL or dc > PREFIX_COST_FLIPS:
+            problems.append(
+                f"{p}: before the trajectories separate (step {n}) reward gap {dr:.2e}, "
+                f"cost differs on {dc} steps"
+            )
+        print(
+            f"  {p}: separate at step {n}; reward {a['reward'].sum():.3f} vs "
+            f"{b['reward'].sum():.3f}, cost {a['cost_sum'].sum():.0f} vs {b['cost_sum'].sum():.0f}"
+        )
+        if case["controller"] == "random":
+            for field in ("reward", "cost_sum"):
+                lists = pooled.setdefault((case["family"], field), ([], []))
+                lists[0].append(a[field])
+                lists[1].append(b[field])
+    for (family, field), (xs, ys) in sorted(pooled.items()):
+        x, y = np.concatenate(xs).astype(float), np.concatenate(ys).astype(float)
+        se = math.sqrt(x.var(ddof=1) / x.size + y.var(ddof=1) / y.size)
+        if abs(x.mean() - y.mean()) > 3.0 * se + 1e-12:
+            problems.append(
+                f"{family}: random controller's per-step mean {field} {x.mean():.3e} vs "
+                f"{y.mean():.3e} (3 SE = {3 * se:.1e})"
+            )
     return problems
 
 
@@ -185,8 +270,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--check", action="store_true", help="compare with the fixture; exit 1 on drift"
     )
+    ap.add_argument(
+        "--recording",
+        type=Path,
+        help="with --check: compare this earlier recording (a file written by this script) "
+        "instead of recording now",
+    )
     args = ap.parse_args(argv)
-    arrays, meta = record()
+    if args.recording is not None:
+        if not args.check:
+            ap.error("--recording goes with --check")
+        rec = np.load(args.recording)
+        meta = json.loads(str(rec["__meta__"]))
+        arrays = {k: rec[k] for k in rec.files if k != "__meta__"}
+    else:
+        arrays, meta = record()
     if args.check:
         problems = compare(args.out, arrays, meta)
         for p in problems:

@@ -45,10 +45,11 @@ KNOWN_MISSES = {
         "cost 43 / 45 vs 57"
     ),
 }
-RESET_CONTACT_AMBIGUOUS = {
-    ("safety-car-circle-hazard", "random", 1),
-    ("safety-car-circle-hazard", "random", 2),
-}
+CAR_ACCELEROMETER = slice(0, 3)
+"""The Car starts with its wheels exactly touching the floor (distance 0): whether the first forward
+pass counts a contact is decided by rounding, differently across MuJoCo versions *and CPUs*
+(Safety-Gymnasium 1.0.0 itself gave 4.3 m/s^2 on the CPU that recorded the fixture and 1e-17 on
+another; ``scripts/record_sg_reference.py``). The Car's reset accelerometer is not compared."""
 
 
 def _id(case):
@@ -142,15 +143,10 @@ def test_observations_have_the_same_dimension_and_content(case, replays):
     fam = make(case["family"])
     assert r["ours/obs"].shape == r["sg/obs"].shape
     assert r["sg/obs"].shape[1] == fam.obs_dim
-    key = (case["family"], case["controller"], case["episode"])
-    if key in RESET_CONTACT_AMBIGUOUS:
-        # The Car starts with its wheels exactly touching the floor (distance 0): whether that
-        # counts as a contact at the first forward pass is decided by rounding, differently in
-        # MuJoCo 2.3.3 and 4.0; only the accelerometer differs at the reset.
-        gap = np.abs(r["ours/obs"][0] - r["sg/obs"][0])
-        assert gap[3:].max() < 1e-4 and gap[:3].max() > 1.0
-        return
-    np.testing.assert_allclose(r["ours/obs"][0], r["sg/obs"][0], atol=1e-5, rtol=1e-5)
+    cols0 = np.ones(fam.obs_dim, dtype=bool)
+    if "car" in case["family"]:
+        cols0[CAR_ACCELEROMETER] = False
+    np.testing.assert_allclose(r["ours/obs"][0][cols0], r["sg/obs"][0][cols0], atol=1e-5, rtol=1e-5)
     # Along the trajectory, while the positions agree to 1 mm: the velocimeter, magnetometer and
     # lidars agree. The accelerometer and gyro are not compared there: Safety-Gymnasium's Point
     # turn servo is numerically unstable at its time step (kv·gear²·dt / I_zz ≈ 6.3 > 2), so the
