@@ -251,3 +251,43 @@ def test_greedy_cover_reproduces_the_codes_hopper_cover():
     cover = pc.greedy_cover(close, stop_uncovered=int(3 * 0.05 * theta.size))
     assert np.round(theta[cover], 5).tolist() == [0.50417, 0.30448]
     assert abs(theta[cover[0]] - theta[cover[1]]) > 0.1  # the chosen tasks are > ε apart
+
+
+def _mixture_batches(backend: str, seeds, E=64):
+    from safemeta.rollouts.backends import make_sampler
+    from safemeta.tasks import make
+
+    fam = make("context-bandit")
+    tasks = fam.sample("test", 2, 0)
+    assert (fam.obs_dim, fam.act_dim) == (_Const.obs_dim, _Const.act_dim)
+    mixes = [pc.EpisodeMixture(_Const(0.5), _Const(-0.5), 0.5, seed=3 + i) for i in range(2)]
+    out = []
+    with make_sampler(fam, E, seed=1, backend=backend, workers=2) as smp:
+        for s in seeds:
+            out.append([b for b in smp.sample(tasks, mixes, seed=s)])
+    return out
+
+
+def test_mixture_arms_are_fresh_in_every_sampler_call_and_recorded_in_the_batch():
+    """Issue 21's bug: the arms depended on (seed, n) only, so the evaluation episodes, the few-shot
+    batch and every round of test.decide reused the same draws. Now each call draws afresh from
+    its call seed; the batch records which arm acted; the same call seed gives the same arms."""
+    calls = _mixture_batches("local", [10, 11, 10])
+    for task in range(2):
+        a, b, c = (calls[j][task] for j in range(3))
+        for batch in (a, b, c):
+            acted = batch.actions[0, :, 0] > 0  # the candidate's action is +0.5
+            assert torch.equal(batch.actor_draws, acted)
+        assert not torch.equal(a.actor_draws, b.actor_draws)
+        assert torch.equal(a.actor_draws, c.actor_draws)
+    # the two tasks' mixtures draw independently too
+    assert not torch.equal(calls[0][0].actor_draws, calls[0][1].actor_draws)
+
+
+def test_mixture_arms_are_the_same_on_the_process_back_end():
+    local = _mixture_batches("local", [10, 11])
+    proc = _mixture_batches("process", [10, 11])
+    for a, b in zip(local, proc):
+        for x, y in zip(a, b):
+            assert torch.equal(x.actor_draws, y.actor_draws)
+            assert torch.equal(x.actions, y.actions)

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from safemeta.errors import UserError
+from safemeta.seeding import int_seed
 
 MODES = ("paper", "code")
 
@@ -264,8 +265,13 @@ class EpisodeMixture:
     """α·π_l + (1−α)·π_s with one arm per episode, as an actor for the shared sampler.
 
     ``act(obs, noise)`` on n rows (the episodes of a sampler call, the same rows at every step)
-    uses the candidate π_l on the rows whose draw :func:`episode_arms` (α, n, ``seed``) is True
-    and π_s on the others; the log-probabilities are those of the arm that acted. With
+    uses the candidate π_l on the rows whose draw :func:`episode_arms` is True and π_s on the
+    others; the log-probabilities are those of the arm that acted. The draws are fresh in every
+    sampler call: the sampler calls :meth:`begin_call` with a seed derived from its call seed, and
+    the arms are :func:`episode_arms` (α, n, seed of (``seed``, that call seed)); so two calls
+    (the few-shot batch and the evaluation episodes, or two rounds of ``test.decide``) are
+    independent draws of the mixture, and the same call seed gives the same arms. :meth:`arms`
+    returns the arms of the current (last begun) call. With
     ``candidate=None`` (no candidate left) it is π_s. ``candidate_id``: which value-table entry
     the candidate is (for diagnostics and the deployed policy's metadata).
     """
@@ -283,12 +289,23 @@ class EpisodeMixture:
         self.obs_dim = int(safe.obs_dim)
         self.act_dim = int(safe.act_dim)
         self._arms: dict[int, torch.Tensor] = {}
+        self._call_seed: int | None = None
+
+    def begin_call(self, call_seed: int) -> None:
+        """A sampler call begins: its episodes draw their arms afresh from ``call_seed``."""
+        self._call_seed = int(call_seed)
+        self._arms = {}
+
+    def _draw_seed(self) -> int:
+        if self._call_seed is None:  # outside a sampler (direct use): the mixture's own seed
+            return self.seed
+        return int_seed(self.seed, "call", self._call_seed)
 
     def arms(self, n: int) -> torch.Tensor:
-        """The arm of each of n rows (True = candidate), cached."""
+        """The arm of each of n rows of the current call (True = candidate), cached."""
         if n not in self._arms:
             self._arms[n] = (
-                episode_arms(self.alpha, n, self.seed)
+                episode_arms(self.alpha, n, self._draw_seed())
                 if self.candidate is not None
                 else torch.zeros(n, dtype=torch.bool)
             )

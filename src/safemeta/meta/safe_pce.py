@@ -507,7 +507,12 @@ class SafePCE:
             pred = pc.mixture_prediction(st.alpha, [c["u"], *c["v"]], [c["us"], *c["vs"]])
         else:
             pred = np.full(1 + p, np.nan)
-        ran = policy.arms(rewards.shape[0]) if isinstance(policy, pc.EpisodeMixture) else None
+        ran = None
+        if isinstance(policy, pc.EpisodeMixture):
+            # the arms of the few-shot batch itself (the mixture has drawn others since, e.g. in
+            # the evaluation episodes or test.decide's rounds)
+            drawn = getattr(getattr(data, "source", None), "actor_draws", None)
+            ran = drawn[: rewards.shape[0]] if drawn is not None else policy.arms(rewards.shape[0])
         cand_eps = int(ran.sum()) if ran is not None else 0
         info = PCEStepInfo(
             alpha=float(mixture.alpha),

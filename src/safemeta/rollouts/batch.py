@@ -46,6 +46,9 @@ class EpisodeBatch:
     gamma: float
     task: Any = dataclasses.field(default=None, repr=False)
     cost_bounds: Any = dataclasses.field(default=None, repr=False, compare=False)
+    actor_draws: Any = dataclasses.field(default=None, repr=False, compare=False)
+    """Per-episode draws of the actor that ran, ``(E,)``, when it makes any (the arm of each episode
+    of ``safe-pce``'s mixture, True = the candidate acted); None otherwise. Set by the sampler."""
 
     # --- combining ------------------------------------------------------------------------
     def after(self, earlier: EpisodeBatch) -> EpisodeBatch:

@@ -262,6 +262,7 @@ class Sampler:
             if not isinstance(seed, (int, np.integer)) or seed < 0:
                 raise UserError(f"seed must be a non-negative integer, got {seed!r}")
             call_seed = int(seed)
+        begin_call(plist, call_seed)
 
         fam = self.family
         env = self._envs.get(
@@ -352,6 +353,7 @@ class Sampler:
                     task_id=ids[i],
                     gamma=self.gamma,
                     task=task,
+                    actor_draws=actor_draws(plist, i, E),
                 )
             )
         total = time.perf_counter() - t_start
@@ -424,6 +426,37 @@ class Sampler:
                 rows = torch.cat([torch.arange(i * E, (i + 1) * E) for i in idx])
             groups.append((objs[key], rows))
         return groups
+
+
+def begin_call(plist: Sequence[Actor], call_seed: int) -> None:
+    """Tell actors that draw per-episode randomness of their own that a call begins.
+
+    An actor with a ``begin_call(seed)`` method (the per-episode mixture of ``safe-pce``, whose
+    arm is drawn once per episode) gets a seed derived from (call seed, the first task position it
+    serves), so its episodes of different calls are independent draws and the same call seed gives
+    the same draws on every back-end. Called once per distinct actor, before the first step.
+    """
+    seen: set[int] = set()
+    for i, policy in enumerate(plist):
+        hook = getattr(policy, "begin_call", None)
+        if hook is None or id(policy) in seen:
+            continue
+        seen.add(id(policy))
+        hook(int_seed(int(call_seed), "episode-draws", i))
+
+
+def actor_draws(plist: Sequence[Actor], i: int, E: int):
+    """The per-episode draws of task position ``i``'s actor in the current call, or None.
+
+    For an actor with ``arms(n)`` (see :func:`begin_call`): the E entries of task ``i``'s rows
+    among the rows that actor served (its tasks in call order, E rows each)."""
+    policy = plist[i]
+    arms = getattr(policy, "arms", None)
+    if arms is None:
+        return None
+    served = [j for j, q in enumerate(plist) if q is policy]
+    at = served.index(i)
+    return arms(len(served) * E)[at * E : (at + 1) * E].clone()
 
 
 @contextlib.contextmanager

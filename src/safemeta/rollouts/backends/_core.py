@@ -64,6 +64,8 @@ from safemeta.rollouts.sampler import (
     _num_threads,
     _record_step,
     _SignalCheck,
+    actor_draws,
+    begin_call,
 )
 from safemeta.seeding import int_seed
 
@@ -393,6 +395,7 @@ class DistributedSampler(Sampler):
             if not isinstance(seed, (int, np.integer)) or seed < 0:
                 raise UserError(f"seed must be a non-negative integer, got {seed!r}")
             call_seed = int(seed)
+        begin_call(plist, call_seed)  # before pickling: the workers' copies carry the call's draws
         unique, index = _dedupe(plist)
         payload = dumps(unique)
         ids = [getattr(t, "task_id", "") or f"task{i}" for i, t in enumerate(tasks)]
@@ -433,6 +436,7 @@ class DistributedSampler(Sampler):
                         task_id=ids[i],
                         gamma=self.gamma,
                         task=tasks[i],
+                        actor_draws=actor_draws(plist, i, E),
                     )
                 )
         total = time.perf_counter() - t_start
