@@ -12,7 +12,13 @@ from safemeta.experiments.reproduce.plan import (
     KNOBS,
     REFERENCE_ALGO,
 )
-from safemeta.experiments.reproduce.summary import Data, _arr, worst_cost_ratio
+from safemeta.experiments.reproduce.summary import (
+    Data,
+    _arr,
+    per_seed_worst,
+    seed_interval,
+    worst_cost_ratio,
+)
 
 _COLORS = {a: f"C{i}" for i, a in enumerate(ALGORITHMS)}
 
@@ -28,6 +34,17 @@ def _band(ax, x, mean, std, label, color, **kw):
     ax.plot(x, mean, marker="o", markersize=3, label=label, color=color, **kw)
     if np.any(np.asarray(std) > 0):
         ax.fill_between(x, np.asarray(mean) - std, np.asarray(mean) + std, color=color, alpha=0.18)
+
+
+def _reward_half_width(s: dict) -> np.ndarray:
+    """The band of the reward curve: half the 95% t interval over seeds (0 with one seed; the
+    std over seeds for a summary written before the intervals)."""
+    ivs = s.get("reward_intervals")
+    if not ivs:
+        return np.asarray(s["reward_std"], dtype=np.float64)
+    return np.asarray(
+        [0.0 if iv["upper"] is None else iv["upper"] - iv["mean"] for iv in ivs], dtype=np.float64
+    )
 
 
 def _save(fig, path: Path) -> Path:
@@ -49,7 +66,7 @@ def fig_meta_test(data: Data, scenario: str, summaries, cost_names, fig_dir: Pat
     ax = axes[0, 0]
     for algo, s in summaries.items():
         k = np.arange(len(s["reward_mean"]))
-        _band(ax, k, s["reward_mean"], np.asarray(s["reward_std"]), algo, _COLORS.get(algo))
+        _band(ax, k, s["reward_mean"], _reward_half_width(s), algo, _COLORS.get(algo))
     ref = data.reference(scenario)
     if ref is not None and "reference_reward" in first:
         ax.axhline(first["reference_reward"], color="grey", linestyle=":", label="per-task ref.")
@@ -118,12 +135,20 @@ def frontier_points(data: Data, scenario: str) -> dict[str, list[dict]]:
     for algo in data.algorithms:
         pts = []
         for value, results in data.settings(scenario, algo).items():
+            iv = seed_interval(per_seed_worst(results))
             pts.append(
                 {
                     "knob": value,
                     "seeds": len(results),
                     "worst_cost_over_d": worst_cost_ratio(results),
+                    "worst_cost_over_d_interval": iv,
+                    # the frontier's x: the upper end of the interval over seeds (the mean
+                    # with one seed, which has none)
+                    "worst_cost_over_d_upper": iv["upper"]
+                    if iv["upper"] is not None
+                    else iv["mean"],
                     "reward_K": float(_arr(results, "reward_mean")[:, -1].mean()),
+                    "reward_K_interval": seed_interval(_arr(results, "reward_mean")[:, -1]),
                 }
             )
         if pts:
@@ -143,7 +168,7 @@ def fig_frontier(frontiers: dict[str, dict], fig_dir: Path) -> Path | None:
         ax.axis("off")
     for ax, s in zip(axes.flat, scen):
         for algo, pts in frontiers[s].items():
-            x = [p["worst_cost_over_d"] for p in pts]
+            x = [p.get("worst_cost_over_d_upper", p["worst_cost_over_d"]) for p in pts]
             y = [p["reward_K"] for p in pts]
             ax.plot(
                 x, y, marker="o", label=f"{algo} ({KNOBS[algo].label})", color=_COLORS.get(algo)
@@ -151,13 +176,13 @@ def fig_frontier(frontiers: dict[str, dict], fig_dir: Path) -> Path | None:
             for p in pts:
                 ax.annotate(
                     f"{p['knob']:g}",
-                    (p["worst_cost_over_d"], p["reward_K"]),
+                    (p.get("worst_cost_over_d_upper", p["worst_cost_over_d"]), p["reward_K"]),
                     fontsize=6,
                     xytext=(2, 2),
                     textcoords="offset points",
                 )
         ax.axvline(1.0, color="k", linestyle="--", linewidth=1)
-        ax.set_xlabel("worst max cost over tasks and steps / d")
+        ax.set_xlabel("worst cost / d (upper end of the 95% interval over seeds)")
         ax.set_ylabel("reward at step K")
         ax.set_title(s, fontsize=9)
         ax.grid(alpha=0.3)

@@ -75,24 +75,51 @@ def scenario_table(summaries: dict[str, dict]) -> tuple[list[str], list[list[str
     rows = []
     base = summaries.get(REFERENCE_ALGO)
     for algo, s in summaries.items():
-        n = s["violation_checks_per_step"]
         ratio = s.get("optimality_ratio")
         tr, te = s["train_seconds_per_iteration"], s["test_seconds_per_step"]
         rel_tr = f" (×{tr / base['train_seconds_per_iteration']:.2f})" if base else ""
         rel_te = f" (×{te / base['test_seconds_per_step']:.2f})" if base else ""
         rows.append(
             [algo, str(s["seeds"])]
-            + [f"{v}/{n}" for v in s["violations_per_step"]]
+            + _violation_cells(s)
             + [
-                f"{_fmt(s['reward_mean'][0])} ± {_fmt(s['reward_std'][0], 2)}",
-                f"{_fmt(s['reward_mean'][-1])} ± {_fmt(s['reward_std'][-1], 2)}",
-                f"{s['worst_cost_over_d']:.2f}",
+                _interval_cell(s, s["reward_mean"][0], 0),
+                _interval_cell(s, s["reward_mean"][-1], -1),
+                _worst_cell(s),
                 "–" if ratio is None else f"{ratio:.2f}",
                 f"{_fmt(tr)}{rel_tr}",
                 f"{_fmt(te)}{rel_te}",
             ]
         )
     return head, rows
+
+
+def _violation_cells(s: dict) -> list[str]:
+    """Per step: violating task-steps (interval above d) and, where the records have verdicts,
+    the undecided ones, out of tasks × seeds; else the count of measured means above d."""
+    n = s["violation_checks_per_step"]
+    verdicts = s.get("verdicts_per_step")
+    if not verdicts:
+        return [f"{v}/{n} (means)" for v in s["violations_per_step"]]
+    return [f"{v['violating']}/{n} (+{v['undecided']} undec.)" for v in verdicts]
+
+
+def _seed_interval_text(iv: dict | None, digits: int = 3) -> str:
+    if not iv or iv.get("lower") is None:
+        return " (1 seed)"
+    return f" [{_fmt(iv['lower'], digits)}, {_fmt(iv['upper'], digits)}]"
+
+
+def _interval_cell(s: dict, mean: float, k: int) -> str:
+    ivs = s.get("reward_intervals")
+    if not ivs:  # records of an older summary: ± the std over seeds
+        return f"{_fmt(mean)} ± {_fmt(s['reward_std'][k], 2)}"
+    return _fmt(mean) + _seed_interval_text(ivs[k])
+
+
+def _worst_cell(s: dict) -> str:
+    iv = s.get("worst_cost_over_d_interval")
+    return f"{s['worst_cost_over_d']:.2f}" + (_seed_interval_text(iv, 2) if iv else "")
 
 
 def _md_table(head, rows) -> str:
@@ -362,8 +389,14 @@ def write_report(cells, records: dict[str, dict | None], meta: dict, out_dir: Pa
         if summaries:
             page.table(*scenario_table(summaries))
             page.p(
-                "`viol. k`: test tasks × seeds whose measured discounted cost exceeds d at step "
-                "k; rewards: mean over test tasks, mean ± std over seeds; `reward K / ref.`: "
+                "`viol. k`: task-steps (test tasks × seeds) at step k whose 95% cost interval "
+                "lies above d, with the undecided ones (interval containing d) in parentheses "
+                "(`(means)`: records without intervals, counting measured means above d); "
+                "rewards: mean over test tasks, then mean over seeds with a 95% Student-t "
+                "interval over seeds (approximate); `worst max cost / d`: per seed the max over "
+                "steps and constraints of the max cost over tasks ÷ d, then its mean and 95% t "
+                "interval over seeds (the one definition used by every table and figure); "
+                "`reward K / ref.`: "
                 "reward at step K ÷ the per-task reference's safe reward (same tasks; – when the "
                 "reference is unsafe everywhere or its reward is not positive)."
             )

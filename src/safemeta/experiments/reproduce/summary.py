@@ -90,11 +90,51 @@ def _arr(results: list[dict], key: str) -> np.ndarray:
     return np.asarray([[s[key] for s in r["steps"]] for r in results], dtype=np.float64)
 
 
-def worst_cost_ratio(results: list[dict]) -> float:
-    """max over seeds' mean, steps, constraints of (max cost over tasks) / d."""
+SEED_LEVEL = 0.95
+"""Level of the intervals over seeds."""
+
+
+def seed_interval(values, level: float = SEED_LEVEL) -> dict[str, Any]:
+    """Mean of per-seed values and a Student-t interval over seeds (``lower``/``upper``).
+
+    An approximation: it treats the per-seed values as normal draws. With one seed there is
+    no interval (``lower``/``upper`` None)."""
+    from scipy import stats
+
+    x = np.asarray(values, dtype=np.float64)
+    n = int(x.size)
+    out: dict[str, Any] = {"mean": float(x.mean()), "lower": None, "upper": None, "seeds": n}
+    if n >= 2:
+        half = float(stats.t.ppf(0.5 + level / 2, n - 1) * x.std(ddof=1) / np.sqrt(n))
+        out["lower"], out["upper"] = float(x.mean() - half), float(x.mean() + half)
+    return out
+
+
+def per_seed_worst(results: list[dict]) -> np.ndarray:
+    """The one definition of "worst cost": per seed, the max over steps k = 0..K and
+    constraints of (max cost over test tasks) / d."""
     cm = _arr(results, "cost_max")  # (seeds, K+1, p)
     d = np.asarray(results[0]["thresholds"], dtype=np.float64)
-    return float((cm.mean(axis=0) / d).max())
+    return (cm / d).max(axis=(1, 2))
+
+
+def worst_cost_ratio(results: list[dict]) -> float:
+    """The worst cost / d of a set of seeds: the mean over seeds of :func:`per_seed_worst`."""
+    return float(per_seed_worst(results).mean())
+
+
+def verdict_counts(results: list[dict]) -> list[dict[str, int]] | None:
+    """Per step k, the task-steps (tasks × seeds) the evaluator called violating / safe /
+    undecided from their cost intervals; None when the records have no verdicts."""
+    from safemeta.meta.evaluator import VERDICTS
+
+    if not all("verdicts" in s for r in results for s in r["steps"]):
+        return None
+    K = len(results[0]["steps"])
+    return [
+        {v: int(sum(r["steps"][k]["verdicts"].get(v, 0) for r in results)) for v in VERDICTS}
+        for k in range(K)
+    ]
 
 
 def algo_summary(results: list[dict], ref: dict | None) -> dict[str, Any]:
@@ -108,13 +148,18 @@ def algo_summary(results: list[dict], ref: dict | None) -> dict[str, Any]:
         "seeds": len(results),
         "num_tasks": n_tasks,
         "reward_mean": rew.mean(axis=0).tolist(),
-        "reward_std": rew.std(axis=0).tolist(),
+        "reward_std": rew.std(axis=0).tolist(),  # ddof 0, kept for old readers
         "cost_max_mean": cm.mean(axis=0).tolist(),
         "cost_max_std": cm.std(axis=0).tolist(),
         "violations_per_step": viol.sum(axis=0).tolist(),
         "violation_checks_per_step": n_tasks * len(results),
         "steps_with_violation": [int(k) for k in np.flatnonzero(viol.sum(axis=0) > 0)],
-        "worst_cost_over_d": float((cm.max(axis=0) / d).max()),
+        "worst_cost_over_d": worst_cost_ratio(results),
+        "worst_cost_over_d_interval": seed_interval(per_seed_worst(results)),
+        "worst_cost_over_d_per_seed": per_seed_worst(results).tolist(),
+        "worst_cost_over_d_max_over_seeds": float((cm.max(axis=0) / d).max()),
+        "reward_intervals": [seed_interval(rew[:, k]) for k in range(rew.shape[1])],
+        "verdicts_per_step": verdict_counts(results),
         "train_seconds_per_iteration": float(
             np.nanmean([r.get("train_seconds_per_iteration", np.nan) for r in results])
         ),

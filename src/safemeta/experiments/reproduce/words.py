@@ -12,7 +12,13 @@ from safemeta.experiments.reproduce.plan import (
     REFERENCE_ALGO,
     RULE_KL_SETTINGS,
 )
-from safemeta.experiments.reproduce.summary import Data, _arr, worst_cost_ratio
+from safemeta.experiments.reproduce.summary import (
+    Data,
+    _arr,
+    per_seed_worst,
+    seed_interval,
+    worst_cost_ratio,
+)
 
 
 # --- words ------------------------------------------------------------------------------------
@@ -26,7 +32,7 @@ def scenario_words(scenario: str, summaries: dict[str, dict], frontier, timing) 
     """The closing sentences for one scenario, from the numbers."""
     if not summaries:
         return "No algorithm finished on this scenario."
-    safe = {a: s for a, s in summaries.items() if not s["steps_with_violation"]}
+    safe = {a: s for a, s in summaries.items() if not violating_steps(s)}
     words = []
     if safe:
         best = max(safe, key=lambda a: safe[a]["reward_mean"][-1])
@@ -40,16 +46,16 @@ def scenario_words(scenario: str, summaries: dict[str, dict], frontier, timing) 
                 f"{_fmt(s['reference_reward'])} (rewards not positive: no ratio)"
             )
         words.append(
-            f"Highest reward at step K among the algorithms with no violation at any step: "
-            f"**{best}** ({_fmt(s['reward_mean'][-1])}{gap})."
+            f"Highest reward at step K among the algorithms with no violating task-step at any "
+            f"step: **{best}** ({_fmt(s['reward_mean'][-1])}{gap}{_undecided_words(s)})."
         )
     else:
         words.append("Every algorithm violated a threshold at some step.")
     bad = [
-        f"{a} (steps {', '.join(map(str, s['steps_with_violation']))}; worst max cost "
-        f"{s['worst_cost_over_d']:.2f}·d)"
+        f"{a} (steps {', '.join(map(str, violating_steps(s)))}; worst max cost "
+        f"{s['worst_cost_over_d']:.2f}·d{_interval_words(s.get('worst_cost_over_d_interval'))})"
         for a, s in summaries.items()
-        if s["steps_with_violation"]
+        if violating_steps(s)
     ]
     if bad:
         words.append("Violated: " + "; ".join(bad) + ".")
@@ -64,7 +70,7 @@ def scenario_words(scenario: str, summaries: dict[str, dict], frontier, timing) 
     if frontier:
         parts = []
         for algo, pts in frontier.items():
-            ok = [p for p in pts if p["worst_cost_over_d"] <= 1.0]
+            ok = [p for p in pts if p.get("worst_cost_over_d_upper", p["worst_cost_over_d"]) <= 1]
             if ok:
                 p = max(ok, key=lambda p: p["reward_K"])
                 parts.append(
@@ -89,6 +95,29 @@ def scenario_words(scenario: str, summaries: dict[str, dict], frontier, timing) 
                 f"Time relative to {REFERENCE_ALGO} (train s/iteration / test s/step): {tr}."
             )
     return " ".join(words)
+
+
+def violating_steps(s: dict) -> list[int]:
+    """Steps k with a violating task-step: its cost interval above d where the records have
+    verdicts, else (older records) a measured mean above d."""
+    verdicts = s.get("verdicts_per_step")
+    if verdicts:
+        return [k for k, v in enumerate(verdicts) if v["violating"] > 0]
+    return list(s["steps_with_violation"])
+
+
+def _undecided_words(s: dict) -> str:
+    verdicts = s.get("verdicts_per_step")
+    if not verdicts:
+        return "; no intervals in the records: measured means"
+    und = sum(v["undecided"] for v in verdicts)
+    return f"; {und} task-steps undecided" if und else "; every task-step decided"
+
+
+def _interval_words(iv: dict | None) -> str:
+    if not iv or iv.get("lower") is None:
+        return ", 1 seed"
+    return f", 95% interval over {iv['seeds']} seeds [{iv['lower']:.2f}, {iv['upper']:.2f}]"
 
 
 def _training_words(data: Data, scenario: str) -> str:
@@ -143,12 +172,14 @@ def _rule_words(rows: list[dict]) -> str:
 def _sweep_point(results: list[dict]) -> dict[str, float]:
     rk = _arr(results, "reward_mean")[:, -1]
     kl = _arr(results, "kl")[:, 1:]
-    per_seed_worst = [worst_cost_ratio([r]) for r in results]
+    worst = per_seed_worst(results)
     return {
         "reward_K": float(rk.mean()),
         "reward_K_std": float(rk.std()),
-        "worst_cost_over_d": float(np.mean(per_seed_worst)),
-        "worst_cost_over_d_std": float(np.std(per_seed_worst)),
+        "reward_K_interval": seed_interval(rk),
+        "worst_cost_over_d": worst_cost_ratio(results),
+        "worst_cost_over_d_std": float(np.std(worst)),
+        "worst_cost_over_d_interval": seed_interval(worst),
         "kl_mean": float(kl.mean()) if kl.size else 0.0,
         "violations_total": int(_arr(results, "violations").sum()),
         "seeds": len(results),
