@@ -236,6 +236,10 @@ def test_grid_resumes_after_interruption_reports_failures_and_skips_finished(
             assert all(c <= 10.0 for c in t["selected_costs"])
     summary = json.loads((out / "report" / "summary.json").read_text())
     algos = summary["scenarios"]["point-circle"]["algorithms"]
+    # every cell records where and under what load it ran; the raw records are in the report
+    assert all(r.get("commit") and r.get("load_average_start") for r in recs.values())
+    assert (out / "report" / "raw" / "cells.json.gz").is_file()
+    assert sum(summary["provenance"]["commits"].values()) == len(recs)
     # point-circle stands in for safety-point-circle: the other six are named as left out
     assert summary["scenarios_left_out"] == [
         s for s in plan.SCENARIOS if s != "safety-point-circle"

@@ -87,3 +87,30 @@ def test_records_without_verdicts_fall_back_to_means_and_say_so():
     head, rows = scenario_table({"maml": s})
     assert rows[0][3] == "1/2 (means)"
     assert rows[0][-6].endswith("(1 seed)")
+
+
+def test_raw_records_are_written_compressed_and_the_header_names_every_commit(tmp_path):
+    import gzip
+    import json
+
+    from safemeta.experiments.reproduce.provenance import (
+        cell_provenance,
+        provenance_words,
+        write_raw,
+    )
+
+    records = {
+        "a": {"commit": "abc", "load_average_start": [1.0, 1, 1], "load_average_end": [4.0, 1, 1]},
+        "b": {"commit": "def", "load_average_start": [1.5, 1, 1]},
+        "c": {"status": "ok"},  # an old record: no provenance
+        "d": None,  # not finished: not in the raw file
+    }
+    path = write_raw(records, tmp_path)
+    back = json.loads(gzip.decompress(path.read_bytes()))
+    assert sorted(back) == ["a", "b", "c"] and back["a"]["commit"] == "abc"
+    prov = cell_provenance(records)
+    assert prov["commits"] == {"abc": 1, "def": 1, "not recorded": 1}
+    assert prov["load_average_1min"] == [1.0, 4.0]
+    words = provenance_words(prov, path.relative_to(tmp_path))
+    assert "3 commit(s)" in words and "not comparable" in words and "raw/cells.json.gz" in words
+    assert "not comparable" in provenance_words(cell_provenance({"c": {}}), path)

@@ -36,6 +36,11 @@ from safemeta.experiments.reproduce.plan import (
     SCENARIOS,
     paper_scenario,
 )
+from safemeta.experiments.reproduce.provenance import (
+    cell_provenance,
+    provenance_words,
+    write_raw,
+)
 from safemeta.experiments.reproduce.summary import (  # noqa: F401 - the former names
     PAPER,
     Data,
@@ -48,6 +53,7 @@ from safemeta.experiments.reproduce.words import (  # noqa: F401 - the former na
     _fmt,
     _frontier_sentence,
     _frontier_words,
+    _interval_cell,
     _lambda_rows,
     _rule_rows,
     _rule_words,
@@ -55,6 +61,8 @@ from safemeta.experiments.reproduce.words import (  # noqa: F401 - the former na
     _sweep_words,
     _timing_words,
     _training_words,
+    _violation_cells,
+    _worst_cell,
     scenario_words,
 )
 
@@ -92,34 +100,6 @@ def scenario_table(summaries: dict[str, dict]) -> tuple[list[str], list[list[str
             ]
         )
     return head, rows
-
-
-def _violation_cells(s: dict) -> list[str]:
-    """Per step: violating task-steps (interval above d) and, where the records have verdicts,
-    the undecided ones, out of tasks × seeds; else the count of measured means above d."""
-    n = s["violation_checks_per_step"]
-    verdicts = s.get("verdicts_per_step")
-    if not verdicts:
-        return [f"{v}/{n} (means)" for v in s["violations_per_step"]]
-    return [f"{v['violating']}/{n} (+{v['undecided']} undec.)" for v in verdicts]
-
-
-def _seed_interval_text(iv: dict | None, digits: int = 3) -> str:
-    if not iv or iv.get("lower") is None:
-        return " (1 seed)"
-    return f" [{_fmt(iv['lower'], digits)}, {_fmt(iv['upper'], digits)}]"
-
-
-def _interval_cell(s: dict, mean: float, k: int) -> str:
-    ivs = s.get("reward_intervals")
-    if not ivs:  # records of an older summary: ± the std over seeds
-        return f"{_fmt(mean)} ± {_fmt(s['reward_std'][k], 2)}"
-    return _fmt(mean) + _seed_interval_text(ivs[k])
-
-
-def _worst_cell(s: dict) -> str:
-    iv = s.get("worst_cost_over_d_interval")
-    return f"{s['worst_cost_over_d']:.2f}" + (_seed_interval_text(iv, 2) if iv else "")
 
 
 def _md_table(head, rows) -> str:
@@ -294,6 +274,9 @@ def write_report(cells, records: dict[str, dict | None], meta: dict, out_dir: Pa
         log(f"(no figures: {exc})")
         plots = False
     summary: dict[str, Any] = {"meta": meta, "scenarios": {}, "cells": {}}
+    raw = write_raw(records, out_dir)
+    provenance = cell_provenance(records)
+    summary["provenance"] = provenance
     page = Page()
     page.h(1, "safemeta reproduce: the paper's experiments, redone")
     page.p(
@@ -304,6 +287,7 @@ def write_report(cells, records: dict[str, dict | None], meta: dict, out_dir: Pa
         f"{meta['compute_seconds_all_cells'] / 3600:.2f} h (this invocation's wall time "
         f"{meta['wall_seconds_this_invocation'] / 3600:.2f} h)."
     )
+    page.p(provenance_words(provenance, raw.relative_to(out_dir)))
     if meta["budget"] != "paper":
         page.p(
             "This is NOT the paper's budget (see the tutorial for `--budget paper` and its cost): "

@@ -18,6 +18,7 @@ rebuilt from the records at the end of every invocation, listing every cell that
 from __future__ import annotations
 
 import json
+import os
 import platform
 import subprocess
 import sys
@@ -104,6 +105,14 @@ def estimate_table(cells: list[Cell], budget, out: Path | None) -> tuple[str, di
             + ", ".join(sorted(unknown))
         )
     return "\n".join(lines), {"total_seconds": total, "todo_seconds": todo, "per_kind": rows}
+
+
+def _load_average() -> list[float] | None:
+    """The 1, 5 and 15-minute load averages of this machine (None where the OS has none)."""
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except (AttributeError, OSError):
+        return None
 
 
 def _commit() -> str:
@@ -231,11 +240,17 @@ def reproduce(
                 "spec_hash": cell.spec_hash,
                 "estimated_seconds": est.cell_seconds(cell, b)[0],
                 "budget": b.name,
+                # where and under what load the cell ran (its timings are comparable only with
+                # cells of the same commit, machine and load)
+                "commit": _commit(),
+                "started_utc": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+                "load_average_start": _load_average(),
             }
 
         def finish(cell: Cell, record: dict[str, Any]) -> None:
             """Write a finished cell's record (atomically) and log the progress."""
             nonlocal actual, predicted, remaining
+            record["load_average_end"] = _load_average()
             atomic_write_json(cell_path(out, cell), record)
             statuses[cell.id] = record["status"]
             guess = record["estimated_seconds"]

@@ -28,6 +28,34 @@ def _fmt(x, nd=3) -> str:
     return f"{x:.{nd}g}" if abs(x) < 1e4 else f"{x:.3e}"
 
 
+def _violation_cells(s: dict) -> list[str]:
+    """Per step: violating task-steps (interval above d) and, where the records have verdicts,
+    the undecided ones, out of tasks × seeds; else the count of measured means above d."""
+    n = s["violation_checks_per_step"]
+    verdicts = s.get("verdicts_per_step")
+    if not verdicts:
+        return [f"{v}/{n} (means)" for v in s["violations_per_step"]]
+    return [f"{v['violating']}/{n} (+{v['undecided']} undec.)" for v in verdicts]
+
+
+def _seed_interval_text(iv: dict | None, digits: int = 3) -> str:
+    if not iv or iv.get("lower") is None:
+        return " (1 seed)"
+    return f" [{_fmt(iv['lower'], digits)}, {_fmt(iv['upper'], digits)}]"
+
+
+def _interval_cell(s: dict, mean: float, k: int) -> str:
+    ivs = s.get("reward_intervals")
+    if not ivs:  # records of an older summary: ± the std over seeds
+        return f"{_fmt(mean)} ± {_fmt(s['reward_std'][k], 2)}"
+    return _fmt(mean) + _seed_interval_text(ivs[k])
+
+
+def _worst_cell(s: dict) -> str:
+    iv = s.get("worst_cost_over_d_interval")
+    return f"{s['worst_cost_over_d']:.2f}" + (_seed_interval_text(iv, 2) if iv else "")
+
+
 def scenario_words(scenario: str, summaries: dict[str, dict], frontier, timing) -> str:
     """The closing sentences for one scenario, from the numbers."""
     if not summaries:
