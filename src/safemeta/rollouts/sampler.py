@@ -307,22 +307,7 @@ class Sampler:
             for t in range(T):
                 mask_np[t] = alive
                 t0 = time.perf_counter()
-                obs_t, noise_t, act_t, logp_t = obs_buf[t], noise[t], act_buf[t], logp_buf[t]
-                if stacked is not None:
-                    a, lp = stacked.act(obs_t.view(K, E, obs_dim), noise_t.view(K, E, act_dim))
-                    act_t.copy_(a.reshape(N, act_dim))
-                    logp_t.copy_(lp.reshape(N))
-                for policy, rows in groups:
-                    if isinstance(rows, slice):
-                        a, lp = policy.act(obs_t[rows], noise_t[rows])
-                        act_t[rows] = a
-                        logp_t[rows] = lp
-                    else:
-                        a, lp = policy.act(
-                            obs_t.index_select(0, rows), noise_t.index_select(0, rows)
-                        )
-                        act_t.index_copy_(0, rows, a)
-                        logp_t.index_copy_(0, rows, lp)
+                forward(stacked, groups, obs_buf[t], noise[t], act_buf[t], logp_buf[t], K, E)
                 t1 = time.perf_counter()
                 # a copy: an environment that clips in place must not change the stored actions
                 obs, rew, cost, term, trunc, _ = env.step(act_np[t].copy())
@@ -426,6 +411,26 @@ class Sampler:
                 rows = torch.cat([torch.arange(i * E, (i + 1) * E) for i in idx])
             groups.append((objs[key], rows))
         return groups
+
+
+def forward(stacked, groups, obs_t, noise_t, act_t, logp_t, K: int, E: int) -> None:
+    """One step's policy forward on full-size ``(K·E, ...)`` rows, as the local sampler does:
+    one stacked actor, or one forward per policy group (see :meth:`Sampler._groups`)."""
+    N, obs_dim = obs_t.shape
+    act_dim = act_t.shape[1]
+    if stacked is not None:
+        out_a, out_lp = stacked.act(obs_t.view(K, E, obs_dim), noise_t.view(K, E, act_dim))
+        act_t.copy_(out_a.reshape(N, act_dim))
+        logp_t.copy_(out_lp.reshape(N))
+    for policy, rows in groups:
+        if isinstance(rows, slice):
+            out_a, out_lp = policy.act(obs_t[rows], noise_t[rows])
+            act_t[rows] = out_a
+            logp_t[rows] = out_lp
+        else:
+            out_a, out_lp = policy.act(obs_t.index_select(0, rows), noise_t.index_select(0, rows))
+            act_t.index_copy_(0, rows, out_a)
+            logp_t.index_copy_(0, rows, out_lp)
 
 
 def begin_call(plist: Sequence[Actor], call_seed: int) -> None:

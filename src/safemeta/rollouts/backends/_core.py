@@ -66,6 +66,7 @@ from safemeta.rollouts.sampler import (
     _SignalCheck,
     actor_draws,
     begin_call,
+    forward,
 )
 from safemeta.seeding import int_seed
 
@@ -254,26 +255,6 @@ class RolloutWorker:
             "worker_seconds": time.perf_counter() - t_start,
             "pid": self.pid,
         }
-
-
-def forward(stacked, groups, obs_t, noise_t, act_t, logp_t, K: int, E: int) -> None:
-    """One step's policy forward on full-size ``(K·E, ...)`` rows, as the local sampler does:
-    one stacked actor, or one forward per policy group (see :meth:`Sampler._groups`)."""
-    N, obs_dim = obs_t.shape
-    act_dim = act_t.shape[1]
-    if stacked is not None:
-        out_a, out_lp = stacked.act(obs_t.view(K, E, obs_dim), noise_t.view(K, E, act_dim))
-        act_t.copy_(out_a.reshape(N, act_dim))
-        logp_t.copy_(out_lp.reshape(N))
-    for policy, rows in groups:
-        if isinstance(rows, slice):
-            out_a, out_lp = policy.act(obs_t[rows], noise_t[rows])
-            act_t[rows] = out_a
-            logp_t[rows] = out_lp
-        else:
-            out_a, out_lp = policy.act(obs_t.index_select(0, rows), noise_t.index_select(0, rows))
-            act_t.index_copy_(0, rows, out_a)
-            logp_t.index_copy_(0, rows, out_lp)
 
 
 class _PartCheck(_SignalCheck):
