@@ -122,3 +122,145 @@ def test_clip_to_range_clips_each_constraint_to_its_own_interval():
     np.testing.assert_array_equal(out, [[0.0, 2.0], [0.5, -2.0], [1.0, 1.0]])
     assert out.dtype == np.float64
     np.testing.assert_array_equal(cert.clip_to_range([3, -3], [[0, 1], [0, 1]]), [1.0, 0.0])
+
+
+# --- the betting bound: shapes, validation, affine equivariance -------------------------------
+def _draws(n=40, p=2, seed=0):
+    return np.random.default_rng(seed).beta(2.0, 5.0, size=(n, p))
+
+
+def test_betting_upper_is_affine_equivariant_in_its_range():
+    z = _draws()
+    base = cert.betting_upper(z, 0.05, (0.0, 1.0))
+    for lo, s in ((0.0, 0.5), (-2.0, 0.25), (3.0, 7.0)):  # widths below and above 1
+        out = cert.betting_upper(lo + s * z, 0.05, (lo, lo + s))
+        np.testing.assert_allclose(out, lo + s * base, rtol=1e-9, atol=1e-9)
+    assert np.all(base >= z.mean(0))
+
+
+def test_betting_upper_shapes_one_pair_for_all_columns_and_one_dimensional_input():
+    z = _draws()
+    both = cert.betting_upper(z, 0.05, [[0.0, 1.0], [0.0, 1.0]])
+    np.testing.assert_array_equal(cert.betting_upper(z, 0.05, (0.0, 1.0)), both)
+    one = cert.betting_upper(z[:, 1], 0.05, (0.0, 1.0))
+    assert np.ndim(one) == 0 and float(one) == pytest.approx(float(both[1]), rel=1e-12)
+    inf1 = cert.betting_upper(z[:, 0], 0.0, (0.0, 1.0))
+    assert np.ndim(inf1) == 0 and np.isinf(inf1)
+    inf2 = cert.betting_upper(z, 0.0, (0.0, 1.0))
+    assert inf2.shape == (2,) and np.all(np.isinf(inf2))
+    flat = cert.betting_upper(np.full((5, 1), 2.0), 0.05, (2.0, 2.0))  # a degenerate range
+    np.testing.assert_array_equal(flat, [2.0])
+
+
+def test_betting_upper_refuses_bad_ranges_empty_samples_and_bets_outside_zero_one():
+    z = _draws()
+    with pytest.raises(ValueError, match="value_range must be"):
+        cert.betting_upper(z, 0.05, [[0.0, 1.0]] * 3)
+    with pytest.raises(ValueError, match="at least 1 value"):
+        cert.betting_upper(np.zeros((0, 2)), 0.05, (0.0, 1.0))
+    for bet in (0.0, 1.0, 1.5):
+        with pytest.raises(ValueError, match=r"max_bet must be in \(0, 1\)"):
+            cert.betting_upper(z, 0.05, (0.0, 1.0), max_bet=bet)
+
+
+# --- mean_upper / mean_lower --------------------------------------------------------------
+@pytest.mark.parametrize("bound", ["bernstein", "betting"])
+def test_mean_upper_repeats_one_pair_and_handles_one_dimensional_values(bound):
+    x = 4.0 * _draws(seed=1)
+    both = cert.mean_upper(x, 0.05, bound, [[0.0, 4.0], [0.0, 4.0]])
+    np.testing.assert_array_equal(cert.mean_upper(x, 0.05, bound, (0.0, 4.0)), both)
+    one = cert.mean_upper(x[:, 0], 0.05, bound, (0.0, 4.0))
+    assert np.ndim(one) == 0 and float(one) == pytest.approx(float(both[0]), rel=1e-12)
+    assert np.all(both <= 4.0) and np.all(both >= x.mean(0))
+
+
+@pytest.mark.parametrize("bound", ["bernstein", "betting"])
+def test_mean_lower_is_the_upper_bound_of_the_negated_values_and_range(bound):
+    x = 4.0 * _draws(seed=2)  # in [0, 4]; an asymmetric range on purpose
+    low = cert.mean_lower(x, 0.05, bound, [[0.0, 4.0], [0.0, 4.0]])
+    up_neg = cert.mean_upper(-x, 0.05, bound, [[-4.0, 0.0], [-4.0, 0.0]])
+    np.testing.assert_allclose(low, -up_neg, rtol=1e-12)
+    assert np.all(low <= x.mean(0)) and np.all(low >= 0.0)
+
+
+# --- flat option pairs ------------------------------------------------------------------------
+def test_flat_pairs_accepts_equal_ends_and_checks_every_pair():
+    from safemeta.errors import UserError
+
+    np.testing.assert_array_equal(cert.flat_pairs([1.0, 1.0], 1, "k"), [[1.0, 1.0]])
+    np.testing.assert_array_equal(cert.flat_pairs([0, 1, 2, 3], 2, "k"), [[0, 1], [2, 3]])
+    for bad in ([0.0, 1.0, 2.0, 1.0], [2.0, 1.0, 0.0, 1.0], [0.0, 1.0, 0.0], [0.0, np.inf, 0, 1]):
+        with pytest.raises(UserError, match="k must be 4 finite numbers"):
+            cert.flat_pairs(bad, 2, "k")
+
+
+# --- the safety test at its boundaries --------------------------------------------------------
+def test_safety_test_passes_a_change_exactly_equal_to_the_allowance():
+    terms = np.full((6, 1), 0.5)  # zero spread: the t bound is the mean itself
+    out = cert.safety_test(terms, np.array([0.5]), np.array([1.0]), 0.05)
+    assert out.passed and out.change_bound[0] == 0.5 and out.allowed[0] == 0.5
+    assert not cert.safety_test(terms + 1e-9, np.array([0.5]), np.array([1.0]), 0.05).passed
+
+
+def test_safety_test_with_a_range_passes_constraints_that_no_policy_can_violate_and_clips():
+    terms = np.array([[5.0, 0.0], [6.0, 0.0], [7.0, 0.0]])
+    # constraint 0: its episode cost can never exceed 1.0 = ℓ_0, so any change passes
+    out = cert.safety_test(
+        terms, np.array([0.2, 0.1]), np.array([1.0, 1.0]), 0.05, value_range=[[0, 1], [0, 3]]
+    )
+    assert out.passed
+    np.testing.assert_allclose(out.cost_bound, [1.0, 0.1])  # 0.2 + ~7.x clipped to 1.0
+    tight = cert.safety_test(
+        terms, np.array([0.2, 0.1]), np.array([0.999, 1.0]), 0.05, value_range=[[0, 1], [0, 3]]
+    )
+    assert not tight.passed
+    neg = cert.safety_test(
+        np.full((4, 1), -2.0), np.array([0.5]), np.array([1.0]), 0.05, value_range=[0.0, 3.0]
+    )
+    np.testing.assert_allclose(neg.cost_bound, [0.0])  # a negative cost bound moved up to 0
+
+
+# --- the importance variables' ranges ---------------------------------------------------------
+def _episodes(T=5, n=30, p=2, seed=3, lo=-1.0, hi=3.0):
+    rng = np.random.default_rng(seed)
+    lr = rng.normal(0.0, 0.4, size=(T, n))
+    costs = rng.uniform(lo, hi, size=(T, n, p))
+    mask = np.ones((T, n))
+    mask[3:, :10] = 0.0  # some episodes end early
+    return lr, costs, mask
+
+
+@pytest.mark.parametrize("rho_max", [2.0, 3.0])
+@pytest.mark.parametrize("bounds", [(-1.0, 3.0), (0.5, 3.0), (-2.0, -0.5)])
+def test_importance_ranges_are_the_documented_ones_and_hold_every_value(rho_max, bounds):
+    lo_b, hi_b = bounds
+    lr, costs, mask = _episodes(lo=lo_b, hi=hi_b)
+    g = 0.9
+    h = sum(g**t for t in range(5))
+    cbar, cmin = max(hi_b, 0.0), min(lo_b, 0.0)
+    x, rx = cert.importance_cost_terms(lr, costs, mask, g, bounds, rho_max)
+    np.testing.assert_allclose(rx, [[h * (cbar - rho_max * (cbar - cmin)), h * cbar]] * 2)
+    assert np.all(x >= rx[:, 0] - 1e-9) and np.all(x <= rx[:, 1] + 1e-9)
+    dterms, rd = cert.importance_change_terms(lr, costs, mask, g, bounds, rho_max)
+    span = cbar - cmin
+    np.testing.assert_allclose(rd, [[-h * (rho_max - 1.0) * span, h * span]] * 2)
+    assert np.all(dterms >= rd[:, 0] - 1e-9) and np.all(dterms <= rd[:, 1] + 1e-9)
+    # one pair for both costs is the same as a pair per cost
+    d2, _ = cert.importance_change_terms(lr, costs, mask, g, [bounds, bounds], rho_max)
+    np.testing.assert_array_equal(dterms, d2)
+
+
+def test_importance_step_bounds_are_checked_and_may_be_degenerate():
+    lr, costs, mask = _episodes()
+    with pytest.raises(ValueError, match="step_bounds must be 2 finite pairs"):
+        cert.importance_change_terms(lr, costs, mask, 0.9, [[0, 1], [0, 1], [0, 1]], 2.0)
+    with pytest.raises(ValueError, match="step_bounds must be 2 finite pairs"):
+        cert.importance_change_terms(lr, costs, mask, 0.9, [[0, 1], [2, 1]], 2.0)
+    const = np.full_like(costs, 1.0)
+    full = np.ones_like(mask)
+    d, r = cert.importance_change_terms(lr, const, full, 0.9, [[1.0, 1.0], [1.0, 1.0]], 2.0)
+    # a constant cost at its upper bound over the whole horizon: no change whatever the ratios
+    np.testing.assert_allclose(d, 0.0, atol=1e-12)
+    # an early end is charged at the upper bound for the π_θ-trajectories that live longer
+    d_end, _ = cert.importance_change_terms(lr, const, mask, 0.9, [[1.0, 1.0], [1.0, 1.0]], 2.0)
+    assert np.any(np.abs(d_end[:10]) > 1e-3) and np.allclose(d_end[10:], 0.0, atol=1e-12)
