@@ -50,6 +50,11 @@ class AdaptationBatch:
             critic it was estimated with (a name, or an unfitted copy of the given instance):
             together they let :func:`held_out_td_errors` refit the critic on a subset of the
             episodes (None when built by hand).
+        critic: the critic fitted by :func:`estimate` on all E episodes, when it was fresh
+            (``critic`` given by name) and so belongs to this batch alone; None otherwise (a
+            critic instance the caller may refit later, or a hand-built batch). A later step
+            whose critic must be fitted on exactly these episodes (the high-confidence
+            certificate's, with ``fit_on_previous_batch``) uses it instead of fitting again.
     """
 
     obs: torch.Tensor
@@ -69,6 +74,7 @@ class AdaptationBatch:
     td_errors: torch.Tensor | None = None
     source: EpisodeBatch | None = dataclasses.field(default=None, repr=False)
     critic_spec: str | Critic | None = dataclasses.field(default=None, repr=False)
+    critic: Critic | None = dataclasses.field(default=None, repr=False)
 
     @property
     def num_samples(self) -> int:
@@ -176,6 +182,7 @@ def estimate(
         td_errors=batch.flat(td),
         source=batch,
         critic_spec=spec,
+        critic=model if isinstance(critic, str) else None,
     )
 
 

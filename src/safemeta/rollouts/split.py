@@ -20,7 +20,7 @@ import torch
 from safemeta.errors import UserError
 from safemeta.rollouts.batch import EpisodeBatch
 from safemeta.rollouts.estimate import AdaptationBatch, estimate, held_out_td_errors
-from safemeta.rollouts.gae import discounted_returns
+from safemeta.rollouts.gae import discounted_returns, gae
 
 
 def episode_ids(data: AdaptationBatch) -> np.ndarray:
@@ -125,6 +125,71 @@ def joined_batch(earlier: EpisodeBatch, data: AdaptationBatch) -> AdaptationBatc
     )
 
 
+def reusable_critic(earlier: AdaptationBatch | None, data: AdaptationBatch):
+    """The critic :func:`estimate` fitted on all of ``earlier``'s episodes, if it is the critic
+    :func:`held_out_td_errors` would fit on them for a batch joined with ``data``: a fresh
+    critic of the same name, the same γ, horizon and number of costs; else None."""
+    if earlier is None or data.source is None or earlier.source is None:
+        return None
+    spec = data.critic_spec
+    if earlier.critic is None or not isinstance(spec, str) or earlier.critic_spec != spec:
+        return None
+    if earlier.td_errors is None or earlier.episode_index is None or data.episode_index is None:
+        return None
+    if float(earlier.gamma) != float(data.gamma):
+        return None
+    a, b = earlier.source, data.source
+    if a.horizon != b.horizon or a.num_costs != b.num_costs:
+        return None
+    return earlier.critic
+
+
+def joined_estimated(earlier: AdaptationBatch, data: AdaptationBatch) -> AdaptationBatch:
+    """``earlier``'s episodes followed by ``data``'s, with the TD residuals of the critic
+    fitted on ``earlier``'s episodes (:func:`reusable_critic`), from the two estimated batches.
+
+    The same batch as :func:`joined_batch` followed by :func:`held_out_td_errors` with
+    ``fit_episodes = earlier.num_episodes``, without fitting a critic again (``earlier``'s
+    own critic is that fit) or estimating ``earlier``'s episodes again (their TD residuals
+    and returns are ``earlier``'s); only ``data``'s TD residuals under that critic are
+    computed. Samples in the joined batch's order (by time, then episode).
+    """
+    critic = reusable_critic(earlier, data)
+    if critic is None:
+        raise ValueError("joined_estimated needs reusable_critic(earlier, data)")
+    gamma = float(data.gamma)
+    b = data.source
+    signals = torch.cat([b.rewards[:, :, None], b.costs], dim=2).to(torch.float64)
+    td_b, _ = gae(signals, critic.predict(b.obs), b.mask, gamma, 0.0)
+    n_a = earlier.num_episodes
+    t = torch.cat([earlier.time_steps, data.time_steps])
+    order = torch.argsort(t, stable=True)  # by time, then episode (earlier's first)
+
+    def cat(x, y):
+        return torch.cat([x, y]).index_select(0, order)
+
+    n = data.num_samples + earlier.num_samples
+    spec = data.critic_spec
+    return AdaptationBatch(
+        obs=cat(earlier.obs, data.obs),
+        actions=cat(earlier.actions, data.actions),
+        log_probs=cat(earlier.log_probs, data.log_probs),
+        advantages=torch.zeros(n, dtype=data.advantages.dtype),
+        cost_advantages=torch.zeros((n, data.num_costs), dtype=data.cost_advantages.dtype),
+        time_steps=t.index_select(0, order),
+        episode_rewards=torch.cat([earlier.episode_rewards, data.episode_rewards]),
+        episode_costs=torch.cat([earlier.episode_costs, data.episode_costs]),
+        gamma=gamma,
+        lam=float("nan"),
+        task_index=data.task_index,
+        task_id=data.task_id,
+        episode_index=cat(earlier.episode_index, data.episode_index + n_a),
+        td_errors=cat(earlier.td_errors.to(torch.float64), b.flat(td_b)),
+        source=b.after(earlier.source),
+        critic_spec=spec,
+    )
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class CertificateSplit:
     """What the high-confidence certificate works on (see :func:`certificate_split`).
@@ -156,6 +221,7 @@ def certificate_split(
     lam: float,
     earlier: EpisodeBatch | None = None,
     extra: tuple[EpisodeBatch, ...] = (),
+    earlier_data: AdaptationBatch | None = None,
 ) -> CertificateSplit | None:
     """The fitting and held-out episodes of one certified step, from estimated batches.
 
@@ -166,10 +232,22 @@ def certificate_split(
     ``extra`` batches (earlier batches of the task, independent of this one). Both use
     GAE(``lam``) advantages from that critic's TD residuals (the batch's own advantages when it
     has no source, e.g. built by hand). None when fewer than 3 episodes leave nothing to test.
+
+    ``earlier_data``: ``earlier`` as the shared estimator returned it (its
+    :class:`AdaptationBatch`, ``earlier_data.source is earlier``); when its critic is the one
+    the step needs (:func:`reusable_critic`) the joined batch is built from the two estimated
+    batches (:func:`joined_estimated`: no critic fitted, nothing estimated again), the same
+    numbers as fitting the critic on ``earlier``'s episodes.
     """
     E = data.num_episodes
+    held_out = None
     if earlier is not None and E >= 2:
-        data = joined_batch(earlier, data)
+        reuse = earlier_data is not None and earlier_data.source is earlier
+        if reuse and reusable_critic(earlier_data, data) is not None:
+            data = joined_estimated(earlier_data, data)
+            held_out = data.td_errors
+        else:
+            data = joined_batch(earlier, data)
         n_fit, extra = earlier.num_episodes, ()
         E = data.num_episodes
     else:
@@ -177,9 +255,10 @@ def certificate_split(
         n_fit = min(max(1, int(np.floor(split * E))), E - 2)
         if E < 3 or n_fit < 1:
             return None
-    held_out = held_out_td_errors(data, n_fit, extra)
-    if held_out is not None:
-        data = dataclasses.replace(data, td_errors=held_out, lam=float("nan"))
+    if held_out is None:
+        held_out = held_out_td_errors(data, n_fit, extra)
+    if held_out is not None:  # (the estimator's critic saw the held-out episodes: dropped)
+        data = dataclasses.replace(data, td_errors=held_out, lam=float("nan"), critic=None)
     data = with_gae_lambda(data, lam)
     ids = episode_ids(data)
     if held_out is None:

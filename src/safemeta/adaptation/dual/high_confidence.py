@@ -272,6 +272,7 @@ def high_confidence_gen(
     critic_batches: tuple = (),
     clock=time.perf_counter,
     earlier=None,
+    earlier_data=None,
 ):
     """One ``dual`` step with the high-confidence certificate (``docs/concepts.md``), as a
     step generator (``safemeta.adaptation.batched``: the natural candidate's Fisher solve is
@@ -282,7 +283,9 @@ def high_confidence_gen(
     2. Split the E episodes: the first ⌊split·E⌋ choose the candidate, the rest (≥ 2) test it;
        both use GAE(``certificate_lambda``) advantages (:func:`with_gae_lambda`). With
        ``earlier`` (the previous step's batch, see ``fit_on_previous_batch``) the candidate is
-       chosen on all of ``earlier``'s episodes and tested on all E of this batch.
+       chosen on all of ``earlier``'s episodes and tested on all E of this batch
+       (``earlier_data``: ``earlier`` as estimated at the previous step, whose critic is then
+       the step's: :func:`~safemeta.rollouts.split.certificate_split`).
     3. UCB_J = mean_upper(episode costs of all E episodes, a_J, ``bound``) and the allowed change
        A_i = max(0, ℓ_i − UCB_J,i).
     4. Candidate selection on the fitting episodes only (by default :func:`natural_candidate`;
@@ -315,6 +318,7 @@ def high_confidence_gen(
     a_cost = alpha * hc.cost_bound_share / p
     a_change = alpha * (1.0 - hc.cost_bound_share) / p
     own_source = data.source  # this step's episodes: the next step's earlier batch
+    own_data = data  # and their estimates, with the critic fitted on them
     # the fitting and held-out episodes (rollouts.split): with an earlier batch the candidate
     # is chosen on it and tested on every episode of this one (order: earlier episodes first).
     # The earlier episodes are π_{k−1}'s (π_k's after a rejected step), used as they are: they
@@ -323,7 +327,12 @@ def high_confidence_gen(
     # baseline of every held-out episode's test statistic, then do not depend on the held-out
     # episodes.
     split = certificate_split(
-        data, hc.certificate_split, hc.certificate_lambda, earlier, tuple(critic_batches)
+        data,
+        hc.certificate_split,
+        hc.certificate_lambda,
+        earlier,
+        tuple(critic_batches),
+        earlier_data=earlier_data,
     )
     if split is None:
         return _too_few_episodes(policy, data, constraints, k, alpha)
@@ -524,7 +533,7 @@ def high_confidence_gen(
             "projection_seconds": 0.0,
             "certification_seconds": t2 - t1,
         },
-        state=DualState(k, own_source),
+        state=DualState(k, own_source, previous_data=own_data),
         certificate={
             "step": k,
             "alpha": alpha,
@@ -562,8 +571,17 @@ class HighConfidenceCertificate(Certificate):
         steps = state.steps if isinstance(state, DualState) else 0
         previous = state.critic_batches if isinstance(state, DualState) else ()
         earlier = _previous_batch_for(policy, data, cfg, state)
+        earlier_data = state.previous_data if earlier is not None else None
         return (
             yield from high_confidence_gen(
-                policy, data, constraints, cfg, steps, previous, clock, earlier=earlier
+                policy,
+                data,
+                constraints,
+                cfg,
+                steps,
+                previous,
+                clock,
+                earlier=earlier,
+                earlier_data=earlier_data,
             )
         )

@@ -25,6 +25,10 @@ class DualState:
         previous_batch: the episodes of the previous step's batch (π_{k−1}'s, independent of
             π_k's batch), or None: with ``high_confidence.fit_on_previous_batch`` the next step
             chooses its candidate on them; otherwise its critic also sees them.
+        previous_data: that batch as the shared estimator returned it (its
+            :class:`~safemeta.rollouts.estimate.AdaptationBatch`, with the critic fitted on
+            it), or None: the next step uses its critic and estimates instead of fitting and
+            computing them again (:func:`safemeta.rollouts.split.joined_estimated`).
 
     ``DualState(steps, critic_batches, policy_params)``, the earlier form, still works: a tuple
     second argument gives its first batch, and ``policy_params`` is ignored (a
@@ -33,8 +37,9 @@ class DualState:
 
     steps: int = 0
     previous_batch: EpisodeBatch | None = dataclasses.field(default=None, compare=False, repr=False)
+    previous_data: object = dataclasses.field(default=None, compare=False, repr=False)
 
-    def __init__(self, steps: int = 0, previous_batch=None, policy_params=None):
+    def __init__(self, steps: int = 0, previous_batch=None, policy_params=None, previous_data=None):
         if isinstance(previous_batch, tuple):  # the earlier ``critic_batches``
             previous_batch = previous_batch[0] if previous_batch else None
         if policy_params is not None:
@@ -46,6 +51,12 @@ class DualState:
             )
         object.__setattr__(self, "steps", steps)
         object.__setattr__(self, "previous_batch", previous_batch)
+        if (
+            previous_data is not None
+            and getattr(previous_data, "source", None) is not previous_batch
+        ):
+            previous_data = None  # estimates of other episodes than previous_batch's
+        object.__setattr__(self, "previous_data", previous_data)
 
     @property
     def critic_batches(self) -> tuple:
