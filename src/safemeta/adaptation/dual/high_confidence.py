@@ -66,15 +66,25 @@ def _ratio_kl(candidate, data: AdaptationData, old_dist) -> tuple[np.ndarray, np
     return ratio, kl
 
 
-def _change_terms_from(ratio, kl, data: AdaptationData, cost_kl_coef, h: float) -> np.ndarray:
-    """:func:`change_terms` from the candidate's ratios and KLs (:func:`_ratio_kl`)."""
+def _change_parts(data: AdaptationData):
+    """What :func:`_change_terms_from` needs of ``data`` whatever the candidate: γ^t, Â_c
+    (float64) and the episode of every sample (computed once per batch, not per candidate)."""
     t = data.time_steps.detach().cpu().numpy().astype(np.float64)
     disc = np.power(data.gamma, t)
     cadv = data.cost_advantages.detach().double().cpu().numpy()
+    return disc, cadv, episode_ids(data)
+
+
+def _change_terms_from(
+    ratio, kl, data: AdaptationData, cost_kl_coef, h: float, parts=None
+) -> np.ndarray:
+    """:func:`change_terms` from the candidate's ratios and KLs (:func:`_ratio_kl`);
+    ``parts``: :func:`_change_parts` of ``data`` if already known."""
+    disc, cadv, ids = _change_parts(data) if parts is None else parts
     lam_c = np.asarray(cost_kl_coef, dtype=np.float64)
     z = disc[:, None] * ((ratio - 1.0)[:, None] * cadv + (lam_c / h)[None, :] * kl[:, None])
     out = np.zeros((data.num_episodes, cadv.shape[1]))
-    np.add.at(out, episode_ids(data), z)
+    np.add.at(out, ids, z)
     return out
 
 
@@ -231,11 +241,14 @@ def step_cost_bounds(hc, data: AdaptationData) -> np.ndarray:
     return np.stack([c.min(axis=0), c.max(axis=0)], axis=1)
 
 
-def _log_ratio_grid(ratio: np.ndarray, part: AdaptationData, horizon: int) -> np.ndarray:
+def _log_ratio_grid(
+    ratio: np.ndarray, part: AdaptationData, horizon: int, cells=None
+) -> np.ndarray:
     """The per-sample ratios ρ_t of ``part``'s samples as log-ratios on a (T, n) grid (zeros
-    where no sample: after the episode's end)."""
-    t = part.time_steps.detach().cpu().numpy().astype(np.int64)
-    e = episode_ids(part)
+    where no sample: after the episode's end); ``cells``: the samples' (t, e), if known."""
+    if cells is None:
+        cells = part.time_steps.detach().cpu().numpy().astype(np.int64), episode_ids(part)
+    t, e = cells
     grid = np.zeros((int(horizon), part.num_episodes))
     with np.errstate(divide="ignore"):
         grid[t, e] = np.clip(np.log(ratio), -700.0, 700.0)
@@ -408,6 +421,7 @@ def high_confidence_gen(
     prop = None
     # the natural candidate's gradients and Fisher solves do not depend on the limits: once
     moments = None
+    fit_parts = _change_parts(fit) if hc.margin_iterations > 0 else None
     if resolved_selection(cfg) == "natural":
         moments = yield from natural_moments_gen(policy, fit, cfg, nu_fit, h)
     for it in range(hc.margin_iterations + 1):
@@ -435,10 +449,9 @@ def high_confidence_gen(
         # the candidate is chosen with the surrogate's predicted test (for the importance test
         # too: predicting its wider bound instead, or testing from β = 1 on, gained less on
         # verify-sampled — the test alone decides what runs)
-        terms = _change_terms_from(ratio, kl_s, fit, prop.cost_kl_coef, h)
+        terms = _change_terms_from(ratio, kl_s, fit, prop.cost_kl_coef, h, fit_parts)
         per_sample = disc_fit[:, None] * (
-            (ratio - 1.0)[:, None] * fit.cost_advantages.double().numpy()
-            + (prop.cost_kl_coef / h)[None, :] * kl_s[:, None]
+            (ratio - 1.0)[:, None] * fit_parts[1] + (prop.cost_kl_coef / h)[None, :] * kl_s[:, None]
         )
         spread = _episode_spread(terms, per_sample.std(axis=0), samples_per_ep)
         width = hc.width_inflation * q_change * spread / np.sqrt(n_test)
@@ -457,21 +470,24 @@ def high_confidence_gen(
     scales = step_scales(cfg)
 
     tested: dict[float, tuple[np.ndarray, np.ndarray]] = {}  # β -> held-out (ratio, KL)
-    if importance:  # the held-out episodes' costs, once for every β
+    if importance:  # the held-out episodes' costs and samples' cells, once for every β
         test_costs, test_mask = _episode_costs_on_grid(data.source, n_fit, test.num_episodes)
+        test_cells = test.time_steps.detach().cpu().numpy().astype(np.int64), episode_ids(test)
+    else:
+        test_parts = _change_parts(test)
 
     def test_scale(beta: float):
         set_flat_params(cand, phi + beta * (theta - phi))
         tested[beta] = _ratio_kl(cand, test, old_test)
         if importance:  # critic-free: truncated importance sampling of the true change
-            log_ratio = _log_ratio_grid(tested[beta][0], test, data.source.horizon)
+            log_ratio = _log_ratio_grid(tested[beta][0], test, data.source.horizon, test_cells)
             terms, terms_range = importance_change_terms(
                 log_ratio, test_costs, test_mask, data.gamma, bounds, hc.rho_max
             )
             return safety_test(
                 terms, cost_bound, limits, a_change, cost_range, hc.bound, terms_range
             )
-        terms = _change_terms_from(*tested[beta], test, prop.cost_kl_coef, h)
+        terms = _change_terms_from(*tested[beta], test, prop.cost_kl_coef, h, test_parts)
         return safety_test(terms, cost_bound, limits, a_change, cost_range)
 
     def ratio_kl_on_all(beta: float):  # the candidate at β on every sample of ``data``

@@ -72,7 +72,24 @@ def natural_moments_gen(policy, data, cfg: DualConfig, nu, h):
     q = float(g @ v)
     r = (B.T @ v).double().cpu().numpy()
     S = (B.T @ W).double().cpu().numpy()
-    return NaturalMoments(g, B, v, W, q, r, S, sol.fvp)
+    return NaturalMoments(g, B, v, W, q, r, S, _remembered(sol.fvp))
+
+
+def _remembered(fvp):
+    """``fvp`` that computes each product once: the candidate's KL ½xᵀFx is asked again for
+    the same x when the margin iterations leave the step unchanged (a recovery or an
+    unconstrained step does not depend on the limits). The same numbers as calling ``fvp``."""
+    seen: dict[bytes, torch.Tensor] = {}
+
+    def product(v: torch.Tensor) -> torch.Tensor:
+        key = v.detach().cpu().numpy().tobytes()
+        if key not in seen:
+            seen.clear()  # only the last product is asked for again
+            seen[key] = fvp(v)
+        return seen[key]
+
+    product.__wrapped__ = fvp
+    return product
 
 
 def natural_candidate(
