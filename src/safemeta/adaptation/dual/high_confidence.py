@@ -412,9 +412,6 @@ def high_confidence_gen(
     # rows of the fitting and held-out episodes in ``data`` (fit ⊕ test scattered back gives
     # every per-sample array of the whole batch without another forward pass over it)
     fit_rows, test_rows = np.flatnonzero(ids < n_fit), np.flatnonzero(ids >= n_fit)
-    with torch.no_grad():
-        old_fit = policy(fit.obs)
-        old_test = policy(test.obs)
     q_change = _t_quantile(a_change, n_test - 1)
     margin = np.zeros(p)
     width0 = None
@@ -424,6 +421,9 @@ def high_confidence_gen(
     fit_parts = _change_parts(fit) if hc.margin_iterations > 0 else None
     if resolved_selection(cfg) == "natural":
         moments = yield from natural_moments_gen(policy, fit, cfg, nu_fit, h)
+    with torch.no_grad():  # π_k at the fitting states: the moments' forward pass, if made
+        old_fit = moments.dist if moments is not None and moments.dist else policy(fit.obs)
+        old_test = policy(test.obs)
     for it in range(hc.margin_iterations + 1):
         lim_fit = jc_fit + pred_allowed - margin
         # a constraint the fitting episodes see violated: aim at the limit itself (the dual

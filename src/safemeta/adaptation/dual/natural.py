@@ -32,7 +32,8 @@ class NaturalMoments:
 
     ``g`` (P,) and ``B`` (P, p): the gradients of E_ν[ρ_θ Â] and h·E_ν[ρ_θ Â_{c_i}] at φ;
     ``v`` = F⁻¹g, ``W`` = F⁻¹B (conjugate gradient); ``q`` = gᵀv, ``r`` = Bᵀv (p,),
-    ``S`` = BᵀW (p, p); ``fvp`` the damped Fisher-vector product at φ.
+    ``S`` = BᵀW (p, p); ``fvp`` the damped Fisher-vector product at φ; ``dist`` φ's
+    distribution parameters at the batch's states (``policy(data.obs)``, detached), or None.
     """
 
     g: torch.Tensor
@@ -43,6 +44,7 @@ class NaturalMoments:
     r: np.ndarray
     S: np.ndarray
     fvp: object
+    dist: tuple | None = None
 
 
 def natural_moments_gen(policy, data, cfg: DualConfig, nu, h):
@@ -54,7 +56,10 @@ def natural_moments_gen(policy, data, cfg: DualConfig, nu, h):
     cadv = data.cost_advantages.to(dtype)
     adv, cadv = adv - w @ adv, cadv - w @ cadv
     params = list(policy.parameters())  # π_k is never modified by the step
-    logp = policy.log_prob(data.obs, data.actions)
+    # log π_φ through the distribution parameters (what ``log_prob`` computes), which the
+    # certificate then needs no second forward pass for
+    dist = policy(data.obs)
+    logp = policy.dist_log_prob(dist, data.actions)
     p = cadv.shape[1]
     g = flat_grad(w @ (logp * adv), params, retain_graph=True)
     B = torch.stack(
@@ -72,7 +77,8 @@ def natural_moments_gen(policy, data, cfg: DualConfig, nu, h):
     q = float(g @ v)
     r = (B.T @ v).double().cpu().numpy()
     S = (B.T @ W).double().cpu().numpy()
-    return NaturalMoments(g, B, v, W, q, r, S, _remembered(sol.fvp))
+    old = tuple(t.detach() for t in dist)
+    return NaturalMoments(g, B, v, W, q, r, S, _remembered(sol.fvp), old)
 
 
 def _remembered(fvp):
