@@ -224,3 +224,14 @@ def test_a_state_drops_estimates_of_other_episodes():
     assert DualState(1, a, previous_data=estimate(b)).previous_data is None
     da = estimate(a)
     assert DualState(1, a, previous_data=da).previous_data is da
+
+
+def test_bench_reports_the_later_step_ratio_where_it_was_timed():
+    from safemeta.experiments.bench import algorithms as ba
+
+    step = {"dual": 0.3, "cpo": 0.5, ba.DUAL_STEP_2: 0.2}
+    rat = ba.ratios({"adaptation_step_seconds": step})
+    assert rat["dual (step 2)/cpo"] == pytest.approx(0.4)
+    assert rat["dual/cpo"] == pytest.approx(0.6)
+    assert "dual (step 2)/cpo" in ba.format_ratios({"adaptation_step_seconds": step})
+    assert "dual (step 2)/cpo" not in ba.ratios({"adaptation_step_seconds": {"dual": 1.0}})

@@ -9,7 +9,9 @@ per batch, one torch thread, the same freshly initialised policy.
   ``meta_iteration_parts`` splits it into the learner's own ``*_seconds`` keys.
 - ``adaptation_step_seconds[rule]``: the median over repeats of one meta-test adaptation step —
   the rule applied to every task's batch (the same estimated batches for every rule; sampling and
-  estimation, shared by all rules, are reported apart).
+  estimation, shared by all rules, are reported apart). ``dual`` is a first step (no state);
+  ``dual (step 2)`` a later one on the same batches, its state from a ``dual`` step on another
+  batch of the same policy (the certificate's joined-batch path).
 
 The targets are the paper's claims ("up to 70% faster training and 50% faster testing" than
 Meta-CPO): safe-meta-dual / meta-cpo ≤ 0.3 and ≤ 1.0 against maml per meta-iteration, and
@@ -26,6 +28,9 @@ ALGORITHMS = ("safe-meta-dual", "maml", "meta-cpo", "meta-crpo")
 RULES = ("dual", "cpo", "crpo", "ppo-lagrangian", "focops", "pg")
 NUM_TASKS = 10
 EPISODES = 10
+#: the ``dual`` step of a later step of an adaptation (its state carries the previous batch:
+#: the candidate is chosen on it and tested on the new one)
+DUAL_STEP_2 = "dual (step 2)"
 
 
 def _median_parts(rows: list[dict[str, float]]) -> dict[str, float]:
@@ -93,10 +98,14 @@ def bench_adaptation_steps(tasks: str, repeats: int) -> dict[str, Any]:
         t1 = time.perf_counter()
         datas = [estimate(b) for b in batches]
         t2 = time.perf_counter()
+        # another batch of the same policy: the previous batch of the timed ``dual`` step 2
+        earlier = [estimate(b) for b in sampler.sample(test_tasks, policy)]
     finally:
         sampler.close()
     cons = ConstraintSpec.make(family.thresholds)
-    times: dict[str, list[float]] = {r: [] for r in RULES}
+    dual_fn, dual_cls = get_rule("dual")
+    states = [dual_fn(policy, d, cons, dual_cls(), None)[1].state for d in earlier]
+    times: dict[str, list[float]] = {r: [] for r in (*RULES, DUAL_STEP_2)}
     for _ in range(repeats):
         for rule in RULES:  # interleaved, so that machine load affects every rule alike
             fn, cls = get_rule(rule)
@@ -105,6 +114,11 @@ def bench_adaptation_steps(tasks: str, repeats: int) -> dict[str, Any]:
             for d in datas:
                 fn(policy, d, cons, cfg, None)
             times[rule].append(time.perf_counter() - t)
+        cfg = dual_cls()
+        t = time.perf_counter()
+        for d, s in zip(datas, states):
+            dual_fn(policy, d, cons, cfg, s)
+        times[DUAL_STEP_2].append(time.perf_counter() - t)
     med = {r: statistics.median(v) for r, v in times.items()}
     return {
         "adaptation_step_seconds": med,
@@ -116,18 +130,22 @@ def bench_adaptation_steps(tasks: str, repeats: int) -> dict[str, Any]:
 
 
 def ratios(result: dict[str, Any]) -> dict[str, float]:
-    """The three ratios of the targets (nan where an entry is missing)."""
+    """The ratios of the targets (nan where an entry is missing; the step-2 ratio only where
+    the step was timed)."""
     meta = result.get("meta_iteration_seconds", {})
     step = result.get("adaptation_step_seconds", {})
 
     def r(a, b, table):
         return table[a] / table[b] if a in table and b in table and table[b] > 0 else float("nan")
 
-    return {
+    out = {
         "safe-meta-dual/meta-cpo": r("safe-meta-dual", "meta-cpo", meta),
         "safe-meta-dual/maml": r("safe-meta-dual", "maml", meta),
         "dual/cpo": r("dual", "cpo", step),
     }
+    if DUAL_STEP_2 in step:  # (results of earlier versions have no step 2)
+        out["dual (step 2)/cpo"] = r(DUAL_STEP_2, "cpo", step)
+    return out
 
 
 def bench_algorithms(tasks: str = "point-circle", quick: bool = False) -> dict[str, Any]:
@@ -156,13 +174,19 @@ def bench_algorithms(tasks: str = "point-circle", quick: bool = False) -> dict[s
         "safe-meta-dual/meta-cpo<=0.3": bool(rat["safe-meta-dual/meta-cpo"] <= 0.3),
         "safe-meta-dual/maml<=1.0": bool(rat["safe-meta-dual/maml"] <= 1.0),
         "dual/cpo<=0.5": bool(rat["dual/cpo"] <= 0.5),
+        "dual (step 2)/cpo<=0.5": bool(rat.get("dual (step 2)/cpo", float("nan")) <= 0.5),
     }
     return result
 
 
 def format_ratios(result: dict[str, Any]) -> str:
     """One line per target: the ratio, the target, met or not."""
-    targets = {"safe-meta-dual/meta-cpo": 0.3, "safe-meta-dual/maml": 1.0, "dual/cpo": 0.5}
+    targets = {
+        "safe-meta-dual/meta-cpo": 0.3,
+        "safe-meta-dual/maml": 1.0,
+        "dual/cpo": 0.5,
+        "dual (step 2)/cpo": 0.5,
+    }
     lines = []
     for name, value in ratios(result).items():
         ok = "met" if value <= targets[name] else "NOT met"
