@@ -415,7 +415,7 @@ def high_confidence_gen(
     q_change = _t_quantile(a_change, n_test - 1)
     margin = np.zeros(p)
     width0 = None
-    prop = None
+    prop = spare = None
     # the natural candidate's gradients and Fisher solves do not depend on the limits: once
     moments = None
     fit_parts = _change_parts(fit) if hc.margin_iterations > 0 else None
@@ -439,9 +439,11 @@ def high_confidence_gen(
             h,
             allow_infeasible_start=True,
             moments=moments,
+            out=spare,
         )
         if prop is not None and new.solution.status == "recovery" != prop.solution.status:
             break  # the tightened target is out of reach: keep the last candidate that met it
+        spare = prop.policy if prop is not None else None  # replaced: its clone is reused
         prop = new
         if it == hc.margin_iterations:
             break

@@ -99,7 +99,15 @@ def _remembered(fvp):
 
 
 def natural_candidate(
-    policy, data, jc, limits, cfg: DualConfig, nu, h, moments: NaturalMoments | None = None
+    policy,
+    data,
+    jc,
+    limits,
+    cfg: DualConfig,
+    nu,
+    h,
+    moments: NaturalMoments | None = None,
+    out=None,
 ):
     """Problem (1) over the policy class itself, to second order in θ = φ + x:
 
@@ -119,13 +127,16 @@ def natural_candidate(
     target. Infeasible: the recovery direction of the violated costs (scaled to the trust
     region ``target_kl``, in every mode). ``moments``: :func:`natural_moments_gen`'s
     result for (``policy``, ``data``) if already known (they do not depend on the limits).
+    ``out``: a clone of ``policy`` no longer needed (an earlier candidate), which becomes the
+    candidate instead of a new clone (its parameters are overwritten).
     """
     from safemeta.adaptation.cpo import solve_cpo_subproblem
 
     m = run_serial(natural_moments_gen(policy, data, cfg, nu, h)) if moments is None else moments
     g, B, v, W, q, r, S, fvp = m.g, m.B, m.v, m.W, m.q, m.r, m.S, m.fvp
     p = B.shape[1]
-    new = policy.clone()
+    new = policy.clone() if out is None else out
+    phi = flat_params(policy)
     excess = np.asarray(jc, np.float64) - np.asarray(limits, np.float64)
     tol = 1e-10 if g.dtype == torch.float64 else 1e-6
     need = excess > 0
@@ -159,7 +170,7 @@ def natural_candidate(
         else:
             x = (v_rec * math.sqrt(2.0 * cfg.target_kl / max(q_rec, 1e-300))).detach()
         kl = float(0.5 * x @ fvp(x)) if bool(x.abs().sum() > 0) else 0.0
-        set_flat_params(new, flat_params(new) + x)
+        set_flat_params(new, phi + x)
         u = np.where(need, np.inf, 0.0)
         lam = float(math.sqrt(max(q_rec, 1e-300) / (2.0 * cfg.target_kl)))
         lam_c = np.full(p, cfg.cost_kl_ratio * lam)
@@ -174,13 +185,13 @@ def natural_candidate(
         big_l = lam + float(lam_c @ u)
         x = ((v - W @ torch.as_tensor(u, dtype=v.dtype)) / big_l).detach()
         kl = float(0.5 * x @ fvp(x)) if bool(x.abs().sum() > 0) else 0.0
-        set_flat_params(new, flat_params(new) + x)
+        set_flat_params(new, phi + x)
         status = "ok" if np.any(u > 0) else "unconstrained"
         return Proposal(new, None, _NaturalSolution(status, u, kl, ()), lam, lam_c)
     sol = solve_cpo_subproblem(q, r, S, excess, cfg.target_kl, degenerate_tol=tol)
     x = sol.step(v, W).detach()
     kl = float(0.5 * x @ fvp(x)) if bool(x.abs().sum() > 0) else 0.0
-    set_flat_params(new, flat_params(new) + x)
+    set_flat_params(new, phi + x)
     lam_star = sol.kl_multiplier if math.isfinite(sol.kl_multiplier) else 1e6
     # reported as multipliers u ≥ 0 (a degenerate "vertex" solution has face coefficients)
     u = np.maximum(np.asarray(sol.multipliers, dtype=np.float64), 0.0)
