@@ -8,7 +8,8 @@ Setting of ``safemeta bench --suite algorithms``: one freshly initialised 2×64 
 are sampled (A, then B) and estimated once by the shared estimator (not timed: every rule
 gets the same estimated batches). Timed, interleaved (each repeat runs every entry once, so a
 change of machine load affects them alike), the median over repeats of one step on all 10
-tasks:
+tasks (wall and process CPU seconds; the CPU ones are less sensitive to other load on the
+machine):
 
 - ``dual`` step 1 on B (no state) and step 2 on B (the state step 1 on A returned: the
   certificate chooses its candidate on A and tests it on B, the joined-batch path), with the
@@ -140,12 +141,15 @@ def run(tasks: str, repeats: int, label: str, profile: bool) -> dict:
         for fn in entries.values():  # warm-up: lazy imports, caches
             fn()
         times: dict[str, list[float]] = {k: [] for k in entries}
+        cpu: dict[str, list[float]] = {k: [] for k in entries}
         for _ in range(repeats):
             for name, fn in entries.items():
-                t = time.perf_counter()
+                t, c = time.perf_counter(), time.process_time()
                 fn()
+                cpu[name].append(time.process_time() - c)
                 times[name].append(time.perf_counter() - t)
         med = {k: statistics.median(v) for k, v in times.items()}
+        med_cpu = {k: statistics.median(v) for k, v in cpu.items()}
         out = {
             "label": label,
             "safemeta_src": safemeta.__file__,
@@ -159,6 +163,13 @@ def run(tasks: str, repeats: int, label: str, profile: bool) -> dict:
             "ratio_to_cpo": {
                 k: v / (med["cpo batched"] if "batched" in k else med["cpo"])
                 for k, v in med.items()
+                if k.startswith("dual")
+            },
+            # CPU seconds of the process (one torch thread): less sensitive to other load
+            "step_cpu_seconds_median": med_cpu,
+            "cpu_ratio_to_cpo": {
+                k: v / (med_cpu["cpo batched"] if "batched" in k else med_cpu["cpo"])
+                for k, v in med_cpu.items()
                 if k.startswith("dual")
             },
         }
@@ -187,9 +198,13 @@ def main(argv=None) -> int:
         runs = [result]
     for r in runs:
         print(f"[{r['label']}] {r['safemeta_src']}")
+        cpu = r.get("step_cpu_seconds_median", {})
         for k, v in r["step_seconds_median"].items():
             ratio = r["ratio_to_cpo"].get(k)
             extra = f"  {ratio:.3f} x cpo" if ratio is not None else ""
+            if k in cpu:
+                cr = r["cpu_ratio_to_cpo"].get(k)
+                extra += f"   cpu {cpu[k]:7.3f} s" + (f"  {cr:.3f} x cpo" if cr else "")
             print(f"  {k:<40} {v:7.3f} s{extra}")
     if args.json:
         with open(args.json, "w") as f:

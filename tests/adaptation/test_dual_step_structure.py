@@ -235,3 +235,39 @@ def test_bench_reports_the_later_step_ratio_where_it_was_timed():
     assert rat["dual/cpo"] == pytest.approx(0.6)
     assert "dual (step 2)/cpo" in ba.format_ratios({"adaptation_step_seconds": step})
     assert "dual (step 2)/cpo" not in ba.ratios({"adaptation_step_seconds": {"dual": 1.0}})
+
+
+def test_one_fisher_solve_and_at_most_two_clones_per_step(monkeypatch):
+    # the natural candidate's gradients and Fisher solve do not depend on the limits: one
+    # solve per step whatever the margin iterations; a replaced candidate's clone is reused
+    from safemeta.adaptation import batched
+    from safemeta.adaptation.dual import candidate, dual_step_gen
+
+    _, pol, (a,), _, cons = _family_and_batches(episodes=12)
+    calls = {"solve": 0, "clone": 0, "candidate": 0}
+
+    def counted(key, fn):
+        def wrapped(*args, **kw):
+            calls[key] += 1
+            return fn(*args, **kw)
+
+        return wrapped
+
+    monkeypatch.setattr(GaussianMLPPolicy, "clone", counted("clone", GaussianMLPPolicy.clone))
+    monkeypatch.setattr(
+        candidate, "natural_candidate", counted("candidate", candidate.natural_candidate)
+    )
+    solve = counted("solve", batched.solve_serial)
+    data = estimate(a)
+    seen = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for limit in (LOOSE, 0.3, 0.1, 0.0):  # from no margin iteration to all of them
+            c = ConstraintSpec.make(np.full_like(cons.thresholds, limit))
+            for k in calls:
+                calls[k] = 0
+            batched.run_serial(dual_step_gen(pol, data, c, DualConfig(), None), solve)
+            assert calls["solve"] == 1
+            assert calls["clone"] == min(calls["candidate"], 2), calls
+            seen.append(calls["candidate"])
+    assert max(seen) == 3, seen  # the margin iterations ran (3 candidates, 2 clones)
