@@ -66,15 +66,25 @@ def _ratio_kl(candidate, data: AdaptationData, old_dist) -> tuple[np.ndarray, np
     return ratio, kl
 
 
-def _change_terms_from(ratio, kl, data: AdaptationData, cost_kl_coef, h: float) -> np.ndarray:
-    """:func:`change_terms` from the candidate's ratios and KLs (:func:`_ratio_kl`)."""
+def _change_parts(data: AdaptationData):
+    """What :func:`_change_terms_from` needs of ``data`` whatever the candidate: γ^t, Â_c
+    (float64) and the episode of every sample (computed once per batch, not per candidate)."""
     t = data.time_steps.detach().cpu().numpy().astype(np.float64)
     disc = np.power(data.gamma, t)
     cadv = data.cost_advantages.detach().double().cpu().numpy()
+    return disc, cadv, episode_ids(data)
+
+
+def _change_terms_from(
+    ratio, kl, data: AdaptationData, cost_kl_coef, h: float, parts=None
+) -> np.ndarray:
+    """:func:`change_terms` from the candidate's ratios and KLs (:func:`_ratio_kl`);
+    ``parts``: :func:`_change_parts` of ``data`` if already known."""
+    disc, cadv, ids = _change_parts(data) if parts is None else parts
     lam_c = np.asarray(cost_kl_coef, dtype=np.float64)
     z = disc[:, None] * ((ratio - 1.0)[:, None] * cadv + (lam_c / h)[None, :] * kl[:, None])
     out = np.zeros((data.num_episodes, cadv.shape[1]))
-    np.add.at(out, episode_ids(data), z)
+    np.add.at(out, ids, z)
     return out
 
 
@@ -231,11 +241,14 @@ def step_cost_bounds(hc, data: AdaptationData) -> np.ndarray:
     return np.stack([c.min(axis=0), c.max(axis=0)], axis=1)
 
 
-def _log_ratio_grid(ratio: np.ndarray, part: AdaptationData, horizon: int) -> np.ndarray:
+def _log_ratio_grid(
+    ratio: np.ndarray, part: AdaptationData, horizon: int, cells=None
+) -> np.ndarray:
     """The per-sample ratios ρ_t of ``part``'s samples as log-ratios on a (T, n) grid (zeros
-    where no sample: after the episode's end)."""
-    t = part.time_steps.detach().cpu().numpy().astype(np.int64)
-    e = episode_ids(part)
+    where no sample: after the episode's end); ``cells``: the samples' (t, e), if known."""
+    if cells is None:
+        cells = part.time_steps.detach().cpu().numpy().astype(np.int64), episode_ids(part)
+    t, e = cells
     grid = np.zeros((int(horizon), part.num_episodes))
     with np.errstate(divide="ignore"):
         grid[t, e] = np.clip(np.log(ratio), -700.0, 700.0)
@@ -272,6 +285,7 @@ def high_confidence_gen(
     critic_batches: tuple = (),
     clock=time.perf_counter,
     earlier=None,
+    earlier_data=None,
 ):
     """One ``dual`` step with the high-confidence certificate (``docs/concepts.md``), as a
     step generator (``safemeta.adaptation.batched``: the natural candidate's Fisher solve is
@@ -282,7 +296,9 @@ def high_confidence_gen(
     2. Split the E episodes: the first ⌊split·E⌋ choose the candidate, the rest (≥ 2) test it;
        both use GAE(``certificate_lambda``) advantages (:func:`with_gae_lambda`). With
        ``earlier`` (the previous step's batch, see ``fit_on_previous_batch``) the candidate is
-       chosen on all of ``earlier``'s episodes and tested on all E of this batch.
+       chosen on all of ``earlier``'s episodes and tested on all E of this batch
+       (``earlier_data``: ``earlier`` as estimated at the previous step, whose critic is then
+       the step's: :func:`~safemeta.rollouts.split.certificate_split`).
     3. UCB_J = mean_upper(episode costs of all E episodes, a_J, ``bound``) and the allowed change
        A_i = max(0, ℓ_i − UCB_J,i).
     4. Candidate selection on the fitting episodes only (by default :func:`natural_candidate`;
@@ -315,6 +331,7 @@ def high_confidence_gen(
     a_cost = alpha * hc.cost_bound_share / p
     a_change = alpha * (1.0 - hc.cost_bound_share) / p
     own_source = data.source  # this step's episodes: the next step's earlier batch
+    own_data = data  # and their estimates, with the critic fitted on them
     # the fitting and held-out episodes (rollouts.split): with an earlier batch the candidate
     # is chosen on it and tested on every episode of this one (order: earlier episodes first).
     # The earlier episodes are π_{k−1}'s (π_k's after a rejected step), used as they are: they
@@ -323,7 +340,12 @@ def high_confidence_gen(
     # baseline of every held-out episode's test statistic, then do not depend on the held-out
     # episodes.
     split = certificate_split(
-        data, hc.certificate_split, hc.certificate_lambda, earlier, tuple(critic_batches)
+        data,
+        hc.certificate_split,
+        hc.certificate_lambda,
+        earlier,
+        tuple(critic_batches),
+        earlier_data=earlier_data,
     )
     if split is None:
         return _too_few_episodes(policy, data, constraints, k, alpha)
@@ -390,17 +412,18 @@ def high_confidence_gen(
     # rows of the fitting and held-out episodes in ``data`` (fit ⊕ test scattered back gives
     # every per-sample array of the whole batch without another forward pass over it)
     fit_rows, test_rows = np.flatnonzero(ids < n_fit), np.flatnonzero(ids >= n_fit)
-    with torch.no_grad():
-        old_fit = policy(fit.obs)
-        old_test = policy(test.obs)
     q_change = _t_quantile(a_change, n_test - 1)
     margin = np.zeros(p)
     width0 = None
-    prop = None
+    prop = spare = None
     # the natural candidate's gradients and Fisher solves do not depend on the limits: once
     moments = None
+    fit_parts = _change_parts(fit) if hc.margin_iterations > 0 else None
     if resolved_selection(cfg) == "natural":
         moments = yield from natural_moments_gen(policy, fit, cfg, nu_fit, h)
+    with torch.no_grad():  # π_k at the fitting states: the moments' forward pass, if made
+        old_fit = moments.dist if moments is not None and moments.dist else policy(fit.obs)
+        old_test = policy(test.obs)
     for it in range(hc.margin_iterations + 1):
         lim_fit = jc_fit + pred_allowed - margin
         # a constraint the fitting episodes see violated: aim at the limit itself (the dual
@@ -416,9 +439,11 @@ def high_confidence_gen(
             h,
             allow_infeasible_start=True,
             moments=moments,
+            out=spare,
         )
         if prop is not None and new.solution.status == "recovery" != prop.solution.status:
             break  # the tightened target is out of reach: keep the last candidate that met it
+        spare = prop.policy if prop is not None else None  # replaced: its clone is reused
         prop = new
         if it == hc.margin_iterations:
             break
@@ -426,10 +451,9 @@ def high_confidence_gen(
         # the candidate is chosen with the surrogate's predicted test (for the importance test
         # too: predicting its wider bound instead, or testing from β = 1 on, gained less on
         # verify-sampled — the test alone decides what runs)
-        terms = _change_terms_from(ratio, kl_s, fit, prop.cost_kl_coef, h)
+        terms = _change_terms_from(ratio, kl_s, fit, prop.cost_kl_coef, h, fit_parts)
         per_sample = disc_fit[:, None] * (
-            (ratio - 1.0)[:, None] * fit.cost_advantages.double().numpy()
-            + (prop.cost_kl_coef / h)[None, :] * kl_s[:, None]
+            (ratio - 1.0)[:, None] * fit_parts[1] + (prop.cost_kl_coef / h)[None, :] * kl_s[:, None]
         )
         spread = _episode_spread(terms, per_sample.std(axis=0), samples_per_ep)
         width = hc.width_inflation * q_change * spread / np.sqrt(n_test)
@@ -448,21 +472,24 @@ def high_confidence_gen(
     scales = step_scales(cfg)
 
     tested: dict[float, tuple[np.ndarray, np.ndarray]] = {}  # β -> held-out (ratio, KL)
-    if importance:  # the held-out episodes' costs, once for every β
+    if importance:  # the held-out episodes' costs and samples' cells, once for every β
         test_costs, test_mask = _episode_costs_on_grid(data.source, n_fit, test.num_episodes)
+        test_cells = test.time_steps.detach().cpu().numpy().astype(np.int64), episode_ids(test)
+    else:
+        test_parts = _change_parts(test)
 
     def test_scale(beta: float):
         set_flat_params(cand, phi + beta * (theta - phi))
         tested[beta] = _ratio_kl(cand, test, old_test)
         if importance:  # critic-free: truncated importance sampling of the true change
-            log_ratio = _log_ratio_grid(tested[beta][0], test, data.source.horizon)
+            log_ratio = _log_ratio_grid(tested[beta][0], test, data.source.horizon, test_cells)
             terms, terms_range = importance_change_terms(
                 log_ratio, test_costs, test_mask, data.gamma, bounds, hc.rho_max
             )
             return safety_test(
                 terms, cost_bound, limits, a_change, cost_range, hc.bound, terms_range
             )
-        terms = _change_terms_from(*tested[beta], test, prop.cost_kl_coef, h)
+        terms = _change_terms_from(*tested[beta], test, prop.cost_kl_coef, h, test_parts)
         return safety_test(terms, cost_bound, limits, a_change, cost_range)
 
     def ratio_kl_on_all(beta: float):  # the candidate at β on every sample of ``data``
@@ -524,7 +551,7 @@ def high_confidence_gen(
             "projection_seconds": 0.0,
             "certification_seconds": t2 - t1,
         },
-        state=DualState(k, own_source),
+        state=DualState(k, own_source, previous_data=own_data),
         certificate={
             "step": k,
             "alpha": alpha,
@@ -562,8 +589,17 @@ class HighConfidenceCertificate(Certificate):
         steps = state.steps if isinstance(state, DualState) else 0
         previous = state.critic_batches if isinstance(state, DualState) else ()
         earlier = _previous_batch_for(policy, data, cfg, state)
+        earlier_data = state.previous_data if earlier is not None else None
         return (
             yield from high_confidence_gen(
-                policy, data, constraints, cfg, steps, previous, clock, earlier=earlier
+                policy,
+                data,
+                constraints,
+                cfg,
+                steps,
+                previous,
+                clock,
+                earlier=earlier,
+                earlier_data=earlier_data,
             )
         )
