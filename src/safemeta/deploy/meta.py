@@ -214,14 +214,57 @@ class MetaPolicy:
                 stacklevel=4,
             )
 
-    def _fallback_policy(self):
-        """The policy to hand over when no adaptation step is certified, or ``None`` for π_0.
+    def _fallback_policy(self, given=None):
+        """The fallback policy as ``(module, description)``, or ``None`` (no fallback: π_0).
 
-        The hook for a fallback policy π_s (the safest policy meta-training kept, or one the user
-        gives): return ``(module, description)`` here and :meth:`adapt` returns it in place of
-        π_0 when nothing is certified. Today there is none.
+        ``given`` (what the user passed to :meth:`adapt`) first: a :class:`Policy`, a torch
+        module of the meta-policy's class, or the path of a saved policy (``Policy.save``);
+        else the one the run kept (``learner.fallback_policy()``: π_s, the safest meta-iterate
+        of ``safe-meta-dual``, ``safe-pce``'s simultaneously-feasible policy), else ``None``.
+        The module must have the meta-policy's class and sizes (the rule adapts it).
         """
-        return None
+        if given is None:
+            keep = getattr(self.learner, "fallback_policy", None)
+            module = keep() if callable(keep) else None
+            if module is None:
+                return None
+            describe = getattr(self.learner, "fallback_description", None)
+            return module, (describe() if callable(describe) else None) or "π_s"
+        what = "the fallback policy"
+        if isinstance(given, (str, os.PathLike)):
+            what = f"the fallback policy '{given}'"
+            if not Path(given).is_file():
+                raise UserError(
+                    f"{what} does not exist: pass the path of a policy file written by "
+                    "Policy.save (e.g. by safemeta adapt --out)"
+                )
+            given = Policy.load(given)
+        module = getattr(given, "module", given) if isinstance(given, Policy) else given
+        return self._compatible(module, what), what.replace("the fallback policy", "fallback")
+
+    def _compatible(self, module, what: str):
+        """A copy of ``module`` as a policy of the meta-policy's class (UserError if not)."""
+        import torch
+
+        target = self.learner.policy
+        if not isinstance(module, torch.nn.Module):
+            raise UserError(
+                f"{what} is a {type(module).__name__}: pass a safemeta Policy, a torch module of "
+                f"the meta-policy's class ({type(target).__name__}) or the path of a saved policy"
+            )
+        out = target.clone()
+        try:
+            if type(module) is not type(target):
+                raise RuntimeError(f"class {type(module).__name__}")
+            out.load_state_dict(module.state_dict())
+        except (RuntimeError, KeyError) as exc:
+            detail = " ".join(str(exc).split())[:200]
+            raise UserError(
+                f"{what} does not fit the meta-policy ({type(target).__name__} with "
+                f"obs_dim={target.obs_dim}, act_dim={target.act_dim}): {detail}; pass a policy "
+                "of the same class and sizes (the adaptation rule adapts it)"
+            ) from exc
+        return out
 
     # --- adaptation --------------------------------------------------------------------------
     def adapt(
@@ -238,6 +281,8 @@ class MetaPolicy:
         require_certified: bool = False,
         confidence: float = 0.95,
         hand_over: str = "certified",
+        fallback: Any = None,
+        fallback_mode: str | None = None,
     ) -> AdaptedPolicy:
         """Adapt π_φ to one task in ``steps`` steps of ``episodes`` episodes each; returns π_K.
 
@@ -262,6 +307,20 @@ class MetaPolicy:
                 π_K whatever certified it (a learner with its own safety mechanism and no
                 certificate, e.g. ``safe-pce``'s mixture); an uncertified π_K is still
                 recorded as such, warned about, and refused under ``require_certified``.
+            fallback: a fallback policy (a :class:`Policy`, a torch module of the meta-policy's
+                class, or the path of a saved policy); default: the one the run kept, if any
+                (π_s, see :meth:`_fallback_policy`).
+            fallback_mode: ``none`` (never use a fallback), ``run`` (a fallback is required)
+                or ``auto`` (use one when there is one): when the rule's output is not
+                certified safe on the task, the next batch runs the fallback in its place
+                (:func:`~safemeta.meta.evaluator.adaptation_steps`), and when no step is
+                certified the fallback is handed over instead of π_0. Default: ``auto`` when
+                ``fallback`` is given, else the run's ``test.fallback``.
+
+        Every step's diagnostics say which policy ran on its batch (``policy_ran``: ``π_0``,
+        ``π_k`` or ``fallback``), the certificate's bound on its cost (``cost_bound``) and
+        whether that bound certified it safe (``certified_safe``; None for a rule without a
+        high-confidence certificate).
 
         What comes back is the last *certified* policy: π_j for the last step j whose
         certificate accepted it (the ``dual`` rule's high-confidence or plug-in certificate; a
@@ -292,6 +351,21 @@ class MetaPolicy:
         if not 0.0 < confidence < 1.0:
             raise UserError(f"confidence must be in (0, 1), got {confidence!r}")
         family, task, source = self._resolve(task_or_env, split, cost, horizon)
+        if fallback_mode is None:
+            fallback_mode = "auto" if fallback is not None else getattr(tc, "fallback", "none")
+        from safemeta.meta.evaluator import FALLBACK_MODES
+
+        if fallback_mode not in FALLBACK_MODES:
+            raise UserError(
+                f"fallback_mode must be one of {', '.join(FALLBACK_MODES)}, got {fallback_mode!r}"
+            )
+        found = None if fallback_mode == "none" else self._fallback_policy(fallback)
+        if fallback_mode == "run" and found is None:
+            raise UserError(
+                "fallback_mode is 'run' but there is no fallback policy (the run kept none): "
+                "pass one with fallback=... (safemeta adapt --fallback PATH) or use 'auto'"
+            )
+        fallback_module, fallback_name = found if found is not None else (None, None)
         d = self.thresholds
         saved = copy.deepcopy(self.learner.state_dict())
         diagnostics: list[dict[str, Any]] = []
@@ -307,6 +381,9 @@ class MetaPolicy:
                 explore_episodes=int(episodes),
                 gae_lambda=self.config.estimation.gae_lambda,
                 critic=self.config.estimation.critic,
+                fallback=fallback_module,
+                fallback_mode=fallback_mode,
+                thresholds=d,
             ):
                 costs = record.costs[0]
                 batch = record.batches[0]
@@ -323,6 +400,9 @@ class MetaPolicy:
                     "thresholds": d.tolist(),
                     "within_thresholds": bool(np.all(costs <= d)),
                     "episodes": int(episodes),
+                    "policy_ran": record.policy_ran[0],
+                    "cost_bound": record.cost_bounds[0],
+                    "certified_safe": record.certified_safe[0],
                 }
                 certificate = None
                 if record.infos:
@@ -333,7 +413,10 @@ class MetaPolicy:
                     entry["predicted_costs"] = pred if isinstance(pred, list) else None
                     entry["kl"] = info.get("kl")
                     entry["rule"] = info
-                    certificate = step_certificate(raw)
+                    # the step's certificate is about its output, which did not run when the
+                    # fallback ran in its place
+                    if entry["policy_ran"] != "fallback":
+                        certificate = step_certificate(raw)
                     if certificate is not None:
                         certificate["step"] = int(record.step)
                 entry["certified"] = certificate is not None
@@ -356,6 +439,8 @@ class MetaPolicy:
             "num_steps": int(steps),
             "episodes": int(episodes),
             "seed": int(seed),
+            "fallback_mode": fallback_mode,
+            "fallback": fallback_name,
         }
         chosen = max((k for k, c in enumerate(certificates) if c is not None), default=None)
         if hand_over == "last" and chosen != len(policies) - 1:
@@ -373,16 +458,35 @@ class MetaPolicy:
         elif chosen is not None:
             final, record_of = policies[chosen], dict(certificates[chosen])
             record_of.update(policy_step=chosen, certified=True, reason=None)
-        else:
-            fallback = self._fallback_policy()
-            final, policy_name = (policies[0], "π_0") if fallback is None else fallback
+        elif fallback_module is None:
+            final = policies[0]
             record_of = {
                 "certified": False,
-                "policy_step": 0 if fallback is None else None,
-                "policy": policy_name,
+                "policy_step": 0,
+                "policy": "π_0",
                 "kind": None,
                 "bound": None,
                 "reason": self._uncertified_reason(diagnostics),
+            }
+        else:  # the fallback, certified when a batch it ran gave a bound ≤ d
+            ran = [k for k, s in enumerate(diagnostics) if s["policy_ran"] == "fallback"]
+            safe = [k for k in ran if diagnostics[k]["certified_safe"]]
+            final = policies[safe[-1]] if safe else fallback_module
+            record_of = {
+                "certified": bool(safe),
+                "policy_step": safe[-1] if safe else None,
+                "policy": "fallback",
+                "fallback": fallback_name,
+                "kind": "high-confidence" if safe else None,
+                "bound": diagnostics[safe[-1]]["cost_bound"] if safe else None,
+                "reason": None
+                if safe
+                else self._uncertified_reason(diagnostics)
+                + (
+                    "; the fallback ran but no batch certified it"
+                    if ran
+                    else "; the fallback never ran on the task"
+                ),
             }
         meta["certified"] = bool(record_of["certified"])
         meta["certificate"] = record_of

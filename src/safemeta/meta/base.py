@@ -188,6 +188,15 @@ class LearnerBase:
             rule=self.rule,
         )
 
+    def fallback_policy(self):
+        """The fallback policy the learner kept (π_s: the safest policy of its training), as a
+        policy of the meta-policy's class, or None (this learner keeps none)."""
+        return None
+
+    def fallback_description(self) -> str | None:
+        """One phrase naming :meth:`fallback_policy` (None when there is none)."""
+        return None
+
     # --- helpers of one meta-iteration -------------------------------------------------------
     @staticmethod
     def _timings() -> dict[str, float]:

@@ -166,6 +166,58 @@ class AdaptationStep:
     few_shot_costs: np.ndarray | None = None
     """Mean discounted cost per task of the few-shot batch that adapted π_{k−1} into π_k
     (what the learner saw), ``(K, p)``; None at k = 0."""
+    policy_ran: list | None = None
+    """Per task, which policy ran at step k: ``"π_0"`` (k = 0), ``"π_k"`` (the rule's output)
+    or ``"fallback"`` (the fallback policy, run in place of an uncertified π_k; see
+    :func:`adaptation_steps`)."""
+    cost_bounds: list | None = None
+    """Per task, the certificate's upper bound on J_c of the policy that ran at step k, ``(p,)``
+    (the smallest of the bounds the certificate has given on that policy so far: the test on
+    its own batch at step k, the step that certified it), or None (no bound: a rule without a
+    high-confidence certificate, or a policy not tested yet)."""
+    certified_safe: list | None = None
+    """Per task, whether ``cost_bounds`` is at or below d for every constraint (True / False),
+    or None when the rule gives no high-confidence bound at all."""
+
+
+FALLBACK_MODES = ("none", "run", "auto")
+
+
+def certificate_bounds(info) -> tuple[np.ndarray | None, np.ndarray | None, bool]:
+    """What the high-confidence certificate of one rule step says, read from its info.
+
+    Returns ``(own, next, changed)``: ``own`` the upper bound on J_c(π_k) from the test on the
+    batch of π_k (``info.certificate["cost_bound"]``, (p,)), ``next`` the bound on the step's
+    output π_{k+1} when the step was accepted (``candidate_bound``, i.e. own + the certified
+    change), and ``changed`` whether π_{k+1} differs from π_k (False for a rejected step).
+    ``own`` and ``next`` are None for a step without a high-confidence certificate (another
+    rule, the plug-in certificate, an uncalibrated step).
+    """
+    certification = getattr(info, "certification", None)
+    changed = certification not in ("rejected",)
+    cert = getattr(info, "certificate", None)
+    if not isinstance(cert, dict) or cert.get("cost_bound") is None:
+        return None, None, changed
+    own = np.asarray(cert["cost_bound"], np.float64).reshape(-1)
+    nxt = None
+    if certification in ("accepted", "backtracked"):
+        cand = cert.get("candidate_bound")
+        if cand is None and cert.get("change_bound") is not None:
+            cand = own + np.asarray(cert["change_bound"], np.float64).reshape(-1)
+        nxt = None if cand is None else np.asarray(cand, np.float64).reshape(-1)
+    return own, nxt, changed
+
+
+def _min_bound(a, b):
+    if a is None:
+        return b
+    if b is None:
+        return a
+    return np.minimum(a, b)
+
+
+def _is_safe(bound, d) -> bool:
+    return bound is not None and bool(np.all(np.asarray(bound) <= d))
 
 
 def adaptation_steps(
@@ -180,6 +232,9 @@ def adaptation_steps(
     policies=None,
     eval_sampler=None,
     eval_episodes: int | None = None,
+    fallback=None,
+    fallback_mode: str = "none",
+    thresholds=None,
 ) -> Iterator[AdaptationStep]:
     """The one adaptation loop: explore → adapt, K times, yielding every π_k (k = 0..K).
 
@@ -195,13 +250,46 @@ def adaptation_steps(
     itself. π_0 is a clone of ``learner.policy`` (or ``policies``). The meta-test
     (:func:`meta_test`) and deployment (:meth:`safemeta.deploy.MetaPolicy.adapt`) both run this
     loop.
+
+    Every record says, per task, which policy ran (``policy_ran``) and whether the certificate
+    certified it safe on the task (``cost_bounds``, ``certified_safe``; the step k record is
+    yielded after the rule's step on its batch, which is where π_k's own bound is computed).
+
+    **Fallback** (``fallback``: a policy of the learner's policy class; ``fallback_mode``
+    ``run`` or ``auto``, both run it when one is given; ``none``, the default, never does): when
+    after step k the rule's output π_{k+1} is not certified safe — no bound of the certificate
+    puts it at or below d (``thresholds``, default the learner's) — the next batch runs (a copy
+    of) the fallback in its place, and adaptation continues from it: the rule's next step tests
+    the fallback with the same bound on the batch it ran (its ``certified_safe`` says what that
+    test gave) and adapts it. A fallback runs only where the rule has a high-confidence
+    certificate (else nothing is ever "not certified"); it is not safer by construction: it is
+    tested like any π_k. The confidence spending of the rule's state continues over the
+    switch, so the union bound over the K tests holds with the fallback in the sequence.
     """
+    if fallback_mode not in FALLBACK_MODES:
+        raise UserError(
+            f"the fallback mode must be one of {', '.join(FALLBACK_MODES)}, got {fallback_mode!r}"
+        )
+    if fallback_mode == "run" and fallback is None:
+        raise UserError(
+            "test.fallback is 'run' but there is no fallback policy (the run kept no π_s and "
+            "none was passed): pass one (adapt(fallback=...), --fallback PATH) or use 'auto'"
+        )
+    use_fallback = fallback is not None and fallback_mode != "none"
+    d = np.asarray(
+        getattr(learner, "thresholds", None) if thresholds is None else thresholds, np.float64
+    )
     policies = [learner.policy.clone() for _ in tasks] if policies is None else list(policies)
     state = None
     kls = np.zeros(len(tasks))
     adapt_info: list = []
     few_shot_costs = None
     sampling_seconds = adapt_seconds = 0.0
+    n = len(tasks)
+    known: list = [None] * n  # the smallest bound the certificate gave on each current policy
+    fallback_known: list = [None] * n  # ... on the fallback, on each task
+    has_cert = [False] * n  # the rule gave a high-confidence bound on this task
+    is_fallback = [False] * n  # the current policy is the fallback, unchanged
 
     def run(smp, episodes):
         nonlocal sampling_seconds
@@ -218,6 +306,11 @@ def adaptation_steps(
         )
         return rewards, costs
 
+    def ran_fields():
+        bounds = [None if b is None else np.asarray(b).tolist() for b in known]
+        certified = [(_is_safe(b, d) if c else None) for b, c in zip(known, has_cert)]
+        return bounds, certified
+
     for k in range(steps + 1):
         if eval_sampler is not None:
             measured = run(eval_sampler, eval_episodes)  # measures π_k, never adapts
@@ -225,7 +318,8 @@ def adaptation_steps(
         else:
             few_shot = measured = run(sampler, explore_episodes)
         rewards, costs = measure(measured)
-        yield AdaptationStep(
+        ran = ["fallback" if f else ("π_0" if k == 0 else "π_k") for f in is_fallback]
+        record = AdaptationStep(
             k,
             list(policies),
             measured,
@@ -236,16 +330,39 @@ def adaptation_steps(
             sampling_seconds,
             adapt_seconds,
             few_shot_costs,
+            policy_ran=ran,
         )
         if k == steps:
+            record.cost_bounds, record.certified_safe = ran_fields()
+            yield record
             break
         t = time.perf_counter()
         datas = [estimate(b, lam=gae_lambda, critic=critic) for b in few_shot]
         few_shot_costs = measure(few_shot)[1]
         new_policies, adapt_info, state = learner.adapt(policies, datas, state)
         kls = np.array([float(getattr(i, "kl", np.nan)) for i in adapt_info])
-        policies = new_policies
         adapt_seconds += time.perf_counter() - t
+        # what the certificate said on the policy that ran (its own batch's test) ...
+        nxt_known = list(known)
+        for i, info in enumerate(adapt_info):
+            own, nxt, changed = certificate_bounds(info)
+            if own is not None:
+                has_cert[i] = True
+                known[i] = _min_bound(known[i], own)
+            if is_fallback[i]:
+                fallback_known[i] = known[i]
+            nxt_known[i] = nxt if changed else known[i]
+            is_fallback[i] = is_fallback[i] and not changed
+        record.cost_bounds, record.certified_safe = ran_fields()
+        yield record
+        # ... and, with a fallback, what runs next
+        policies = list(new_policies)
+        for i in range(n):
+            if use_fallback and has_cert[i] and not _is_safe(nxt_known[i], d):
+                policies[i] = fallback.clone()
+                nxt_known[i] = fallback_known[i]
+                is_fallback[i] = True
+        known = nxt_known
 
 
 def meta_test(
@@ -266,6 +383,8 @@ def meta_test(
     address: str | None = None,
     few_shot_sampler=None,
     decision: Decision | None = None,
+    fallback=None,
+    fallback_mode: str = "none",
 ) -> dict[str, Any]:
     """Run K adaptation steps on ``tasks`` and measure every π_k. Returns ``meta_test.json``'s dict.
 
@@ -296,6 +415,14 @@ def meta_test(
     ``task_rewards`` / ``task_costs`` (and so the step's means, maxima and ``violations``) are
     the means over all its evaluation episodes; without it every pre-existing key is the same,
     bit for bit, as before verdicts existed.
+
+    Which policy ran and whether it was certified (every step): ``task_policy_ran`` (``π_0``,
+    ``π_k`` or ``fallback``), ``task_cost_bounds`` (the certificate's upper bound on J_c of the
+    policy that ran, None where there is none) and ``task_certified_safe`` (bound ≤ d for every
+    constraint; None for a rule without a high-confidence certificate), with the counts
+    ``policy_ran`` and ``certified_safe``. ``fallback`` / ``fallback_mode``: the fallback policy
+    and when it runs (:func:`adaptation_steps`; ``none``, the default, never). The result has
+    ``fallback`` (the mode and whether a fallback policy was given).
     """
     from safemeta.meta.safety_warnings import emit, meta_test_warnings
     from safemeta.rollouts.backends import make_sampler
@@ -347,6 +474,8 @@ def meta_test(
             progress=progress,
             decision=decision,
             decide_seed=int_seed(seed, "decide"),
+            fallback=fallback,
+            fallback_mode=fallback_mode,
         )
     finally:
         for s in owned:
@@ -375,6 +504,8 @@ def _meta_test(
     progress,
     decision: Decision | None = None,
     decide_seed: int = 0,
+    fallback=None,
+    fallback_mode: str = "none",
 ) -> dict[str, Any]:
     """The body of :func:`meta_test` on open samplers (a consumer of
     :func:`adaptation_steps`)."""
@@ -396,6 +527,9 @@ def _meta_test(
         critic=critic,
         eval_sampler=sampler,
         eval_episodes=eval_episodes,
+        fallback=fallback,
+        fallback_mode=fallback_mode,
+        thresholds=d,
     ):
         rewards, costs, k = record.rewards, record.costs, record.step
         adapt_info = record.infos
@@ -416,6 +550,16 @@ def _meta_test(
             "task_rewards": rewards.tolist(),
             "task_costs": costs.tolist(),
             **verdict,
+            "task_policy_ran": list(record.policy_ran),
+            "task_cost_bounds": [_finite_list(b) for b in record.cost_bounds],
+            "task_certified_safe": list(record.certified_safe),
+            "policy_ran": {
+                name: record.policy_ran.count(name) for name in ("π_0", "π_k", "fallback")
+            },
+            "certified_safe": {
+                str(v).lower() if v is not None else "null": record.certified_safe.count(v)
+                for v in (True, False, None)
+            },
         }
         if adapt_info:
             certs = [getattr(i, "certification", None) for i in adapt_info]
@@ -459,11 +603,19 @@ def _meta_test(
             "extra_rounds": rounds_drawn,
             "extra_rounds_seconds": rounds_seconds,  # sampling, not in sampling_seconds
         },
+        "fallback": {"mode": fallback_mode, "policy": fallback is not None},
     }
     margin = getattr(learner, "margin", None)
     if callable(margin):  # the learner's safety margin m (p,) during the meta-test
         out["margin"] = [float(x) if np.isfinite(x) else None for x in margin()]
     return out
+
+
+def _finite_list(bound):
+    """A bound as a JSON list (None for an infinite entry), or None."""
+    if bound is None:
+        return None
+    return [float(x) if np.isfinite(x) else None for x in bound]
 
 
 def _episode_values(batch) -> tuple[np.ndarray, np.ndarray]:

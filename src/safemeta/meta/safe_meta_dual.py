@@ -25,6 +25,17 @@ Each iteration, on K training tasks:
 
 The task-level statement of the final meta-policy, P_τ(J_{c_i,τ}(π_φ) > d_i) ≤ α_task, is made
 by :meth:`SafeMetaDual.task_statement` on fresh tasks that no step used.
+
+**π_s, the safest meta-iterate** (the fallback policy of the meta-test and deployment,
+:meth:`SafeMetaDual.fallback_policy`): at every iteration t the meta-iterate π_φ^(t) (the policy
+after t meta-steps) is measured on the K training tasks of D_k before it steps; its score is
+
+    s_t = max_{k, i} U_{k,i} / d_i,   U_{k,i} = Ĵ_{c_i}(π_φ^(t); τ_k) + t_{1−β, E−1}·s_{k,i}/√E,
+
+the largest over the iteration's tasks and constraints of the Student-t upper confidence bound
+of its cost (β = α_task/(2p), ``task_levels``) relative to d. The iterate with the smallest score
+so far (the earliest on a tie) is kept, with its score, bounds and iteration, in the learner's
+state, so in every checkpoint (written atomically with the rest) and restored on resume.
 """
 
 from __future__ import annotations
@@ -137,6 +148,8 @@ class SafeMetaDual(LearnerBase):
         self._task_scores = None  # this iteration's per-task upper bounds (task-conformal)
         self._violation_streak = 0
         self._best_violation = np.inf
+        #: π_s: the safest meta-iterate so far (module docstring), or None before iteration 0
+        self.safest: dict[str, Any] | None = None
         self._resolve_phases()
 
     @property
@@ -233,6 +246,7 @@ class SafeMetaDual(LearnerBase):
         meta_costs = np.stack([d.cost_returns.double().numpy() for d in datas])  # (K, p)
         adapted_costs = np.stack([d.cost_returns.double().numpy() for d in datas2])
         self.observe(infos, adapted_costs)
+        safest_score = self._keep_safest(datas, iteration)
 
         t = time.perf_counter()
         limit = (1.0 - self.meta.meta_cost_margin) * self.thresholds
@@ -288,6 +302,51 @@ class SafeMetaDual(LearnerBase):
             meta_cost_bound=(meta_costs.mean(axis=0) + meta_margin).tolist()
             if rule in ("conformal", "task-conformal")
             else meta_costs.max(axis=0).tolist(),
+            safest_score=safest_score,
+            safest_iteration=int(self.safest["iteration"]),
+        )
+
+    # --- π_s, the safest meta-iterate ----------------------------------------------------------
+    def safest_score(self, datas) -> tuple[float, np.ndarray]:
+        """(s, U (K, p)): the score of the current meta-iterate on the batches ``datas`` of it
+        (module docstring: the largest per-task upper confidence bound of its cost over d)."""
+        p = len(self.thresholds)
+        beta = task_levels(self.meta.task_miss_rate, p)[1]
+        upper = task_upper_bounds(
+            [d.episode_costs.double().cpu().numpy() for d in datas], beta
+        ).reshape(len(datas), p)
+        d = self.thresholds
+        rel = np.where(d > 0, upper / np.where(d > 0, d, 1.0), upper - d)
+        return float(np.max(rel)), upper
+
+    def _keep_safest(self, datas, iteration: int) -> float:
+        """Score the current meta-iterate (measured on ``datas``, before its step) and keep it
+        as π_s when it is the safest so far. Returns its score."""
+        score, upper = self.safest_score(datas)
+        if self.safest is None or score < self.safest["score"]:
+            self.safest = {
+                "policy": {k: v.detach().clone() for k, v in self.policy.state_dict().items()},
+                "score": score,
+                "iteration": int(iteration),
+                "bounds": upper.max(axis=0).tolist(),
+            }
+        return score
+
+    def fallback_policy(self):
+        """π_s, the safest meta-iterate meta-training kept (module docstring), as a policy of the
+        meta-policy's class; None before the first iteration."""
+        if self.safest is None:
+            return None
+        policy = self.policy.clone()
+        policy.load_state_dict(self.safest["policy"])
+        return policy
+
+    def fallback_description(self) -> str | None:
+        if self.safest is None:
+            return None
+        return (
+            f"π_s, the safest meta-iterate (iteration {self.safest['iteration']}, training-task "
+            f"cost bound {self.safest['score']:.3g}·d)"
         )
 
     def _meta_rule(self, meta_costs, datas=None):
@@ -455,6 +514,7 @@ class SafeMetaDual(LearnerBase):
             "violation_streak": self._violation_streak,
             "best_violation": float(self._best_violation),
             "adaptation": to_dict(self.adaptation),
+            "safest": None if self.safest is None else dict(self.safest),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -466,6 +526,8 @@ class SafeMetaDual(LearnerBase):
             self.task_calibrator.load_state_dict(state["task_calibrator"])
         self._violation_streak = int(state["violation_streak"])
         self._best_violation = float(state["best_violation"])
+        safest = state.get("safest")  # checkpoints before issue 20's fallback have none
+        self.safest = None if safest is None else dict(safest)
 
 
 register_learner("safe-meta-dual", SafeMetaDual)

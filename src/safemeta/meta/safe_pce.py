@@ -416,6 +416,14 @@ class SafePCE:
         }
 
     # --- testing (Alg. 2) ---------------------------------------------------------------------
+    def fallback_policy(self):
+        """π_s, the simultaneously-feasible policy training kept (π_0 of every test task), as
+        the fallback policy of deployment (``MetaPolicy.adapt``)."""
+        return self.policy.clone()
+
+    def fallback_description(self) -> str:
+        return "π_s, safe-pce's simultaneously-feasible policy (also its π_0)"
+
     def _scales(self) -> np.ndarray:
         if self.adaptation.width_scale == "normalised":
             return np.full(1 + len(self.thresholds), 1.0 / (1.0 - float(self.family.gamma)))

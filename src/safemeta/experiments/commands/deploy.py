@@ -1,12 +1,17 @@
 """``safemeta adapt`` and ``safemeta evaluate``: from a trained run to a deployed policy.
 
 - ``safemeta adapt --run DIR (--task-index I [--split test] | --task-file FILE) [--steps K]
-  [--episodes E] [--seed S] [--out FILE] [--allow-uncertified]``: adapts the run's meta-policy to
+  [--episodes E] [--seed S] [--out FILE] [--allow-uncertified] [--fallback PATH]
+  [--fallback-mode none|run|auto]``: adapts the run's meta-policy to
   one task (:meth:`safemeta.deploy.MetaPolicy.adapt`), writes the adapted policy to ``FILE``
   (default ``DIR/adapted/<split>-<I>.pt``) and the per-step metrics to ``FILE`` with the suffix
   ``.json``. When no step's certificate accepted a policy it writes nothing and exits 4 with one
   line (the task, each step's measured cost with its interval), unless ``--allow-uncertified``
   (then it writes π_0, the last certified policy there is, marked ``certified: false``).
+  ``--fallback PATH`` (a saved policy of the meta-policy's class): it runs in place of an
+  adapted policy the certificate did not certify safe, and is written instead of π_0 when no
+  step is certified (certified only if a batch it ran certified it); ``--fallback-mode``
+  (default: ``auto`` with ``--fallback``, else the run's ``test.fallback``).
 - ``safemeta evaluate --policy FILE (--run DIR --task-index I | --task-file FILE) [--episodes N]
   [--deterministic] [--video FILE.mp4] [--picture FILE.png] [--json FILE]``: prints the reward
   and every cost with confidence intervals against the thresholds
@@ -83,6 +88,20 @@ def add_commands(sub, *, positive_int, nonneg_int) -> None:
         action="store_true",
         help="write the policy even when no adaptation step's certificate accepted one (it is "
         "then π_0, marked certified: false); without it such an adapt exits 4 and writes nothing",
+    )
+    p.add_argument(
+        "--fallback",
+        default=None,
+        metavar="PATH",
+        help="a saved policy (Policy.save, e.g. an earlier adapt --out) to run when the adapted "
+        "policy is not certified safe, and to write instead of π_0 when no step is certified",
+    )
+    p.add_argument(
+        "--fallback-mode",
+        default=None,
+        choices=("none", "run", "auto"),
+        help="when the fallback runs (default: auto with --fallback, else the run's "
+        "test.fallback; auto also uses the π_s the run kept)",
     )
     _family_module_arg(p)
     p.set_defaults(func=cmd_adapt)
@@ -214,9 +233,13 @@ def cmd_adapt(args: argparse.Namespace) -> int:
         target, name = args.task_index, f"{args.split}-{args.task_index}"
 
     def progress(entry):
+        safe = {True: "certified safe", False: "not certified safe", None: ""}
+        ran = f"  ran {entry['policy_ran']}" if entry.get("policy_ran") else ""
+        tail = safe[entry.get("certified_safe")]
         print(
             f"step {entry['step']}: reward {entry['reward']:.3f}  costs "
-            f"{[round(c, 3) for c in entry['costs']]}  {entry.get('certification', '')}",
+            f"{[round(c, 3) for c in entry['costs']]}  {entry.get('certification', '')}"
+            f"{ran}{', ' + tail if tail else ''}",
             flush=True,
         )
 
@@ -229,6 +252,8 @@ def cmd_adapt(args: argparse.Namespace) -> int:
             split=args.split,
             progress=progress,
             require_certified=not args.allow_uncertified,
+            fallback=getattr(args, "fallback", None),
+            fallback_mode=getattr(args, "fallback_mode", None),
             **extra,
         )
     except UncertifiedPolicyError as exc:

@@ -62,6 +62,19 @@ class TestConfig:
         high_open=True,
     )
 
+    fallback: str = option(
+        "none",
+        "When a fallback policy runs at meta-test and deployment (`safemeta adapt`): `none` "
+        "(never), `run` (a fallback is required) or `auto` (when there is one: the run's π_s, "
+        "the safest meta-iterate of safe-meta-dual or safe-pce's simultaneously-feasible "
+        "policy, or `safemeta adapt --fallback PATH`). With one, the next batch runs the "
+        "fallback in place of an adapted policy the certificate did not certify safe (and "
+        "adaptation continues from it; it is tested with the same bound), and it is handed "
+        "over instead of π_0 when no step is certified. `none` by measurement "
+        "(docs/results/issue20-fallback.md).",
+        choices=("none", "run", "auto"),
+    )
+
     def validate(self) -> None:
         if self.max_eval_episodes is not None and not self.decide:
             raise ConfigError(

@@ -57,6 +57,11 @@ def run_meta_test(
                 file=sys.stderr,
             )
 
+    mode = getattr(tc, "fallback", "none")
+    fallback = None
+    if mode != "none":
+        keep = getattr(learner, "fallback_policy", None)
+        fallback = keep() if callable(keep) else None
     t0 = time.perf_counter()
     result = meta_test(
         learner,
@@ -72,6 +77,8 @@ def run_meta_test(
         decision=Decision(
             decide=tc.decide, max_episodes=tc.max_eval_episodes, confidence=tc.eval_confidence
         ),
+        fallback=fallback,
+        fallback_mode=mode,
         **sampler_kwargs,
     )
     result["split"] = split
