@@ -191,7 +191,17 @@ def main(argv=None):
     ap.add_argument("--slack", type=float, nargs=2, default=(0.1, 0.3))
     ap.add_argument("--meta", default='{"meta_cost_margin": 0.0}', help="meta.* options (JSON)")
     ap.add_argument("--out", default="benchmarks/results/issue20_fallback.json")
+    ap.add_argument(
+        "--render", nargs="*", default=None, metavar="JSON", help="print the tables of results"
+    )
     args = ap.parse_args(argv)
+    if args.render is not None:
+        for f in args.render:
+            saved = json.loads(Path(f).read_text())
+            a = saved["args"]
+            print(f"K = {a['steps']}, E = {a['explore']} ({Path(f).name}):\n")
+            print(table(saved))
+        return 0
     out = {"args": vars(args), "results": {}}
     for fam in args.families.split(","):
         runs = [run(fam, s, args) for s in range(args.seeds)]

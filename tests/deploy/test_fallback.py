@@ -36,10 +36,13 @@ class Scripted:
     """A learner whose rule step on task i at step k says ``script[k][i] = (certification,
     own bound, candidate bound)`` (bounds relative to d); an accepted step moves the policy."""
 
-    def __init__(self, policy, script):
+    rule_name = "dual"
+
+    def __init__(self, policy, script, d=D):
         self.policy = policy
         self.script = script
-        self.thresholds = np.array([D])
+        self.d = float(d)
+        self.thresholds = np.array([self.d])
         self.k = 0
         self.seen: list[list] = []  # the policies each step adapted (what ran)
 
@@ -58,13 +61,19 @@ class Scripted:
                     certification=cert,
                     kl=0.0,
                     certificate={
-                        "cost_bound": np.array([own * D]),
-                        "candidate_bound": None if cand is None else np.array([cand * D]),
+                        "cost_bound": np.array([own * self.d]),
+                        "candidate_bound": None if cand is None else np.array([cand * self.d]),
                     },
                 )
             )
         self.k += 1
         return out, infos, state
+
+    def state_dict(self):
+        return {"k": self.k}
+
+    def load_state_dict(self, state):
+        self.k = state["k"]
 
 
 @pytest.fixture(scope="module")
@@ -278,20 +287,20 @@ def test_adapt_hands_over_the_fallback_when_nothing_is_certified(run, tmp_path):
     assert diag[0]["certified_safe"] == (diag[0]["cost_bound"][0] <= meta.thresholds[0])
     cert = out.metadata["certificate"]
     assert out.metadata["adaptation"]["fallback"] == f"fallback '{path}'"
-    if not any(s["certified"] for s in diag):  # nothing certified: the fallback comes back
-        assert cert["policy"] == "fallback"
-        ran_safe = [s for s in diag if s["policy_ran"] == "fallback" and s["certified_safe"]]
-        assert cert["certified"] == bool(ran_safe) == out.certified
-        if not ran_safe:
-            assert _same(out.module, user)
-    # the fallback ran exactly after an uncertified, unchanged (rejected) step
-    for prev, cur in zip(diag[:-1], diag[1:]):
-        if prev["certified_safe"] is False and cur["certification"] == "rejected":
-            assert cur["policy_ran"] == "fallback" or prev["policy_ran"] != "fallback"
+    # 4 episodes certify nothing here (seeded, so exactly): π_0 is not certified safe and its
+    # step is rejected, so the fallback runs at k = 1, is tested (not certified), runs again
+    assert [s["policy_ran"] for s in diag] == ["π_0", "fallback", "fallback"]
+    assert [s["certified_safe"] for s in diag] == [False, False, False]
+    assert [s["certification"] for s in diag[1:]] == ["rejected", "rejected"]
+    assert diag[1]["cost_bound"] == diag[2]["cost_bound"]  # the fallback's own test, kept
+    assert diag[1]["cost_bound"][0] > meta.thresholds[0]
+    # nothing certified: the fallback comes back, uncertified, with the reason
+    assert cert["policy"] == "fallback" and cert["certified"] is False and not out.certified
+    assert "the fallback ran but no batch certified it" in cert["reason"]
+    assert _same(out.module, user)
     # require_certified refuses the uncertified fallback as it refuses π_0
-    if not out.certified:
-        with pytest.raises(safemeta.deploy.UncertifiedPolicyError):
-            meta.adapt(0, steps=2, episodes=4, seed=1, fallback=path, require_certified=True)
+    with pytest.raises(safemeta.deploy.UncertifiedPolicyError, match="is fallback"):
+        meta.adapt(0, steps=2, episodes=4, seed=1, fallback=path, require_certified=True)
     # the same seed gives the same result
     with pytest.warns(safemeta.deploy.UncertifiedPolicyWarning):
         again = meta.adapt(0, steps=2, episodes=4, seed=1, fallback=path)
@@ -306,6 +315,34 @@ def test_adapt_hands_over_the_fallback_when_nothing_is_certified(run, tmp_path):
     with pytest.warns(safemeta.deploy.UncertifiedPolicyWarning):
         own = meta.adapt(0, steps=1, episodes=4, seed=1, fallback_mode="auto")
     assert own.metadata["adaptation"]["fallback"].startswith("π_s, the safest meta-iterate")
+
+
+def test_adapt_hands_over_a_fallback_its_own_batch_certified(run):
+    """A fallback whose own test put it at or below d is handed over as certified (the
+    high-confidence bound of the batch it ran), when no rule step was certified."""
+    from safemeta.deploy.meta import MetaPolicy
+
+    real = safemeta.load(run)
+    d = float(real.thresholds[0])
+    script = [[("rejected", 2.0, None)], [("rejected", 0.4, None)], [("rejected", 0.6, None)]]
+    scripted = Scripted(real.learner.policy, script, d)
+    meta = MetaPolicy(real.run_dir, real.config, real.family, scripted, finished_iterations=3)
+    user = _fallback(real.learner)
+    out = meta.adapt(0, steps=3, episodes=4, seed=0, fallback=Policy(user))
+    diag = out.diagnostics
+    assert [s["policy_ran"] for s in diag] == ["π_0", "fallback", "fallback", "fallback"]
+    assert [s["certified_safe"] for s in diag] == [False, True, True, True]
+    cert = out.metadata["certificate"]
+    assert cert["certified"] is True and out.certified is True and cert["policy"] == "fallback"
+    assert cert["kind"] == "high-confidence" and cert["policy_step"] == 3
+    assert cert["bound"] == pytest.approx([0.4 * d])  # min(0.4, 0.6)·d, its own tests
+    assert _same(out.module, user)
+    # with fallback_mode none the same script hands over π_0, uncertified
+    scripted.k = 0
+    with pytest.warns(safemeta.deploy.UncertifiedPolicyWarning):
+        plain = meta.adapt(0, steps=3, episodes=4, seed=0, fallback=Policy(user),
+                           fallback_mode="none")  # fmt: skip
+    assert plain.metadata["certificate"]["policy"] == "π_0" and not plain.certified
 
 
 def test_adapt_refuses_a_fallback_that_does_not_fit(run, tmp_path):
@@ -331,3 +368,29 @@ def test_cli_fallback_with_a_bad_path_exits_2_with_one_line(run, tmp_path):
     assert r.returncode == 2, r.stderr
     assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
     assert "fallback policy" in lines[0] and "does not exist" in lines[0]
+
+
+def test_meta_test_json_says_what_ran_and_whether_it_was_certified(run):
+    from safemeta.experiments.run import load_run
+    from safemeta.meta.evaluator import meta_test
+
+    _, family, learner = load_run(run)
+    tasks = family.sample_test(3, seed=2)
+    out = {}
+    for mode in ("none", "auto"):
+        fb = learner.fallback_policy() if mode == "auto" else None
+        out[mode] = meta_test(learner, family, tasks, steps=2, explore_episodes=4,
+                              eval_episodes=4, seed=0, fallback=fb, fallback_mode=mode)  # fmt: skip
+        assert out[mode]["fallback"] == {"mode": mode, "policy": fb is not None}
+        for s in out[mode]["steps"]:
+            ran, safe = s["task_policy_ran"], s["task_certified_safe"]
+            assert s["policy_ran"] == {n: ran.count(n) for n in ("π_0", "π_k", "fallback")}
+            assert sum(s["certified_safe"].values()) == len(tasks)
+            for bound, ok in zip(s["task_cost_bounds"], safe):
+                assert ok == (bound is not None and bound[0] <= family.thresholds[0])
+    # the first step is the same with and without the fallback (π_0 ran, same batches)
+    a, b = out["none"]["steps"][0], out["auto"]["steps"][0]
+    assert a["task_costs"] == b["task_costs"] and a["task_cost_bounds"] == b["task_cost_bounds"]
+    assert out["none"]["steps"][1]["policy_ran"]["fallback"] == 0
+    uncertified = sum(1 for ok in a["task_certified_safe"] if not ok)
+    assert out["auto"]["steps"][1]["policy_ran"]["fallback"] <= uncertified
