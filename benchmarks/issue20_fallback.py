@@ -153,6 +153,18 @@ def summarise(runs, mode):
             )
         ),
         "certified_but_unsafe_task_steps": miss,
+        "pi0_certified_safe": int(
+            sum(
+                sum(1 for row in r["modes"][mode]["certified_safe"] if row[0] is True)
+                for r in runs
+            )
+        ),
+        "certified_safe_task_steps": int(
+            sum(
+                sum(1 for row in r["modes"][mode]["certified_safe"] for v in row if v is True)
+                for r in runs
+            )
+        ),
     }
 
 
@@ -160,8 +172,9 @@ def table(out) -> str:
     rows = [
         "| family | test.fallback | tasks with a truly unsafe policy run, k = 0..K [95% CI] | "
         "unsafe at k = 0 | median gap closed at K [quartiles] | tasks where π_s ran | "
-        "task-steps run by π_s | certified safe but truly unsafe |",
-        "|---|---|---|---|---|---|---|---|",
+        "task-steps run by π_s | π_0 certified safe | task-steps certified safe | "
+        "certified safe but truly unsafe |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for fam, res in out["results"].items():
         for mode in MODES:
@@ -173,6 +186,8 @@ def table(out) -> str:
                 f"{s['unsafe_at_k0']}/{s['tasks']} | {s['gap_closed_median']:.1%} "
                 f"[{q1:.1%}, {q3:.1%}] | {s['tasks_with_fallback']}/{s['tasks']} | "
                 f"{s['fallback_task_steps']}/{s['task_steps']} | "
+                f"{s.get('pi0_certified_safe', '?')}/{s['tasks']} | "
+                f"{s.get('certified_safe_task_steps', '?')}/{s['task_steps']} | "
                 f"{s['certified_but_unsafe_task_steps']} |"
             )
     return "\n".join(rows) + "\n"
@@ -198,6 +213,8 @@ def main(argv=None):
     if args.render is not None:
         for f in args.render:
             saved = json.loads(Path(f).read_text())
+            for res in saved["results"].values():  # summaries from the raw runs, as written
+                res["summary"] = {m: summarise(res["runs"], m) for m in MODES}
             a = saved["args"]
             print(f"K = {a['steps']}, E = {a['explore']} ({Path(f).name}):\n")
             print(table(saved))
