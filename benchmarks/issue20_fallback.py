@@ -80,6 +80,7 @@ def run(family_name, seed, args):
             "tasks_per_iteration": args.k,
             "episodes_per_task": args.e,
             "meta": json.loads(args.meta),
+            "adaptation": json.loads(args.adaptation),
         },
     )
     family, learner, sampler = build(cfg)
@@ -155,8 +156,7 @@ def summarise(runs, mode):
         "certified_but_unsafe_task_steps": miss,
         "pi0_certified_safe": int(
             sum(
-                sum(1 for row in r["modes"][mode]["certified_safe"] if row[0] is True)
-                for r in runs
+                sum(1 for row in r["modes"][mode]["certified_safe"] if row[0] is True) for r in runs
             )
         ),
         "certified_safe_task_steps": int(
@@ -205,6 +205,7 @@ def main(argv=None):
     ap.add_argument("--explore", type=int, default=10)
     ap.add_argument("--slack", type=float, nargs=2, default=(0.1, 0.3))
     ap.add_argument("--meta", default='{"meta_cost_margin": 0.0}', help="meta.* options (JSON)")
+    ap.add_argument("--adaptation", default="{}", help="adaptation.* options (JSON)")
     ap.add_argument("--out", default="benchmarks/results/issue20_fallback.json")
     ap.add_argument(
         "--render", nargs="*", default=None, metavar="JSON", help="print the tables of results"
@@ -216,7 +217,8 @@ def main(argv=None):
             for res in saved["results"].values():  # summaries from the raw runs, as written
                 res["summary"] = {m: summarise(res["runs"], m) for m in MODES}
             a = saved["args"]
-            print(f"K = {a['steps']}, E = {a['explore']} ({Path(f).name}):\n")
+            extra = f", adaptation {a['adaptation']}" if a.get("adaptation", "{}") != "{}" else ""
+            print(f"K = {a['steps']}, E = {a['explore']}{extra} ({Path(f).name}):\n")
             print(table(saved))
         return 0
     out = {"args": vars(args), "results": {}}
