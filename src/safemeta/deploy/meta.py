@@ -325,8 +325,10 @@ class MetaPolicy:
         What comes back is the last *certified* policy: π_j for the last step j whose
         certificate accepted it (the ``dual`` rule's high-confidence or plug-in certificate; a
         rejected step keeps π_j, so this is π_K), or, when no step was certified, π_0 (the
-        meta-policy, which no certificate covers; a fallback policy once one exists, see
-        :meth:`_fallback_policy`) with an :class:`UncertifiedPolicyWarning`. A rule without a
+        meta-policy, which no certificate covers) — or, with a fallback in use (``fallback``,
+        ``fallback_mode``), the fallback, certified only when the bound of a batch it ran put it
+        at or below d — with an :class:`UncertifiedPolicyWarning` when uncertified. A step
+        whose output did not run (the fallback ran in its place) certifies nothing. A rule without a
         certificate (``cpo``, ``crpo``, ``pg``, ...) certifies nothing, so with it adapt returns
         π_0 and says so. The result's ``certified`` and ``metadata["certificate"]`` record it.
 
