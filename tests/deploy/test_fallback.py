@@ -299,8 +299,9 @@ def test_adapt_hands_over_the_fallback_when_nothing_is_certified(run, tmp_path):
     assert "the fallback ran but no batch certified it" in cert["reason"]
     assert _same(out.module, user)
     # require_certified refuses the uncertified fallback as it refuses π_0
-    with pytest.raises(safemeta.deploy.UncertifiedPolicyError, match="is fallback"):
+    with pytest.raises(safemeta.deploy.UncertifiedPolicyError, match="is fallback") as err:
         meta.adapt(0, steps=2, episodes=4, seed=1, fallback=path, require_certified=True)
+    assert "π_0: " in str(err.value) and "the fallback at k = 1: " in str(err.value)
     # the same seed gives the same result
     with pytest.warns(safemeta.deploy.UncertifiedPolicyWarning):
         again = meta.adapt(0, steps=2, episodes=4, seed=1, fallback=path)

@@ -77,7 +77,9 @@ def uncertified_message(policy, what: str, *, would: bool = False) -> str:
             lo, hi = (s.get("cost_intervals") or [[float("nan")] * 2] * len(s["costs"]))[i]
             label = f"{names[i]} " if len(names) > 1 and i < len(names) else ""
             costs.append(f"{label}{c:.3g} [{lo:.3g}, {hi:.3g}] vs d={d:g}")
-        parts.append(f"π_{s['step']}: {', '.join(costs)}")
+        who = "the fallback" if s.get("policy_ran") == "fallback" else "π"
+        parts.append(f"{who} at k = {s['step']}" if who != "π" else f"π_{s['step']}")
+        parts[-1] += f": {', '.join(costs)}"
     handed = cert.get("policy") or "π_0"
     if handed == "π_0":
         handed = "π_0, the meta-policy, which no certificate covers"
