@@ -264,3 +264,54 @@ def test_importance_step_bounds_are_checked_and_may_be_degenerate():
     # an early end is charged at the upper bound for the π_θ-trajectories that live longer
     d_end, _ = cert.importance_change_terms(lr, const, mask, 0.9, [[1.0, 1.0], [1.0, 1.0]], 2.0)
     assert np.any(np.abs(d_end[:10]) > 1e-3) and np.allclose(d_end[10:], 0.0, atol=1e-12)
+
+
+def _betting_reference(x, alpha, low, high, hedge=0.75, max_bet=0.5):
+    """An independent scalar implementation of the documented hedged betting bound."""
+    z = [(v - low) / (high - low) for v in x]
+    lam, s, ss, var = [], 0.0, 0.0, 0.25  # var: the running variance after j - 1 values
+    for j, zj in enumerate(z, start=1):
+        prev_var = var
+        lam.append(math.sqrt(2 * math.log(1 / alpha) / (prev_var * j * math.log(1 + j))))
+        s += zj
+        mu = (0.5 + s) / (j + 1)
+        ss += (zj - mu) ** 2
+        var = (0.25 + ss) / (j + 1)
+
+    def log_capital(m):
+        total = 0.0
+        for lj, zj in zip(lam, z):
+            b = min(lj, max_bet) if hedge is None else min(lj, hedge / max(1 - m, 1e-12))
+            total += math.log1p(b * (m - zj))
+        return total
+
+    target = math.log(1 / alpha)
+    if log_capital(1.0) < target:
+        return high
+    lo, hi = 0.0, 1.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if log_capital(mid) >= target:
+            hi = mid
+        else:
+            lo = mid
+    return low + hi * (high - low)
+
+
+@pytest.mark.parametrize("hedge", [0.75, None])
+@pytest.mark.parametrize("seed, n, alpha", [(0, 5, 0.05), (1, 30, 0.1), (2, 80, 0.01)])
+def test_betting_upper_matches_an_independent_implementation(hedge, seed, n, alpha):
+    x = -1.0 + 3.0 * np.random.default_rng(seed).beta(1.5, 4.0, size=n)
+    ours = cert.betting_upper(x, alpha, (-1.0, 2.0), hedge=hedge)
+    assert float(ours) == pytest.approx(_betting_reference(x, alpha, -1.0, 2.0, hedge), abs=1e-9)
+
+
+def test_edge_values_of_the_small_functions():
+    # a zero-spread sample at alpha = 0 certifies nothing (+inf, not nan)
+    assert np.isinf(cert.student_t_upper(np.ones((4, 1)), 0.0)).all()
+    assert np.isinf(cert.bernstein_upper(np.ones((4, 1)), 0.0, 1.0)).all()
+    # a degenerate per-step bound and a one-step horizon are valid
+    np.testing.assert_allclose(cert.episode_cost_range([[1.0, 1.0]], 0.9, 1), [[1.0, 1.0]])
+    # a bound straddling 0: the low end needs the longest episode, the high end too
+    h = 1 + 0.5 + 0.25
+    np.testing.assert_allclose(cert.episode_cost_range([[-1.0, 3.0]], 0.5, 3), [[-h, 3 * h]])
