@@ -315,3 +315,16 @@ def test_edge_values_of_the_small_functions():
     # a bound straddling 0: the low end needs the longest episode, the high end too
     h = 1 + 0.5 + 0.25
     np.testing.assert_allclose(cert.episode_cost_range([[-1.0, 3.0]], 0.5, 3), [[-h, 3 * h]])
+
+
+@pytest.mark.parametrize("bound", ["bernstein", "betting"])
+def test_values_outside_the_declared_range_are_refused_rounding_is_not(bound):
+    r = [[0.0, 1.0], [-2.0, 10.0]]
+    ok = np.array([[0.0, -2.0], [1.0, 10.0], [0.5, 3.0]])
+    edge = ok + np.array([[-1e-10, -1e-9], [1e-10, 9e-9], [0.0, 0.0]])  # within the tolerance
+    cert.mean_upper(edge, 0.05, bound, r)
+    for row, col, v in ((0, 0, -1e-6), (1, 0, 1.0 + 1e-6), (0, 1, -2.0 - 1e-6), (1, 1, 10.1)):
+        bad = ok.copy()
+        bad[row, col] = v
+        with pytest.raises(ValueError, match="declared cost bounds are wrong"):
+            cert.mean_upper(bad, 0.05, bound, r)
