@@ -328,3 +328,16 @@ def test_values_outside_the_declared_range_are_refused_rounding_is_not(bound):
         bad[row, col] = v
         with pytest.raises(ValueError, match="declared cost bounds are wrong"):
             cert.mean_upper(bad, 0.05, bound, r)
+
+
+def test_one_constraint_may_come_without_its_axis():
+    terms = np.array([0.1, 0.3, 0.2, 0.4])
+    flat = cert.safety_test(terms, np.array([0.2]), np.array([1.0]), 0.05)
+    col = cert.safety_test(terms[:, None], np.array([0.2]), np.array([1.0]), 0.05)
+    assert flat.passed == col.passed
+    np.testing.assert_array_equal(flat.change_bound, col.change_bound)
+    lr, costs, mask = _episodes(p=1)
+    x2, r2 = cert.importance_change_terms(lr, costs[:, :, 0], mask, 0.9, (-1.0, 3.0), 2.0)
+    x3, r3 = cert.importance_change_terms(lr, costs, mask, 0.9, (-1.0, 3.0), 2.0)
+    np.testing.assert_array_equal(x2, x3)
+    np.testing.assert_array_equal(r2, r3)
