@@ -355,18 +355,18 @@ class MetaPolicy:
         family, task, source = self._resolve(task_or_env, split, cost, horizon)
         if fallback_mode is None:
             fallback_mode = "auto" if fallback is not None else getattr(tc, "fallback", "none")
-        from safemeta.meta.evaluator import FALLBACK_MODES
+        from safemeta.meta.evaluator import check_fallback
 
-        if fallback_mode not in FALLBACK_MODES:
-            raise UserError(
-                f"fallback_mode must be one of {', '.join(FALLBACK_MODES)}, got {fallback_mode!r}"
-            )
+        check_fallback(fallback_mode, True, name="fallback_mode")  # the mode, before any load
         found = None if fallback_mode == "none" else self._fallback_policy(fallback)
-        if fallback_mode == "run" and found is None:
-            raise UserError(
-                "fallback_mode is 'run' but there is no fallback policy (the run kept none): "
-                "pass one with fallback=... (safemeta adapt --fallback PATH) or use 'auto'"
-            )
+        check_fallback(
+            fallback_mode,
+            found,
+            name="fallback_mode",
+            setting="fallback_mode",
+            kept="the run kept none",
+            how="with fallback=..., safemeta adapt --fallback PATH",
+        )
         fallback_module, fallback_name = found if found is not None else (None, None)
         d = self.thresholds
         saved = copy.deepcopy(self.learner.state_dict())

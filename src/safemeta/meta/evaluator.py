@@ -208,6 +208,25 @@ def certificate_bounds(info) -> tuple[np.ndarray | None, np.ndarray | None, bool
     return own, nxt, changed
 
 
+def check_fallback(
+    mode: str,
+    fallback,
+    *,
+    name: str = "the fallback mode",
+    setting: str = "test.fallback",
+    kept: str = "the run kept no π_s and none was passed",
+    how: str = "adapt(fallback=...), --fallback PATH",
+) -> None:
+    """UserError for an unknown fallback ``mode`` or mode ``run`` without a ``fallback``."""
+    if mode not in FALLBACK_MODES:
+        raise UserError(f"{name} must be one of {', '.join(FALLBACK_MODES)}, got {mode!r}")
+    if mode == "run" and fallback is None:
+        raise UserError(
+            f"{setting} is 'run' but there is no fallback policy ({kept}): pass one ({how}) "
+            "or use 'auto'"
+        )
+
+
 def _min_bound(a, b):
     if a is None:
         return b
@@ -266,15 +285,7 @@ def adaptation_steps(
     tested like any π_k. The confidence spending of the rule's state continues over the
     switch, so the union bound over the K tests holds with the fallback in the sequence.
     """
-    if fallback_mode not in FALLBACK_MODES:
-        raise UserError(
-            f"the fallback mode must be one of {', '.join(FALLBACK_MODES)}, got {fallback_mode!r}"
-        )
-    if fallback_mode == "run" and fallback is None:
-        raise UserError(
-            "test.fallback is 'run' but there is no fallback policy (the run kept no π_s and "
-            "none was passed): pass one (adapt(fallback=...), --fallback PATH) or use 'auto'"
-        )
+    check_fallback(fallback_mode, fallback)
     use_fallback = fallback is not None and fallback_mode != "none"
     d = np.asarray(
         getattr(learner, "thresholds", None) if thresholds is None else thresholds, np.float64

@@ -71,7 +71,7 @@ class LinearFeatureCritic:
     def fit(self, obs: torch.Tensor, mask: torch.Tensor, targets: torch.Tensor) -> None:
         T, E = mask.shape
         phi = self.features(obs)
-        self._last = (obs, phi)  # predict(obs) right after fit(obs, ...) reuses the features
+        self._last = (obs, phi)  # the next predict(obs) right after fit(obs, ...) reuses them
         X = phi.reshape(T * E, -1)
         m = (mask.detach().reshape(T * E, 1) > 0).to(torch.float64)
         Y = targets.detach().to(torch.float64).reshape(T * E, -1) * m
@@ -93,6 +93,7 @@ class LinearFeatureCritic:
         if self.coef is None:
             raise RuntimeError("fit the critic before predicting")
         last_obs, phi = self._last
+        self._last = (None, None)  # used once: a critic kept afterwards holds no features
         if obs is not last_obs:
             phi = self.features(obs)
         return phi @ self.coef

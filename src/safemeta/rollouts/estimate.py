@@ -154,9 +154,6 @@ def estimate(
     model = make_critic(critic)
     model.fit(batch.obs, batch.mask, to_go)
     values = model.predict(batch.obs)
-    if isinstance(critic, str) and hasattr(model, "_last"):
-        # the batch keeps its fresh critic (AdaptationBatch.critic), not the fit's features
-        model._last = (None, None)
     adv, _ = gae(signals, values, batch.mask, gamma, lam)
     td, _ = gae(signals, values, batch.mask, gamma, 0.0)
 
