@@ -438,7 +438,8 @@ def test_every_candidate_selection_gives_a_step_within_reach(options):
 
 def test_the_importance_test_bounds_the_held_out_change_terms_only():
     """The default test: an accepted step's change bound is the betting bound of the importance
-    change terms D of the held-out episodes (recomputed here from the batch), and a hand-built
+    change terms D of the held-out episodes (recomputed here from the batch, with the range the
+    tables' ratio bounds give), and a hand-built
     batch without source episodes is refused with the fix."""
     from safemeta.adaptation.certificate import importance_change_terms, mean_upper
     from safemeta.adaptation.dual.high_confidence import _log_ratio_grid
@@ -469,6 +470,7 @@ def test_the_importance_test_bounds_the_held_out_change_terms_only():
             batch.gamma,
             batch.cost_bounds,
             cfg.high_confidence.rho_max,
+            new.log_ratio_bounds(pol),  # the candidate's ratio bounds narrow the range
         )
         a_change = cert["alpha"] * (1 - cfg.high_confidence.cost_bound_share)
         np.testing.assert_allclose(

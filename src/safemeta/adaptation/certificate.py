@@ -471,7 +471,13 @@ def _importance_x(w, cc, disc, hi) -> np.ndarray:
 
 
 def importance_change_terms(
-    log_ratios, costs, mask, gamma: float, step_bounds, rho_max: float
+    log_ratios,
+    costs,
+    mask,
+    gamma: float,
+    step_bounds,
+    rho_max: float,
+    log_ratio_bounds: tuple[float, float] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-episode variables D_{e,i} whose mean is an upper bound on the cost change
     J_{c_i}(π_θ) − J_{c_i}(π_k), from episodes of π_k, whatever any critic; with their range.
@@ -485,13 +491,36 @@ def importance_change_terms(
     narrow. Per step (w − 1) ∈ [−1, ρ_max − 1] and c − c̄ ∈ [c_i − c̄_i, 0], so D_{e,i} lies in
     [−h (ρ_max − 1)(c̄_i − c_i), h (c̄_i − c_i)] (c_i = min(lo_i, 0), c̄_i = max(hi_i, 0)).
     Same arguments as :func:`importance_cost_terms`.
+
+    ``log_ratio_bounds`` (ℓ_lo ≤ 0 ≤ ℓ_hi), when the candidate's per-step log-ratio
+    log π_θ(a|s) − log π_k(a|s) is known to lie in [ℓ_lo, ℓ_hi] at *every* state and action
+    (e.g. two tables: :meth:`~safemeta.policies.TabularSoftmaxPolicy.log_ratio_bounds`; fixed
+    before the held-out episodes are seen), narrows the range: ρ_{0:t} ∈ [e^{(t+1)ℓ_lo},
+    e^{(t+1)ℓ_hi}] on every trajectory (after an episode's end ρ is frozen inside the same
+    interval, as ℓ_lo ≤ 0 ≤ ℓ_hi), so
+
+        D_{e,i} ∈ [−(c̄_i − c_i) Σ_t γ^t (min(e^{(t+1)ℓ_hi}, ρ_max) − 1),
+                   (c̄_i − c_i) Σ_t γ^t (1 − e^{(t+1)ℓ_lo})],
+
+    a range that shrinks with the step (a small step's variable is known to be small, so its
+    bound is narrow where the fixed range charges every step the full h (c̄_i − c_i)).
     """
     w, cc, disc, hi, lo = _importance_parts(log_ratios, costs, mask, gamma, step_bounds, rho_max)
     x = _importance_x(w, cc, disc, hi)
     y = np.einsum("t,tnp->np", disc, cc)
     span = hi - lo
     h = float(disc.sum())
-    value_range = np.stack([-h * (rho_max - 1.0) * span, h * span], axis=1)
+    if log_ratio_bounds is None:
+        value_range = np.stack([-h * (rho_max - 1.0) * span, h * span], axis=1)
+        return x - y, value_range
+    l_lo, l_hi = (float(v) for v in log_ratio_bounds)
+    if not (l_lo <= 0.0 <= l_hi) or not (np.isfinite(l_lo) and np.isfinite(l_hi)):
+        raise ValueError(f"log_ratio_bounds must be finite with low <= 0 <= high, got {log_ratio_bounds}")
+    steps = np.arange(1, disc.shape[0] + 1, dtype=np.float64)
+    up = float(disc @ -np.expm1(steps * l_lo))  # Σ γ^t (1 − e^{(t+1)ℓ_lo})
+    top = np.minimum(np.exp(np.minimum(steps * l_hi, 700.0)), rho_max)
+    down = float(disc @ (top - 1.0))  # Σ γ^t (min(e^{(t+1)ℓ_hi}, ρ_max) − 1)
+    value_range = np.stack([-down * span, up * span], axis=1)
     return x - y, value_range
 
 

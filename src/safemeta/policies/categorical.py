@@ -63,6 +63,11 @@ def _inverse_cdf(probs: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
     return torch.where(noise[..., 0] == 0, mode, idx)
 
 
+#: widening of :meth:`TabularSoftmaxPolicy.log_ratio_bounds` (the certificate's per-sample
+#: log-ratios come from float32 log-probabilities, off by ~1e-6 from the float64 table's)
+LOG_RATIO_PAD = 1e-4
+
+
 class TabularSoftmaxPolicy(nn.Module):
     """π_θ(a|s) = exp θ[s, a] / Σ_b exp θ[s, b] on one-hot states (a table of logits).
 
@@ -141,6 +146,24 @@ class TabularSoftmaxPolicy(nn.Module):
         if any((p.n_states, p.n_actions) != shape for p in policies):
             return None
         return StackedTabularActor(policies)
+
+    def log_ratio_bounds(self, other: TabularSoftmaxPolicy) -> tuple[float, float]:
+        """[min, max] over every state s and action a of log π_self(a|s) − log π_other(a|s)
+        (float64, from both tables), widened by :data:`LOG_RATIO_PAD` for the float32 rounding
+        of the per-sample log-probabilities the certificate computes. min ≤ 0 ≤ max (both are
+        distributions). Bounds the per-step importance ratio of *every* trajectory, visited or
+        not: the certificate's importance test uses them to narrow the range of its variable.
+        """
+        if not isinstance(other, TabularSoftmaxPolicy) or (
+            (other.n_states, other.n_actions) != (self.n_states, self.n_actions)
+        ):
+            raise ValueError("log_ratio_bounds needs another table of the same shape")
+        with torch.no_grad():
+            diff = torch.log_softmax(self.logits.double(), -1) - torch.log_softmax(
+                other.logits.double(), -1
+            )
+        lo, hi = float(diff.min()), float(diff.max())
+        return min(lo, 0.0) - LOG_RATIO_PAD, max(hi, 0.0) + LOG_RATIO_PAD
 
     # --- copies ---------------------------------------------------------------------------
     def clone(self) -> TabularSoftmaxPolicy:

@@ -67,3 +67,13 @@ def flat_grad(
     return torch.cat(
         [(torch.zeros_like(p) if g is None else g).reshape(-1) for g, p in zip(grads, plist)]
     )
+
+
+def log_ratio_bounds(new, old) -> tuple[float, float] | None:
+    """Bounds on log π_new(a|s) − log π_old(a|s) over every state and action, from the policy
+    class's ``log_ratio_bounds`` (tables have them); None where the class cannot bound it (a
+    Gaussian's ratio is unbounded in the action)."""
+    fn = getattr(new, "log_ratio_bounds", None)
+    if fn is None or type(new) is not type(old):
+        return None
+    return fn(old)

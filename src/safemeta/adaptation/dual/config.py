@@ -201,6 +201,13 @@ class HighConfidenceConfig:
         "range of the test variable).",
         low=1.0,
     )
+    ratio_range: bool = option(
+        True,
+        "Narrow the range of the `importance` test's variable with the candidate's per-step "
+        "ratio bounds over every state and action, where the policy class has them (tables: "
+        "TabularSoftmaxPolicy.log_ratio_bounds; others keep the fixed range). Valid: the "
+        "bounds are fixed before the held-out episodes are seen.",
+    )
     cost_bounds: list[float] = option(
         default_factory=list,
         help="Per-step bounds of every cost, flattened [low_1, high_1, low_2, high_2, ...], for "
@@ -240,6 +247,7 @@ MOVED_KEYS: dict[str, str] = {
             "bound",
             "cost_test",
             "rho_max",
+            "ratio_range",
             "cost_bounds",
             "cost_range",
         ),

@@ -40,7 +40,8 @@ from safemeta.adaptation.dual.interface import Certificate
 from safemeta.adaptation.dual.natural import natural_moments_gen
 from safemeta.adaptation.dual.state import DualState, DualStepInfo
 from safemeta.errors import UserError
-from safemeta.policies.params import flat_params, set_flat_params
+from safemeta.policies.params import flat_params, log_ratio_bounds, set_flat_params
+
 from safemeta.rollouts.split import certificate_split, episode_ids
 
 
@@ -484,7 +485,13 @@ def high_confidence_gen(
         if importance:  # critic-free: truncated importance sampling of the true change
             log_ratio = _log_ratio_grid(tested[beta][0], test, data.source.horizon, test_cells)
             terms, terms_range = importance_change_terms(
-                log_ratio, test_costs, test_mask, data.gamma, bounds, hc.rho_max
+                log_ratio,
+                test_costs,
+                test_mask,
+                data.gamma,
+                bounds,
+                hc.rho_max,
+                log_ratio_bounds(cand, policy) if hc.ratio_range else None,
             )
             return safety_test(
                 terms, cost_bound, limits, a_change, cost_range, hc.bound, terms_range
