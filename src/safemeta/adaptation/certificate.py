@@ -515,7 +515,9 @@ def importance_change_terms(
         return x - y, value_range
     l_lo, l_hi = (float(v) for v in log_ratio_bounds)
     if not (l_lo <= 0.0 <= l_hi) or not (np.isfinite(l_lo) and np.isfinite(l_hi)):
-        raise ValueError(f"log_ratio_bounds must be finite with low <= 0 <= high, got {log_ratio_bounds}")
+        raise ValueError(
+            f"log_ratio_bounds must be finite with low <= 0 <= high, got {log_ratio_bounds}"
+        )
     steps = np.arange(1, disc.shape[0] + 1, dtype=np.float64)
     up = float(disc @ -np.expm1(steps * l_lo))  # Σ γ^t (1 − e^{(t+1)ℓ_lo})
     top = np.minimum(np.exp(np.minimum(steps * l_hi, 700.0)), rho_max)

@@ -41,7 +41,6 @@ from safemeta.adaptation.dual.natural import natural_moments_gen
 from safemeta.adaptation.dual.state import DualState, DualStepInfo
 from safemeta.errors import UserError
 from safemeta.policies.params import flat_params, log_ratio_bounds, set_flat_params
-
 from safemeta.rollouts.split import certificate_split, episode_ids
 
 
