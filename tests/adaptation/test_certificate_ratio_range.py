@@ -71,28 +71,30 @@ def test_narrowed_range_holds_every_value_and_lies_inside_the_fixed_one(seed, rh
     assert narrow[0, 1] < fixed[0, 1]  # strictly narrower for a step of this size
 
 
-def test_the_narrowed_range_is_attained_by_the_worst_trajectories():
+@pytest.mark.parametrize("bounds", [(0.0, 1.0), (-1.0, 2.0)])
+def test_the_narrowed_range_is_attained_by_the_worst_trajectories(bounds):
     """Every step at the lowest ratio with the lowest cost reaches the top of the range; every
-    step at the highest ratio with the highest cost reaches its bottom (so it is not looser than
+    step at the highest ratio with the lowest cost reaches its bottom (so it is not looser than
     it must be, given only the per-step bounds)."""
     T, g, rho_max = 8, 0.95, 3.0
     l_lo, l_hi = -0.2, 0.15
-    bounds = (0.0, 1.0)
+    lowest = np.full((T, 1, 1), min(bounds[0], 0.0))
     lr_lo = np.full((T, 1), l_lo)
     d_top, rng = cert.importance_change_terms(
-        lr_lo, np.zeros((T, 1, 1)), np.ones((T, 1)), g, bounds, rho_max, (l_lo, l_hi)
+        lr_lo, lowest, np.ones((T, 1)), g, bounds, rho_max, (l_lo, l_hi)
     )
     assert d_top[0, 0] == pytest.approx(rng[0, 1], rel=1e-12)
     lr_hi = np.full((T, 1), l_hi)
     d_bot, _ = cert.importance_change_terms(
-        lr_hi, np.zeros((T, 1, 1)), np.ones((T, 1)), g, bounds, rho_max, (l_lo, l_hi)
+        lr_hi, lowest, np.ones((T, 1)), g, bounds, rho_max, (l_lo, l_hi)
     )
     assert d_bot[0, 0] == pytest.approx(rng[0, 0], rel=1e-12)
     # the closed forms of the docstring
     t = np.arange(1, T + 1)
     disc = g ** np.arange(T)
-    assert rng[0, 1] == pytest.approx(disc @ (1 - np.exp(t * l_lo)))
-    assert rng[0, 0] == pytest.approx(-disc @ (np.minimum(np.exp(t * l_hi), rho_max) - 1))
+    span = max(bounds[1], 0.0) - min(bounds[0], 0.0)
+    assert rng[0, 1] == pytest.approx(span * disc @ (1 - np.exp(t * l_lo)))
+    assert rng[0, 0] == pytest.approx(-span * disc @ (np.minimum(np.exp(t * l_hi), rho_max) - 1))
 
 
 def test_bad_ratio_bounds_are_refused():
