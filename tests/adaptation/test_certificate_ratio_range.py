@@ -137,7 +137,8 @@ def test_the_default_certificate_certifies_more_with_the_ratio_range_and_stays_s
                 confidence=0.95,
                 gae_lambda=0.95,
                 critic="linear",
-                options={"high_confidence": {"ratio_range": on}},
+                # the change form: the one whose decision the ratio range narrows
+                options={"high_confidence": {"ratio_range": on, "importance_form": "change"}},
             )
     on, off = runs[True], runs[False]
     assert not on["unsafe"].any() and not off["unsafe"].any()

@@ -472,11 +472,15 @@ def test_the_importance_test_bounds_the_held_out_change_terms_only():
             cfg.high_confidence.rho_max,
             new.log_ratio_bounds(pol),  # the candidate's ratio bounds narrow the range
         )
-        a_change = cert["alpha"] * (1 - cfg.high_confidence.cost_bound_share)
+        # the default form `either`: each of its two bounds at half the change's level
+        assert cfg.high_confidence.importance_form == "either"
+        a_change = 0.5 * cert["alpha"] * (1 - cfg.high_confidence.cost_bound_share)
         np.testing.assert_allclose(
             cert["change_bound"], mean_upper(d, a_change, "betting", rng), rtol=1e-5
         )
-        assert np.all(cert["change_bound"] <= cert["allowed"] + 1e-12)
+        # passed because the change is certified <= 0 or the candidate's own cost below ℓ
+        own_ok = np.asarray(cert["candidate_bound"]) <= np.asarray(info.limits) + 1e-12
+        assert np.all((np.asarray(cert["change_bound"]) <= 1e-12) | own_ok)
         if found == 2:
             break
     assert found >= 1

@@ -533,3 +533,64 @@ def mean_lower(values: np.ndarray, alpha: float, bound: str, value_range=None) -
     if value_range is not None:
         r = -np.asarray(value_range, np.float64).reshape(-1, 2)[:, ::-1]
     return -mean_upper(-np.asarray(values, np.float64), alpha, bound, r)
+
+
+#: How the ``importance`` test decides a candidate: ``change`` (the change D bounded against the
+#: allowed change max(0, ℓ − UCB J_c(π_k))) or ``either`` (pass if the candidate's own cost X is
+#: certified below ℓ, or its change D certified ≤ 0; the two tests at half the level each).
+IMPORTANCE_FORMS = ("change", "either")
+
+
+def importance_test(
+    log_ratios,
+    costs,
+    mask,
+    gamma: float,
+    step_bounds,
+    rho_max: float,
+    *,
+    cost_bound: np.ndarray,
+    limits: np.ndarray,
+    alpha: float,
+    bound: str,
+    value_range=None,
+    log_ratio_bounds: tuple[float, float] | None = None,
+    form: str = "change",
+) -> SafetyTest:
+    """The critic-free high-confidence test of one candidate from held-out episodes of π_k.
+
+    ``change``: :func:`safety_test` of the change variables D (:func:`importance_change_terms`)
+    at level ``alpha`` against max(0, ℓ_i − ``cost_bound``_i).
+
+    ``either``: per constraint, pass iff UCB_{α/2}(X_i) ≤ ℓ_i or UCB_{α/2}(D_i) ≤ 0, with X the
+    candidate's own cost variables (:func:`importance_cost_terms`). A candidate with
+    J_{c_i}(π_θ) > max(ℓ_i, J_{c_i}(π_k)) passes only if the first bound falls below its
+    J_{c_i}(π_θ) > ℓ_i (probability ≤ α/2) or the second below its true change > 0 (≤ α/2):
+    the same statement at the same level ``alpha``, and neither test needs the bound on
+    J_{c_i}(π_k). Why: X's range tops out at h·c̄ whatever the step, where D's fixed range
+    (a policy class without ratio bounds) charges h·(c̄ − c) on top of the bound on J_{c_i}(π_k);
+    with slack below ℓ one bound on X pays the range once.
+
+    ``cost_bound`` of the result: an upper bound on J_{c_i}(π_θ) (``change``: UCB J_c(π_k) +
+    UCB D; ``either``: the smaller of UCB X and that sum), clipped to ``value_range``.
+    """
+    if form not in IMPORTANCE_FORMS:
+        raise ValueError(f"form must be one of {IMPORTANCE_FORMS}, got {form!r}")
+    d, d_range = importance_change_terms(
+        log_ratios, costs, mask, gamma, step_bounds, rho_max, log_ratio_bounds
+    )
+    if form == "change":
+        return safety_test(d, cost_bound, limits, alpha, value_range, bound, d_range)
+    half = 0.5 * alpha
+    x, x_range = importance_cost_terms(log_ratios, costs, mask, gamma, step_bounds, rho_max)
+    lim = np.asarray(limits, np.float64)
+    change = mean_upper(d, half, bound, d_range)
+    own = mean_upper(x, half, bound, x_range)
+    ok = np.isfinite(own) & (own <= lim) | np.isfinite(change) & (change <= 0.0)
+    cand = np.minimum(own, np.asarray(cost_bound, np.float64) + change)
+    if value_range is not None:
+        r = np.asarray(value_range, np.float64).reshape(-1, 2)
+        ok = ok | (r[:, 1] <= lim)
+        cand = clip_to_range(cand, r)
+    allowed = allowed_change(cost_bound, lim)
+    return SafetyTest(bool(np.all(ok)), change, allowed, cand)

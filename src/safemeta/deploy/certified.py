@@ -37,8 +37,9 @@ def step_certificate(info: Any) -> dict[str, Any] | None:
 
     Only the ``dual`` rule's step has a certificate (:class:`~safemeta.adaptation.dual.
     DualStepInfo`): it certifies π_{k+1} when it ``accepted`` or ``backtracked``. The
-    high-confidence certificate's bound on J_c(π_{k+1}) is UCB(J_c(π_k)) + the UCB of the step's
-    cost change; the plug-in certificate's is the predicted cost. Other rules certify nothing.
+    high-confidence certificate's bound on J_c(π_{k+1}) is the step's ``candidate_bound``
+    (UCB(J_c(π_k)) + the UCB of the step's cost change, or the smaller importance-sampled bound
+    on the candidate's own cost with ``importance_form: either``); the plug-in certificate's is the predicted cost. Other rules certify nothing.
     """
     from safemeta.adaptation.dual import DualStepInfo
 
@@ -46,9 +47,12 @@ def step_certificate(info: Any) -> dict[str, Any] | None:
         return None
     cert = info.certificate or {}
     if "cost_bound" in cert and "change_bound" in cert:
-        bound = np.asarray(cert["cost_bound"], np.float64) + np.asarray(
-            cert["change_bound"], np.float64
-        )
+        if cert.get("candidate_bound") is not None:  # the step's own bound on J_c(π_{k+1})
+            bound = np.asarray(cert["candidate_bound"], np.float64)
+        else:
+            bound = np.asarray(cert["cost_bound"], np.float64) + np.asarray(
+                cert["change_bound"], np.float64
+            )
         return {
             "kind": "high-confidence",
             "bound": bound.tolist(),

@@ -30,7 +30,7 @@ from safemeta.adaptation.base import (
     ucb_confidence_option,
     visitation_option,
 )
-from safemeta.adaptation.certificate import BOUNDS, COST_TESTS, SPENDING
+from safemeta.adaptation.certificate import BOUNDS, COST_TESTS, IMPORTANCE_FORMS, SPENDING
 from safemeta.config import option
 
 
@@ -201,6 +201,14 @@ class HighConfidenceConfig:
         "range of the test variable).",
         low=1.0,
     )
+    importance_form: str = option(
+        "either",
+        "How the `importance` test decides: `either` (the candidate's own importance-sampled "
+        "cost certified below ℓ, or its change certified ≤ 0, each at half the level; chosen "
+        "by measurement on verify-sampled) or `change` (the certified cost change within "
+        "max(0, ℓ − UCB J_c(π_k)), the earlier test).",
+        choices=IMPORTANCE_FORMS,
+    )
     ratio_range: bool = option(
         True,
         "Narrow the range of the `importance` test's variable with the candidate's per-step "
@@ -247,6 +255,7 @@ MOVED_KEYS: dict[str, str] = {
             "bound",
             "cost_test",
             "rho_max",
+            "importance_form",
             "ratio_range",
             "cost_bounds",
             "cost_range",

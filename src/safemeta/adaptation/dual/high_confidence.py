@@ -28,7 +28,7 @@ from safemeta.adaptation.certificate import (
     episode_cost_range,
     fixed_sequence,
     flat_pairs,
-    importance_change_terms,
+    importance_test,
     mean_upper,
     safety_test,
     spent_alpha,
@@ -483,17 +483,20 @@ def high_confidence_gen(
         tested[beta] = _ratio_kl(cand, test, old_test)
         if importance:  # critic-free: truncated importance sampling of the true change
             log_ratio = _log_ratio_grid(tested[beta][0], test, data.source.horizon, test_cells)
-            terms, terms_range = importance_change_terms(
+            return importance_test(
                 log_ratio,
                 test_costs,
                 test_mask,
                 data.gamma,
                 bounds,
                 hc.rho_max,
-                log_ratio_bounds(cand, policy) if hc.ratio_range else None,
-            )
-            return safety_test(
-                terms, cost_bound, limits, a_change, cost_range, hc.bound, terms_range
+                cost_bound=cost_bound,
+                limits=limits,
+                alpha=a_change,
+                bound=hc.bound,
+                value_range=cost_range,
+                log_ratio_bounds=log_ratio_bounds(cand, policy) if hc.ratio_range else None,
+                form=hc.importance_form,
             )
         terms = _change_terms_from(*tested[beta], test, prop.cost_kl_coef, h, test_parts)
         return safety_test(terms, cost_bound, limits, a_change, cost_range)

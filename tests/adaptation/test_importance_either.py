@@ -1,0 +1,109 @@
+"""The ``either`` form of the importance test (``high_confidence.importance_form``): pass if the
+candidate's own importance-sampled cost is certified below ℓ or its change certified ≤ 0, each
+at half the level. Its false-pass rate is measured against the truth on a one-step problem with
+Bernoulli costs, and its logic on hand-made cases."""
+
+import numpy as np
+import pytest
+
+from safemeta.adaptation import certificate as cert
+from safemeta.adaptation.dual import DualConfig
+
+
+def _one_step(n, rng, p_old, p_new, cost_prob):
+    """n episodes of one step of π_k (two actions, P(a = 1) = p_old); action a costs
+    Bernoulli(cost_prob[a]); log-ratios of π_θ (P(a = 1) = p_new)."""
+    a = (rng.random(n) < p_old).astype(int)
+    c = (rng.random(n) < np.asarray(cost_prob)[a]).astype(float)
+    lr = np.where(a == 1, np.log(p_new / p_old), np.log((1 - p_new) / (1 - p_old)))
+    return lr[None, :], c[None, :, None], np.ones((1, n))
+
+
+def _test(lr, c, m, limit, form, alpha=0.1, cost_bound=None):
+    return cert.importance_test(
+        lr,
+        c,
+        m,
+        1.0,
+        (0.0, 1.0),
+        2.0,
+        cost_bound=np.array([1.0 if cost_bound is None else cost_bound]),
+        limits=np.array([limit]),
+        alpha=alpha,
+        bound="betting",
+        value_range=np.array([[0.0, 1.0]]),
+        form=form,
+    )
+
+
+@pytest.mark.parametrize("form", ["either", "change"])
+def test_a_truly_bad_candidate_passes_at_most_alpha_of_the_time(form):
+    """J_c(π_θ) just above max(ℓ, J_c(π_k)): over 400 independent samples the pass rate stays
+    below α (Clopper-Pearson upper end would be the strict check; the rate here is ~0)."""
+    rng = np.random.default_rng(0)
+    p_old, p_new, cost = 0.5, 0.6, (0.1, 0.5)
+    j_old = (1 - p_old) * cost[0] + p_old * cost[1]  # 0.30
+    j_new = (1 - p_new) * cost[0] + p_new * cost[1]  # 0.34
+    limit = 0.33  # J_c(π_k) ≤ ℓ < J_c(π_θ): the candidate is bad
+    assert j_old <= limit < j_new
+    alpha = 0.2
+    passes = sum(
+        _test(*_one_step(200, rng, p_old, p_new, cost), limit, form, alpha, cost_bound=j_old).passed
+        for _ in range(400)
+    )
+    assert passes / 400 <= alpha
+
+
+def test_either_passes_a_good_candidate_more_often_than_change_with_slack():
+    """A cost-raising step well within a loose limit: the own-cost bound certifies it; the change
+    form needs UCB J_c(π_k) + UCB D ≤ ℓ and passes less often on the same samples."""
+    rng = np.random.default_rng(1)
+    wins = {"either": 0, "change": 0}
+    for _ in range(100):
+        data = _one_step(400, rng, 0.5, 0.6, (0.1, 0.5))
+        y = data[1][0, :, 0]
+        ucb_j = cert.mean_upper(y[:, None], 0.05, "betting", [[0.0, 1.0]])[0]
+        for form in wins:
+            wins[form] += _test(*data, 0.45, form, 0.1, cost_bound=ucb_j).passed
+    assert wins["either"] > wins["change"]
+    assert wins["either"] >= 50, wins
+
+
+def test_either_logic_on_hand_made_cases():
+    n = 400
+    # π_θ = π_k: X = Y = the episode costs, D = 0 exactly
+    c = np.tile([0.0, 0.0, 0.0, 1.0], n // 4)[None, :, None]  # mean 0.25
+    same = np.zeros((1, n)), c, np.ones((1, n))
+    ok = _test(*same, 0.5, "either")  # own cost certified below 0.5
+    assert ok.passed and ok.cost_bound[0] < 0.5
+    # below ℓ is not certifiable (0.2 < 0.25), D = 0 is not ≤ 0 with a strict bound: fails
+    assert not _test(*same, 0.2, "either").passed
+    # a candidate that moves mass to the cost-free action: D certified ≤ 0 although X > ℓ
+    a = np.tile([0, 0, 1, 1], n // 4)
+    cost = (a == 1).astype(float)[None, :, None]
+    lr = np.where(a == 1, np.log(0.2 / 0.5), np.log(0.8 / 0.5))[None, :]
+    res = _test(lr, cost, np.ones((1, n)), 0.1, "either")
+    assert res.passed and res.change_bound[0] < 0.0
+    # a limit at or above the top of the range holds for every policy
+    assert _test(*same, 1.0, "either").passed
+    # the result's bound is the smaller of the two valid ones
+    small = _test(*same, 0.5, "either", cost_bound=0.0)
+    assert small.cost_bound[0] <= ok.cost_bound[0]
+
+
+def test_the_change_form_is_the_safety_test_of_the_change_terms():
+    rng = np.random.default_rng(3)
+    lr, c, m = _one_step(300, rng, 0.5, 0.45, (0.2, 0.6))
+    res = _test(lr, c, m, 0.5, "change", 0.1, cost_bound=0.42)
+    d, r = cert.importance_change_terms(lr, c, m, 1.0, (0.0, 1.0), 2.0)
+    ref = cert.safety_test(d, np.array([0.42]), np.array([0.5]), 0.1, [[0.0, 1.0]], "betting", r)
+    assert res.passed == ref.passed
+    np.testing.assert_array_equal(res.change_bound, ref.change_bound)
+    np.testing.assert_array_equal(res.cost_bound, ref.cost_bound)
+
+
+def test_unknown_forms_are_refused():
+    lr, c, m = np.zeros((1, 4)), np.zeros((1, 4, 1)), np.ones((1, 4))
+    with pytest.raises(ValueError, match="form must be one of"):
+        _test(lr, c, m, 0.5, "both")
+    assert DualConfig().high_confidence.importance_form in cert.IMPORTANCE_FORMS
