@@ -39,7 +39,8 @@ def step_certificate(info: Any) -> dict[str, Any] | None:
     DualStepInfo`): it certifies π_{k+1} when it ``accepted`` or ``backtracked``. The
     high-confidence certificate's bound on J_c(π_{k+1}) is the step's ``candidate_bound``
     (UCB(J_c(π_k)) + the UCB of the step's cost change, or the smaller importance-sampled bound
-    on the candidate's own cost with ``importance_form: either``); the plug-in certificate's is the predicted cost. Other rules certify nothing.
+    on the candidate's own cost with ``importance_form: either``); the plug-in certificate's
+    is the predicted cost. Other rules certify nothing.
     """
     from safemeta.adaptation.dual import DualStepInfo
 
