@@ -84,6 +84,10 @@ def test_either_logic_on_hand_made_cases():
     lr = np.where(a == 1, np.log(0.2 / 0.5), np.log(0.8 / 0.5))[None, :]
     res = _test(lr, cost, np.ones((1, n)), 0.1, "either")
     assert res.passed and res.change_bound[0] < 0.0
+    # the own-cost branch passes exactly when its bound is at or below the limit (no slack)
+    u = ok.cost_bound[0]
+    assert _test(*same, u + 1e-9, "either").passed
+    assert not _test(*same, u - 1e-3, "either").passed
     # a limit at or above the top of the range holds for every policy
     assert _test(*same, 1.0, "either").passed
     # the result's bound is the smaller of the two valid ones
