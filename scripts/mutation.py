@@ -57,6 +57,8 @@ TARGETED = (
     "src/safemeta/meta/safe_meta_dual.py",
     "src/safemeta/meta/calibration.py",
     "src/safemeta/meta/evaluator.py",
+    "src/safemeta/meta/verdicts.py",  # with fallback.py: parts of evaluator.py before issue 18
+    "src/safemeta/meta/fallback.py",
 )
 TARGET_SCORE = 0.8
 
@@ -96,6 +98,8 @@ TESTS: dict[str, list[str]] = {
     ],
     "src/safemeta/meta/calibration.py": [_M + "test_calibration.py", _M + "test_safe_meta_dual.py"],
     "src/safemeta/meta/evaluator.py": [_M + "test_evaluator.py"],
+    "src/safemeta/meta/verdicts.py": [_M + "test_evaluator.py", _M + "test_evaluator_decide.py"],
+    "src/safemeta/meta/fallback.py": [_M + "test_evaluator.py", "tests/deploy/test_fallback.py"],
     "src/safemeta/meta/safety_warnings.py": [_M + "test_safety_warnings.py"],
     "src/safemeta/meta/base.py": [_M + "*.py"],
     "src/safemeta/rollouts/estimate.py": ["tests/rollouts/test_rollouts_estimate.py"],
