@@ -78,13 +78,18 @@ _EPS = 1e-12
 
 
 @dataclasses.dataclass
-class CPOConfig:
-    """Hyperparameters of the ``cpo`` step (Achiam et al. 2017)."""
+class TrustRegionOptions:
+    """The options of the trust-region step that ``cpo`` and ``crpo`` share (their configs' base).
+
+    The step x solves its sub-problem in the trust region ½ xᵀHx ≤ δ_KL (H the Fisher matrix,
+    estimated on ``fisher_samples`` states, by conjugate gradient), then a backtracking line
+    search tries θ_k + β^j x.
+    """
 
     max_kl: float = option(
         0.01, "δ_KL: trust-region radius on E_w KL(π_k ‖ π_θ).", low=0.0, low_open=True
     )
-    cg_iters: int = option(10, "Conjugate-gradient iterations per solve (H⁻¹g, H⁻¹b_i).", low=1)
+    cg_iters: int = option(10, "Conjugate-gradient iterations.", low=1)
     fisher_samples: int = option(
         1024, "States (evenly spaced) on which the Fisher matrix is estimated.", low=1
     )
@@ -93,6 +98,13 @@ class CPOConfig:
     backtrack_ratio: float = option(
         0.8, "β: shrink factor per backtrack.", low=0.0, high=1.0, low_open=True, high_open=True
     )
+
+
+@dataclasses.dataclass
+class CPOConfig(TrustRegionOptions):
+    """Hyperparameters of the ``cpo`` step (Achiam et al. 2017)."""
+
+    cg_iters: int = option(10, "Conjugate-gradient iterations per solve (H⁻¹g, H⁻¹b_i).", low=1)
     require_improvement: bool = option(
         True, "The line search also asks that the objective surrogate improve (when π_k is safe)."
     )
@@ -321,6 +333,35 @@ def fisher_subsample(data: AdaptationData, w: torch.Tensor, samples: int):
     return data.obs[::stride], ws / ws.sum()
 
 
+def surrogate_inputs(data: AdaptationData, constraints: ConstraintSpec, cfg):
+    """What the surrogates of a trust-region step (``cpo``, ``crpo``) are made of, after
+    checking one threshold per cost: ``(w, Â, Â_c, h, Ĵ_c, limits)``, the sample weights of
+    ``cfg.visitation``, the advantages centred under them, the horizon factor, the cost estimate
+    of ``cfg.cost_estimate`` and the limits d + δ − m."""
+    check_costs(data, constraints)
+    w = sample_weights(data, cfg.visitation)
+    adv, cadv = centred_advantages(data, w)
+    jc = cost_estimate(data, cfg.cost_estimate, cfg.ucb_confidence)
+    return w, adv, cadv, horizon_factor(data), jc, constraints.limits
+
+
+def line_search_evaluator(policy, data: AdaptationData, weights, adv, cadv, cost_returns, h):
+    """``evaluate(candidate) -> Diagnostics`` of a trial policy against π_k = ``policy`` (whose
+    distribution on the batch is computed once), for :func:`line_search`."""
+    with torch.no_grad():
+        old = policy(data.obs)
+
+    def evaluate(candidate):
+        return diagnostics(candidate, data, weights, adv, cadv, cost_returns, h, old)
+
+    return evaluate
+
+
+def within_trust_region(d, max_kl: float) -> bool:
+    """Whether a trial's E_w KL(π_k ‖ π_θ) (``d.kl_old_new``) is finite and at most δ_KL."""
+    return math.isfinite(d.kl_old_new) and d.kl_old_new <= max_kl
+
+
 @dataclasses.dataclass(frozen=True)
 class LineSearch:
     """Outcome of :func:`line_search`: the accepted policy, its diagnostics, what happened."""
@@ -394,12 +435,7 @@ def cpo_direction(
 def cpo_direction_gen(policy, data: AdaptationData, constraints: ConstraintSpec, cfg: CPOConfig):
     """:func:`cpo_direction` as a step generator (its Fisher solve for g and the columns of B
     yielded; see ``safemeta.adaptation.batched``)."""
-    check_costs(data, constraints)
-    w = sample_weights(data, cfg.visitation)
-    adv, cadv = centred_advantages(data, w)
-    h = horizon_factor(data)
-    jc = cost_estimate(data, cfg.cost_estimate, cfg.ucb_confidence)
-    limits = constraints.limits
+    w, adv, cadv, h, jc, limits = surrogate_inputs(data, constraints, cfg)
     params = list(policy.parameters())
     p = data.num_costs
 
@@ -488,7 +524,7 @@ def cpo_accept(direction: CPODirection, cfg: CPOConfig):
     improve = cfg.require_improvement and not np.any(violated)
 
     def accept(d) -> bool:
-        if not (math.isfinite(d.kl_old_new) and d.kl_old_new <= cfg.max_kl):
+        if not within_trust_region(d, cfg.max_kl):
             return False
         if rec:
             return bool(np.sum(d.costs[violated]) < np.sum(direction.costs[violated]))
@@ -529,21 +565,15 @@ def cpo_step_gen(
     t0 = clock()
     dirn = yield from cpo_direction_gen(policy, data, constraints, cfg)
     t1 = clock()
-    with torch.no_grad():
-        old = policy(data.obs)
-
-    def evaluate(candidate):
-        return diagnostics(
-            candidate,
-            data,
-            dirn.weights,
-            dirn.advantages,
-            dirn.cost_advantages,
-            dirn.cost_returns,
-            dirn.h,
-            old,
-        )
-
+    evaluate = line_search_evaluator(
+        policy,
+        data,
+        dirn.weights,
+        dirn.advantages,
+        dirn.cost_advantages,
+        dirn.cost_returns,
+        dirn.h,
+    )
     ls = line_search(
         policy,
         dirn.step.detach(),
@@ -560,10 +590,8 @@ def cpo_step_gen(
         backtracks=ls.backtracks,
         multipliers=dirn.solution.multipliers.copy(),
         kl_multiplier=float(dirn.solution.kl_multiplier),
-        kl=d.kl,
+        **d.predicted(),
         trust_region_kl=d.kl_old_new,
-        predicted_costs=d.costs,
-        predicted_objective=d.objective,
         cost_returns=dirn.cost_returns,
         limits=dirn.limits,
         seconds={"direction_seconds": t1 - t0, "line_search_seconds": t2 - t1},
@@ -576,6 +604,7 @@ __all__ = [
     "CPODirection",
     "CPOSolution",
     "CPOStepInfo",
+    "TrustRegionOptions",
     "cpo_direction",
     "cpo_direction_gen",
     "cpo_step",

@@ -32,22 +32,23 @@ from safemeta.adaptation.base import (
     AdaptationData,
     ConstraintSpec,
     batched_option,
-    cost_estimate,
     cost_estimate_option,
-    horizon_factor,
     register_rule,
     ucb_confidence_option,
     visitation_option,
 )
 from safemeta.adaptation.batched import FisherSolve, batched_rule, run_serial
-from safemeta.adaptation.cpo import fisher_subsample, line_search
+from safemeta.adaptation.cpo import (
+    TrustRegionOptions,
+    fisher_subsample,
+    line_search,
+    line_search_evaluator,
+    surrogate_inputs,
+    within_trust_region,
+)
 from safemeta.adaptation.pg import (
-    centred_advantages,
-    check_costs,
-    diagnostics,
     info_dict,
     log_ratio,
-    sample_weights,
 )
 from safemeta.config import option
 from safemeta.policies.params import flat_grad
@@ -55,24 +56,18 @@ from safemeta.policies.trust_region import conjugate_gradient
 
 
 @dataclasses.dataclass
-class CRPOConfig:
-    """Hyperparameters of the ``crpo`` step (Xu, Liang, Lan 2021)."""
+class _Tolerance:
+    """CRPO's own first option (a base class, so that it comes before the trust-region ones)."""
 
     tolerance: float = option(
         0.0, "η: a constraint counts as violated when Ĵ_c > limit + η (cost units).", low=0.0
     )
-    max_kl: float = option(
-        0.01, "δ_KL: trust-region radius on E_w KL(π_k ‖ π_θ).", low=0.0, low_open=True
-    )
-    cg_iters: int = option(10, "Conjugate-gradient iterations.", low=1)
-    fisher_samples: int = option(
-        1024, "States (evenly spaced) on which the Fisher matrix is estimated.", low=1
-    )
-    fisher_damping: float = option(0.01, "Damping added to the Fisher matrix.", low=0.0)
-    max_backtracks: int = option(10, "Backtracking steps of the line search.", low=0)
-    backtrack_ratio: float = option(
-        0.8, "β: shrink factor per backtrack.", low=0.0, high=1.0, low_open=True, high_open=True
-    )
+
+
+@dataclasses.dataclass
+class CRPOConfig(TrustRegionOptions, _Tolerance):
+    """Hyperparameters of the ``crpo`` step (Xu, Liang, Lan 2021)."""
+
     cost_estimate: str = cost_estimate_option()
     ucb_confidence: float = ucb_confidence_option()
     visitation: str = visitation_option()
@@ -167,13 +162,8 @@ def crpo_step_gen(
     """:func:`crpo_step` as a step generator (see ``safemeta.adaptation.batched``)."""
     del state
     cfg = config or CRPOConfig()
-    check_costs(data, constraints)
     t0 = clock()
-    w = sample_weights(data, cfg.visitation)
-    adv, cadv = centred_advantages(data, w)
-    h = horizon_factor(data)
-    jc = cost_estimate(data, cfg.cost_estimate, cfg.ucb_confidence)
-    limits = constraints.limits
+    w, adv, cadv, h, jc, limits = surrogate_inputs(data, constraints, cfg)
     i = crpo_branch(jc, limits, cfg.tolerance)
 
     params = list(policy.parameters())
@@ -186,16 +176,11 @@ def crpo_step_gen(
         policy, fobs, fw, cfg.fisher_damping, grad, cfg.max_kl, cfg.cg_iters
     )
     t1 = clock()
-    with torch.no_grad():
-        old = policy(data.obs)
-
-    def evaluate(candidate):
-        return diagnostics(candidate, data, w, adv, cadv, jc, h, old)
-
+    evaluate = line_search_evaluator(policy, data, w, adv, cadv, jc, h)
     base = evaluate(policy)
 
     def accept(d) -> bool:
-        if not (math.isfinite(d.kl_old_new) and d.kl_old_new <= cfg.max_kl):
+        if not within_trust_region(d, cfg.max_kl):
             return False
         if i < 0:
             return d.objective > base.objective
@@ -212,9 +197,7 @@ def crpo_step_gen(
         constraint=i,
         certification=ls.outcome,
         backtracks=ls.backtracks,
-        kl=d.kl,
-        predicted_costs=d.costs,
-        predicted_objective=d.objective,
+        **d.predicted(),
         cost_returns=jc,
         limits=limits,
         seconds={"direction_seconds": t1 - t0, "line_search_seconds": clock() - t1},

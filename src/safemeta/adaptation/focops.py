@@ -40,20 +40,20 @@ from safemeta.adaptation.base import (
     ConstraintSpec,
     cost_estimate,
     cost_estimate_option,
-    horizon_factor,
     register_rule,
     ucb_confidence_option,
 )
 from safemeta.adaptation.pg import (
+    adam_epochs,
     centred_advantages,
     check_costs,
-    diagnostics,
     info_dict,
     sample_weights,
+    shuffle_generator,
     standardise,
+    visitation_diagnostics,
 )
 from safemeta.config import option
-from safemeta.seeding import int_seed
 
 
 @dataclasses.dataclass
@@ -180,47 +180,44 @@ def focops_step(
         old_dist = policy(data.obs)
     old_logp = data.log_probs.to(data.obs.dtype)
     new = policy.clone()
-    opt = torch.optim.Adam(new.parameters(), lr=cfg.lr)
-    gen = torch.Generator().manual_seed(
-        int_seed(cfg.seed, "focops", data.task_index, state.steps) % (2**63)
-    )
-    n = data.num_samples
-    size = max(1, n // cfg.minibatches)
-    epochs = 0
-    for _ in range(cfg.epochs):
-        perm = torch.randperm(n, generator=gen)
-        for start in range(0, n, size):
-            idx = perm[start : start + size]
-            loss = focops_loss(
-                new,
-                data.obs[idx],
-                data.actions[idx],
-                old_logp[idx],
-                tuple(x[idx] for x in old_dist),
-                scores[idx],
-                cfg.temperature,
-                cfg.kl_bound,
-            )
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-        epochs += 1
+    kl_all = None  # the per-state KL(π_θ ‖ π_k) after the last epoch
+
+    def loss(idx):
+        return focops_loss(
+            new,
+            data.obs[idx],
+            data.actions[idx],
+            old_logp[idx],
+            tuple(x[idx] for x in old_dist),
+            scores[idx],
+            cfg.temperature,
+            cfg.kl_bound,
+        )
+
+    def stop() -> bool:
+        nonlocal kl_all
         with torch.no_grad():
             kl_all = new.dist_kl(new(data.obs), old_dist)
-        if float(kl_all.mean()) > cfg.kl_bound:
-            break
+        return float(kl_all.mean()) > cfg.kl_bound
+
+    epochs = adam_epochs(
+        new,
+        data.num_samples,
+        lr=cfg.lr,
+        epochs=cfg.epochs,
+        minibatches=cfg.minibatches,
+        generator=shuffle_generator(cfg.seed, "focops", data, state.steps),
+        loss=loss,
+        stop=stop,
+    )
     t1 = time.perf_counter()
-    w = sample_weights(data)
-    a_nu, c_nu = centred_advantages(data, w)
-    d = diagnostics(new, data, w, a_nu, c_nu, jc, horizon_factor(data), old_dist)
+    d = visitation_diagnostics(new, data, jc, old_dist)
     info = FOCOPSInfo(
         certification="accepted",
         multipliers=nu.copy(),
         epochs=epochs,
         masked_fraction=float((kl_all > cfg.kl_bound).double().mean()),
-        kl=d.kl,
-        predicted_costs=d.costs,
-        predicted_objective=d.objective,
+        **d.predicted(),
         cost_returns=jc,
         limits=limits,
         state=state,

@@ -38,6 +38,7 @@ from safemeta.adaptation.base import (
 from safemeta.config import option
 from safemeta.errors import UserError
 from safemeta.policies.params import flat_grad, flat_params, set_flat_params
+from safemeta.seeding import int_seed
 
 # --- shared helpers ------------------------------------------------------------------------------
 
@@ -125,6 +126,11 @@ class Diagnostics:
     kl: float
     kl_old_new: float
 
+    def predicted(self) -> dict:
+        """The fields every rule's step info takes from its diagnostics of π_{k+1}: ``kl``,
+        ``predicted_costs`` and ``predicted_objective``."""
+        return {"kl": self.kl, "predicted_costs": self.costs, "predicted_objective": self.objective}
+
 
 def diagnostics(
     new, data: AdaptationData, nu: torch.Tensor, adv, cadv, cost_returns, h, old_dist
@@ -139,6 +145,52 @@ def diagnostics(
         kl_on = float(nu @ new.dist_kl(old_dist, params).to(nu.dtype))
         costs = np.asarray(cost_returns, np.float64) + h * (wr @ cadv).double().cpu().numpy()
         return Diagnostics(float(wr @ adv), costs, kl, kl_on)
+
+
+def visitation_diagnostics(new, data: AdaptationData, cost_returns, old_dist) -> Diagnostics:
+    """:func:`diagnostics` of ``new`` on the discounted visitation weights and their centred
+    advantages: what ``pg``, ``ppo-lagrangian`` and ``focops`` report, whatever weights their
+    update used."""
+    nu = sample_weights(data)
+    adv, cadv = centred_advantages(data, nu)
+    return diagnostics(new, data, nu, adv, cadv, cost_returns, horizon_factor(data), old_dist)
+
+
+def shuffle_generator(seed: int, rule: str, data: AdaptationData, steps: int) -> torch.Generator:
+    """The minibatch shuffling generator of one step of ``rule`` on the task of ``data``, from
+    the rule's ``seed`` and the number of steps done on the task (pure: no global RNG)."""
+    return torch.Generator().manual_seed(int_seed(seed, rule, data.task_index, steps) % (2**63))
+
+
+def adam_epochs(
+    new,
+    num_samples: int,
+    *,
+    lr: float,
+    epochs: int,
+    minibatches: int,
+    generator: torch.Generator,
+    loss: Callable[[torch.Tensor], torch.Tensor],
+    stop: Callable[[], bool],
+) -> int:
+    """Adam on ``new``'s parameters, in place: ``epochs`` passes over the ``num_samples`` samples
+    in ``minibatches`` shuffled minibatches (``loss(indices)`` the minibatch loss); after each
+    pass, ``stop()`` ends the epochs when it returns True. Returns the number of passes run."""
+    opt = torch.optim.Adam(new.parameters(), lr=lr)
+    n = num_samples
+    size = max(1, n // minibatches)
+    run = 0
+    for _ in range(epochs):
+        perm = torch.randperm(n, generator=generator)
+        for start in range(0, n, size):
+            value = loss(perm[start : start + size])
+            opt.zero_grad(set_to_none=True)
+            value.backward()
+            opt.step()
+        run += 1
+        if stop():
+            break
+    return run
 
 
 def info_dict(info) -> dict:
@@ -234,18 +286,14 @@ def pg_step(
     grad = flat_grad(pg_surrogate(policy.log_prob(data.obs, data.actions), data, w, score), params)
     new = policy_with(policy, flat_params(policy) + cfg.lr * grad)
     t1 = time.perf_counter()
-    nu = sample_weights(data)
-    adv, cadv = centred_advantages(data, nu)
     jc = cost_estimate(data)
     with torch.no_grad():
         old = policy(data.obs)
-    diag = diagnostics(new, data, nu, adv, cadv, jc, horizon_factor(data), old)
+    diag = visitation_diagnostics(new, data, jc, old)
     info = PGStepInfo(
         certification="accepted",
         grad_norm=float(grad.norm()),
-        kl=diag.kl,
-        predicted_costs=diag.costs,
-        predicted_objective=diag.objective,
+        **diag.predicted(),
         cost_returns=jc,
         limits=constraints.limits,
         seconds={"gradient_seconds": t1 - t0, "diagnostics_seconds": time.perf_counter() - t1},

@@ -34,20 +34,20 @@ from safemeta.adaptation.base import (
     ConstraintSpec,
     cost_estimate,
     cost_estimate_option,
-    horizon_factor,
     register_rule,
     ucb_confidence_option,
 )
 from safemeta.adaptation.pg import (
+    adam_epochs,
     centred_advantages,
     check_costs,
-    diagnostics,
     info_dict,
     sample_weights,
+    shuffle_generator,
     standardise,
+    visitation_diagnostics,
 )
 from safemeta.config import option
-from safemeta.seeding import int_seed
 
 ADAM_BETAS = (0.9, 0.999)
 ADAM_EPS = 1e-8
@@ -143,39 +143,39 @@ def clipped_ppo_epochs(
     new,
     data: AdaptationData,
     score: torch.Tensor,
+    cfg: PPOLagrangianConfig,
     *,
-    lr: float,
-    epochs: int,
-    minibatches: int,
-    clip: float,
-    target_kl: float,
     generator: torch.Generator,
     old_dist,
 ) -> int:
-    """Clipped PPO on ``new`` in place (θ starts at θ_k); returns the number of epochs run."""
-    opt = torch.optim.Adam(new.parameters(), lr=lr)
-    n = data.num_samples
-    size = max(1, n // minibatches)
+    """Clipped PPO on ``new`` in place (θ starts at θ_k), with the epochs, minibatches, learning
+    rate, clip range and early stop of ``cfg``; returns the number of epochs run."""
     old_logp = data.log_probs.to(data.obs.dtype)
-    run = 0
-    for _ in range(epochs):
-        perm = torch.randperm(n, generator=generator)
-        for start in range(0, n, size):
-            idx = perm[start : start + size]
-            logp = new.dist_log_prob(new(data.obs[idx]), data.actions[idx])
-            ratio = torch.exp(logp - old_logp[idx])
-            a = score[idx]
-            loss = -torch.min(ratio * a, ratio.clamp(1 - clip, 1 + clip) * a).mean()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-        run += 1
-        if target_kl > 0:
-            with torch.no_grad():
-                kl = float(new.dist_kl(old_dist, new(data.obs)).mean())
-            if kl > 1.5 * target_kl:
-                break
-    return run
+    clip = cfg.clip
+
+    def loss(idx):
+        logp = new.dist_log_prob(new(data.obs[idx]), data.actions[idx])
+        ratio = torch.exp(logp - old_logp[idx])
+        a = score[idx]
+        return -torch.min(ratio * a, ratio.clamp(1 - clip, 1 + clip) * a).mean()
+
+    def stop() -> bool:
+        if cfg.target_kl <= 0:
+            return False
+        with torch.no_grad():
+            kl = float(new.dist_kl(old_dist, new(data.obs)).mean())
+        return kl > 1.5 * cfg.target_kl
+
+    return adam_epochs(
+        new,
+        data.num_samples,
+        lr=cfg.lr,
+        epochs=cfg.epochs,
+        minibatches=cfg.minibatches,
+        generator=generator,
+        loss=loss,
+        stop=stop,
+    )
 
 
 def ppo_lagrangian_step(
@@ -206,32 +206,15 @@ def ppo_lagrangian_step(
     with torch.no_grad():
         old = policy(data.obs)
     new = policy.clone()
-    gen = torch.Generator().manual_seed(
-        int_seed(cfg.seed, "ppo-lagrangian", data.task_index, state.steps) % (2**63)
-    )
-    epochs = clipped_ppo_epochs(
-        new,
-        data,
-        score,
-        lr=cfg.lr,
-        epochs=cfg.epochs,
-        minibatches=cfg.minibatches,
-        clip=cfg.clip,
-        target_kl=cfg.target_kl,
-        generator=gen,
-        old_dist=old,
-    )
+    gen = shuffle_generator(cfg.seed, "ppo-lagrangian", data, state.steps)
+    epochs = clipped_ppo_epochs(new, data, score, cfg, generator=gen, old_dist=old)
     t1 = time.perf_counter()
-    nu = sample_weights(data)
-    a_nu, c_nu = centred_advantages(data, nu)
-    d = diagnostics(new, data, nu, a_nu, c_nu, jc, horizon_factor(data), old)
+    d = visitation_diagnostics(new, data, jc, old)
     info = PPOLagrangianInfo(
         certification="accepted",
         multipliers=state.multipliers.copy(),
         epochs=epochs,
-        kl=d.kl,
-        predicted_costs=d.costs,
-        predicted_objective=d.objective,
+        **d.predicted(),
         cost_returns=jc,
         limits=limits,
         state=state,
