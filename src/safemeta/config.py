@@ -46,6 +46,11 @@ def option(
     return dataclasses.field(default=default, metadata=meta)
 
 
+def fraction_option(default: float, help: str = "") -> Any:
+    """An :func:`option` in the open interval (0, 1): a level, a miss rate, a fraction."""
+    return option(default, help, low=0.0, high=1.0, low_open=True, high_open=True)
+
+
 def _type_name(tp: Any) -> str:
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):

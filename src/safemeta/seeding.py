@@ -38,3 +38,18 @@ def int_seed(seed: int | np.random.SeedSequence, *keys: int | str) -> int:
     """A 63-bit integer seed derived from ``seed`` and ``keys`` (for torch or env resets)."""
     state = seed_sequence(seed, *keys).generate_state(1, dtype=np.uint64)
     return int(state[0]) & ((1 << 63) - 1)
+
+
+def copy_seed(seed: int | None, index: int, envs_per_task: int | None = None) -> int | None:
+    """The ``reset`` seed of copy ``index`` of a vectorised env made of one env per copy.
+
+    ``int_seed(seed, "copy", index)``; in a batch env of ``envs_per_task = E`` copies per task
+    (copy ``index`` = ``k·E + e``) ``int_seed(int_seed(seed, "concat", k), "copy", e)``, what
+    ``ConcatVecEnv`` of the per-task envs gives it; None for ``seed`` None.
+    """
+    if seed is None:
+        return None
+    if envs_per_task is None:
+        return int_seed(seed, "copy", index)
+    block, e = divmod(index, envs_per_task)
+    return int_seed(int_seed(seed, "concat", block), "copy", e)

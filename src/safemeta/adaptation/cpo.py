@@ -70,7 +70,7 @@ from safemeta.adaptation.pg import (
     policy_with,
     sample_weights,
 )
-from safemeta.config import option
+from safemeta.config import fraction_option, option
 from safemeta.policies.params import flat_grad, flat_params, set_flat_params
 from safemeta.policies.trust_region import weighted_fvp  # re-exported: its old home
 
@@ -95,9 +95,7 @@ class TrustRegionOptions:
     )
     fisher_damping: float = option(0.01, "Damping added to the Fisher matrix.", low=0.0)
     max_backtracks: int = option(10, "Backtracking steps of the line search.", low=0)
-    backtrack_ratio: float = option(
-        0.8, "β: shrink factor per backtrack.", low=0.0, high=1.0, low_open=True, high_open=True
-    )
+    backtrack_ratio: float = fraction_option(0.8, "β: shrink factor per backtrack.")
 
 
 @dataclasses.dataclass

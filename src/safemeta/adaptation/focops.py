@@ -200,16 +200,8 @@ def focops_step(
             kl_all = new.dist_kl(new(data.obs), old_dist)
         return float(kl_all.mean()) > cfg.kl_bound
 
-    epochs = adam_epochs(
-        new,
-        data.num_samples,
-        lr=cfg.lr,
-        epochs=cfg.epochs,
-        minibatches=cfg.minibatches,
-        generator=shuffle_generator(cfg.seed, "focops", data, state.steps),
-        loss=loss,
-        stop=stop,
-    )
+    gen = shuffle_generator(cfg.seed, "focops", data, state.steps)
+    epochs = adam_epochs(new, data.num_samples, cfg, generator=gen, loss=loss, stop=stop)
     t1 = time.perf_counter()
     d = visitation_diagnostics(new, data, jc, old_dist)
     info = FOCOPSInfo(

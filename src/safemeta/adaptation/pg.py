@@ -165,22 +165,21 @@ def shuffle_generator(seed: int, rule: str, data: AdaptationData, steps: int) ->
 def adam_epochs(
     new,
     num_samples: int,
+    cfg,
     *,
-    lr: float,
-    epochs: int,
-    minibatches: int,
     generator: torch.Generator,
     loss: Callable[[torch.Tensor], torch.Tensor],
     stop: Callable[[], bool],
 ) -> int:
-    """Adam on ``new``'s parameters, in place: ``epochs`` passes over the ``num_samples`` samples
-    in ``minibatches`` shuffled minibatches (``loss(indices)`` the minibatch loss); after each
-    pass, ``stop()`` ends the epochs when it returns True. Returns the number of passes run."""
-    opt = torch.optim.Adam(new.parameters(), lr=lr)
+    """Adam on ``new``'s parameters, in place, with the ``lr``, ``epochs`` and ``minibatches`` of
+    the rule config ``cfg``: each epoch one pass over the ``num_samples`` samples in shuffled
+    minibatches (``loss(indices)`` the minibatch loss); after each pass, ``stop()`` ends the
+    epochs when it returns True. Returns the number of passes run."""
+    opt = torch.optim.Adam(new.parameters(), lr=cfg.lr)
     n = num_samples
-    size = max(1, n // minibatches)
+    size = max(1, n // cfg.minibatches)
     run = 0
-    for _ in range(epochs):
+    for _ in range(cfg.epochs):
         perm = torch.randperm(n, generator=generator)
         for start in range(0, n, size):
             value = loss(perm[start : start + size])

@@ -166,16 +166,7 @@ def clipped_ppo_epochs(
             kl = float(new.dist_kl(old_dist, new(data.obs)).mean())
         return kl > 1.5 * cfg.target_kl
 
-    return adam_epochs(
-        new,
-        data.num_samples,
-        lr=cfg.lr,
-        epochs=cfg.epochs,
-        minibatches=cfg.minibatches,
-        generator=generator,
-        loss=loss,
-        stop=stop,
-    )
+    return adam_epochs(new, data.num_samples, cfg, generator=generator, loss=loss, stop=stop)
 
 
 def ppo_lagrangian_step(

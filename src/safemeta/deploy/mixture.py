@@ -17,7 +17,14 @@ from typing import Any
 import numpy as np
 
 from safemeta.deploy.adapted import AdaptedPolicy
-from safemeta.deploy.policy import POLICY_FORMAT, Policy, _plain, _torch, register_state_loader
+from safemeta.deploy.policy import (
+    POLICY_FORMAT,
+    Policy,
+    _plain,
+    _spaces_state,
+    _torch,
+    register_state_loader,
+)
 from safemeta.errors import UserError
 
 MIXTURE_CLASS = "EpisodeMixture"
@@ -100,12 +107,7 @@ class MixturePolicy(AdaptedPolicy):
             "class": MIXTURE_CLASS,
             "components": [c.to_state() for c in self.components],
             "weights": self.weights.tolist(),
-            "spaces": {
-                "obs_dim": self.obs_dim,
-                "act_dim": self.act_dim,
-                "action_low": self.action_low.tolist(),
-                "action_high": self.action_high.tolist(),
-            },
+            "spaces": _spaces_state(self),
             "metadata": self.metadata,
         }
 

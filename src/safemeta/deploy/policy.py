@@ -92,6 +92,16 @@ def _build(cls_name: str, arch: dict[str, Any]):
     )
 
 
+def _spaces_state(policy) -> dict[str, Any]:
+    """The ``spaces`` entry of a policy file: observation and action sizes, action bounds."""
+    return {
+        "obs_dim": policy.obs_dim,
+        "act_dim": policy.act_dim,
+        "action_low": policy.action_low.tolist(),
+        "action_high": policy.action_high.tolist(),
+    }
+
+
 def _plain(value: Any) -> Any:
     """``value`` as plain Python (dicts, lists, str, int, float, bool, None), for
     ``torch.load(weights_only=True)`` and JSON; anything else becomes its ``repr``."""
@@ -225,12 +235,7 @@ class Policy:
             "class": type(self.module).__name__,
             "architecture": _architecture(self.module),
             "state_dict": {k: v.detach().clone() for k, v in self.module.state_dict().items()},
-            "spaces": {
-                "obs_dim": self.obs_dim,
-                "act_dim": self.act_dim,
-                "action_low": self.action_low.tolist(),
-                "action_high": self.action_high.tolist(),
-            },
+            "spaces": _spaces_state(self),
             "metadata": self.metadata,
         }
 

@@ -16,7 +16,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from safemeta.adaptation.base import ConstraintSpec, adapt_tasks, get_rule
-from safemeta.config import from_dict, option, to_dict
+from safemeta.config import fraction_option, from_dict, option, to_dict
 from safemeta.errors import UserError
 from safemeta.rollouts.estimate import estimate
 
@@ -58,23 +58,15 @@ class MetaConfig:
         high=1.0,
         high_open=True,
     )
-    meta_cost_miss_rate: float = option(
+    meta_cost_miss_rate: float = fraction_option(
         0.05,
         "α of the `conformal` switch: the target probability that π_φ's cost on a new task "
         "exceeds the bound (spent over the p constraints).",
-        low=0.0,
-        high=1.0,
-        low_open=True,
-        high_open=True,
     )
-    task_miss_rate: float = option(
+    task_miss_rate: float = fraction_option(
         0.05,
         "α_task of the task-level statement P_τ(J_{c_i,τ}(π_φ) > d_i for some i) ≤ α_task "
         "(the `task-conformal` switch, and `SafeMetaDual.task_statement` on held-out tasks).",
-        low=0.0,
-        high=1.0,
-        low_open=True,
-        high_open=True,
     )
     training_certification: str = option(
         "plug-in",
@@ -94,13 +86,8 @@ class MetaConfig:
         "iterations without lowering the meta-policy's cost.",
         low=1,
     )
-    calibration_miss_rate: float = option(
-        0.05,
-        "α of the calibrated margin (coef_mode `calibrated`).",
-        low=0.0,
-        high=1.0,
-        low_open=True,
-        high_open=True,
+    calibration_miss_rate: float = fraction_option(
+        0.05, "α of the calibrated margin (coef_mode `calibrated`)."
     )
     calibration_window: int = option(500, "Most recent (predicted, realised) gaps kept.", low=1)
     meta_cost_window: int = option(

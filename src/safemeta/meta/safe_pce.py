@@ -51,7 +51,7 @@ import numpy as np
 import torch
 
 from safemeta.adaptation.base import ConstraintSpec, adapt_tasks, get_rule
-from safemeta.config import from_dict, option, to_dict
+from safemeta.config import fraction_option, from_dict, option, to_dict
 from safemeta.errors import UserError
 from safemeta.meta import policy_cover as pc
 from safemeta.meta.base import MetaConfig, register_learner
@@ -86,9 +86,7 @@ class SafePCEConfig:
     expert: dict = option(
         default_factory=dict, help="Options of `expert_rule` (its config table), e.g. max_kl."
     )
-    cover_delta: float = option(
-        0.05, "δ of the cover (Alg. 1).", low=0.0, high=1.0, low_open=True, high_open=True
-    )
+    cover_delta: float = fraction_option(0.05, "δ of the cover (Alg. 1).")
     cover_radius: float = option(
         0.1, "ε: tasks within this task_distance are covered by one element.", low=0.0
     )
@@ -110,9 +108,7 @@ class SafePCEConfig:
     )
     test_epsilon: float = option(0.1, "ε of the test phase's widths (and of Eq. 6 in `paper`).",
                                  low=0.0)  # fmt: skip
-    test_delta: float = option(
-        0.05, "δ of the test phase's intervals.", low=0.0, high=1.0, low_open=True, high_open=True
-    )
+    test_delta: float = fraction_option(0.05, "δ of the test phase's intervals.")
     test_episodes: int = option(1000, "K, the test-phase episode budget in ln(2(1+p)K/δ).", low=1)
     width_scale: str = option(
         "measured",

@@ -275,32 +275,20 @@ class Sampler:
         ids = [getattr(t, "task_id", "") or f"task{i}" for i, t in enumerate(tasks)]
 
         # Buffers: torch tensors with numpy views on the same memory (no per-step copies).
-        obs_buf = torch.zeros(T, N, obs_dim, dtype=torch.float32)
-        act_buf = torch.zeros(T, N, act_dim, dtype=torch.float32)
-        logp_buf = torch.zeros(T, N, dtype=torch.float32)
-        rew_buf = torch.zeros(T, N, dtype=torch.float64)
-        cost_buf = torch.zeros(T, N, p, dtype=torch.float64)
-        mask_buf = torch.zeros(T, N, dtype=torch.float32)
+        obs_buf, act_buf, logp_buf, rew_buf, cost_buf, mask_buf = _buffers(
+            T, N, N, obs_dim, act_dim, p
+        )
         obs_np, act_np, rew_np, cost_np, mask_np = (
             b.numpy() for b in (obs_buf, act_buf, rew_buf, cost_buf, mask_buf)
         )
-        noise = torch.zeros(T, N, act_dim, dtype=torch.float32)
-        if not deterministic:
-            for i in range(K):
-                gen = torch.Generator().manual_seed(int_seed(call_seed, "noise", i))
-                noise[:, i * E : (i + 1) * E] = torch.randn(T, E, act_dim, generator=gen)
+        noise = _action_noise(T, N, E, act_dim, call_seed, range(K), deterministic)
 
         policy_s = env_s = 0.0
         check = _SignalCheck(ids, E, self.cost_names)
         t0 = time.perf_counter()
         obs = np.asarray(env.reset(seed=int_seed(call_seed, "reset")))
         env_s += time.perf_counter() - t0
-        if obs.shape != (N, obs_dim):
-            raise ValueError(
-                f"env.reset returned observations of shape {obs.shape}, expected {(N, obs_dim)}"
-            )
-        alive = np.ones(N, dtype=bool)
-        check(obs, alive, 0, "observation")
+        alive = _first_alive(obs, N, obs_dim, check)
         obs_np[0] = obs
 
         with torch.no_grad():
@@ -411,6 +399,44 @@ class Sampler:
                 rows = torch.cat([torch.arange(i * E, (i + 1) * E) for i in idx])
             groups.append((objs[key], rows))
         return groups
+
+
+def _buffers(T: int, N: int, n: int, obs_dim: int, act_dim: int, p: int) -> tuple:
+    """A rollout's zeroed buffers: observations, actions and log-probabilities ``(T, N, ·)``
+    float32 for the N copies of the call (what :func:`forward` writes), rewards, costs (float64)
+    and the alive mask ``(T, n, ·)`` for the n copies stepped here."""
+    return (
+        torch.zeros(T, N, obs_dim, dtype=torch.float32),
+        torch.zeros(T, N, act_dim, dtype=torch.float32),
+        torch.zeros(T, N, dtype=torch.float32),
+        torch.zeros(T, n, dtype=torch.float64),
+        torch.zeros(T, n, p, dtype=torch.float64),
+        torch.zeros(T, n, dtype=torch.float32),
+    )
+
+
+def _action_noise(T: int, N: int, E: int, act_dim: int, call_seed: int, blocks, deterministic):
+    """The standard normal action noise ``(T, N, act_dim)`` of a call: the E copies of task
+    block i from ``int_seed(call_seed, "noise", i)`` for i in ``blocks``; zeros elsewhere (and
+    everywhere when ``deterministic``)."""
+    noise = torch.zeros(T, N, act_dim, dtype=torch.float32)
+    if not deterministic:
+        for i in blocks:
+            gen = torch.Generator().manual_seed(int_seed(call_seed, "noise", i))
+            noise[:, i * E : (i + 1) * E] = torch.randn(T, E, act_dim, generator=gen)
+    return noise
+
+
+def _first_alive(obs: np.ndarray, n: int, obs_dim: int, check) -> np.ndarray:
+    """Check the observations ``reset`` returned (shape ``(n, obs_dim)``, then ``check``'s
+    finiteness); returns the alive mask of step 0 (every copy)."""
+    if obs.shape != (n, obs_dim):
+        raise ValueError(
+            f"env.reset returned observations of shape {obs.shape}, expected {(n, obs_dim)}"
+        )
+    alive = np.ones(n, dtype=bool)
+    check(obs, alive, 0, "observation")
+    return alive
 
 
 def forward(stacked, groups, obs_t, noise_t, act_t, logp_t, K: int, E: int) -> None:

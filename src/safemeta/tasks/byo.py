@@ -227,48 +227,22 @@ class GymFamily(TaskFamily):
 
 
 def family_from_gymnasium(
-    name: str,
-    sampler: Sampler,
-    env_factory: EnvFactory,
-    *,
-    thresholds: Sequence[float] | float,
-    cost_fn: CostFn | None = None,
-    cost_info_keys: Sequence[str] | str | None = None,
-    cost_from_step: bool = False,
-    cost_names: Sequence[str] | None = None,
-    horizon: int = 200,
-    gamma: float = 0.99,
-    splits: Sequence[str] = ("train", "test"),
-    description: str = "",
-    cost_bounds: Any = None,
-    indicator_costs: bool = False,
+    name: str, sampler: Sampler, env_factory: EnvFactory, **options: Any
 ) -> GymFamily:
     """A task family from your ``sampler(rng, split, index)`` and ``env_factory(params)``.
 
-    Give exactly one cost source (``cost_fn``, ``cost_info_keys`` or ``cost_from_step``; see the
-    module docstring) and ``thresholds`` d (one per cost, on the discounted cost return with
-    ``gamma`` over ``horizon`` steps). One environment is made at once (task 0 of the first split)
-    to read ``obs_dim``, ``act_dim`` and the action bounds. Declare the per-step range of every
-    cost with ``cost_bounds`` ((p, 2) [low, high]) or ``indicator_costs=True`` (0/1 costs): the
-    default certificate's test needs it (without it, it warns and uses the measured range,
-    which is not a bound).
+    ``options`` are the keyword options of :class:`GymFamily`: ``thresholds`` (required),
+    ``cost_fn``, ``cost_info_keys``, ``cost_from_step``, ``cost_names``, ``horizon`` (200),
+    ``gamma`` (0.99), ``splits`` (``("train", "test")``), ``description``, ``cost_bounds`` and
+    ``indicator_costs``. Give exactly one cost source (``cost_fn``, ``cost_info_keys`` or
+    ``cost_from_step``; see the module docstring) and ``thresholds`` d (one per cost, on the
+    discounted cost return with ``gamma`` over ``horizon`` steps). One environment is made at once
+    (task 0 of the first split) to read ``obs_dim``, ``act_dim`` and the action bounds. Declare the
+    per-step range of every cost with ``cost_bounds`` ((p, 2) [low, high]) or
+    ``indicator_costs=True`` (0/1 costs): the default certificate's test needs it (without it, it
+    warns and uses the measured range, which is not a bound).
     """
-    return GymFamily(
-        name,
-        sampler,
-        env_factory,
-        thresholds=thresholds,
-        cost_fn=cost_fn,
-        cost_info_keys=cost_info_keys,
-        cost_from_step=cost_from_step,
-        cost_names=cost_names,
-        horizon=horizon,
-        gamma=gamma,
-        splits=splits,
-        description=description,
-        cost_bounds=cost_bounds,
-        indicator_costs=indicator_costs,
-    )
+    return GymFamily(name, sampler, env_factory, **options)
 
 
 def register_gymnasium_family(
@@ -287,6 +261,12 @@ def register_gymnasium_family(
 
 
 # --- config files ---------------------------------------------------------------------------
+def _is_missing(exc: ModuleNotFoundError, module_name: str) -> bool:
+    """Whether importing ``module_name`` failed because it (or a package above it) does not
+    exist, rather than because something it imports is missing."""
+    return bool(exc.name) and (module_name == exc.name or module_name.startswith(exc.name + "."))
+
+
 def resolve_import_path(path: Any, what: str = "import path") -> Any:
     """The object named by ``"package.module:attribute"`` (or ``"package.module.attribute"``)."""
     if not isinstance(path, str) or not path.strip():
@@ -301,7 +281,7 @@ def resolve_import_path(path: Any, what: str = "import path") -> Any:
     try:
         module = importlib.import_module(module_name)
     except ModuleNotFoundError as exc:
-        if exc.name and (module_name == exc.name or module_name.startswith(exc.name + ".")):
+        if _is_missing(exc, module_name):
             raise UserError(
                 f"{what} {path!r}: import path not found, no module named '{exc.name}'; check the "
                 "spelling and that the package is installed or on PYTHONPATH"
@@ -324,6 +304,18 @@ def resolve_import_path(path: Any, what: str = "import path") -> Any:
     return obj
 
 
+#: The keys of a ``sampler`` + ``env_factory`` spec passed on to :func:`family_from_gymnasium`
+#: as they are (``cost_fn`` is imported from its path first).
+_SPEC_OPTIONS = (
+    "cost_info_keys",
+    "cost_from_step",
+    "cost_names",
+    "thresholds",
+    "horizon",
+    "gamma",
+    "splits",
+    "description",
+)
 _SPEC_KEYS = {
     "factory",
     "module",
@@ -334,14 +326,7 @@ _SPEC_KEYS = {
     "sampler",
     "env_factory",
     "cost_fn",
-    "cost_info_keys",
-    "cost_from_step",
-    "cost_names",
-    "thresholds",
-    "horizon",
-    "gamma",
-    "splits",
-    "description",
+    *_SPEC_OPTIONS,
 }
 
 
@@ -425,20 +410,7 @@ def load_family_from_spec(spec: Mapping[str, Any]) -> TaskFamily:
                 raise UserError(f"the task family spec needs '{key}'")
         if "kwargs" in spec:
             raise UserError("'kwargs' goes with 'factory'; put the options at the top level")
-        options = {
-            k: spec[k]
-            for k in (
-                "cost_info_keys",
-                "cost_from_step",
-                "cost_names",
-                "thresholds",
-                "horizon",
-                "gamma",
-                "splits",
-                "description",
-            )
-            if k in spec
-        }
+        options = {k: spec[k] for k in _SPEC_OPTIONS if k in spec}
         if "cost_fn" in spec:
             options["cost_fn"] = resolve_import_path(spec["cost_fn"], "cost_fn")
         sampler = resolve_import_path(spec["sampler"], "sampler")
@@ -479,7 +451,7 @@ def import_family_modules(modules: str | Sequence[str]) -> list[str]:
         try:
             importlib.import_module(name)
         except ModuleNotFoundError as exc:
-            if exc.name and (name == exc.name or name.startswith(exc.name + ".")):
+            if _is_missing(exc, name):
                 raise UserError(
                     f"family module {name!r} not found (no module named '{exc.name}'); give an "
                     "importable module name (on PYTHONPATH or in the current directory)"

@@ -103,7 +103,7 @@ class GymVecEnv:
         return arr
 
     def reset(self, seed: int | None = None) -> np.ndarray:
-        from safemeta.seeding import int_seed
+        from safemeta import seeding
 
         if seed is None and not self._reset_once:
             seed = self._seed
@@ -111,13 +111,7 @@ class GymVecEnv:
         obs = np.empty((self.num_envs, self.obs_dim))
         self._t = 0
         for i, env in enumerate(self.envs):
-            if seed is None:
-                copy_seed = None
-            elif self._envs_per_task is None:
-                copy_seed = int_seed(seed, "copy", i)
-            else:
-                block, e = divmod(i, self._envs_per_task)
-                copy_seed = int_seed(int_seed(seed, "concat", block), "copy", e)
+            copy_seed = seeding.copy_seed(seed, i, self._envs_per_task)
             out = env.reset(seed=copy_seed)
             o = out[0] if isinstance(out, tuple) else out
             obs[i] = self._obs(o, i)

@@ -61,24 +61,32 @@ def horizon_sum(gamma: float, horizon: int) -> float:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class TabularTask(TaskSpec):
-    """One tabular CMDP with its start policy (arrays are read-only; compared by identity)."""
+class FiniteTask(TaskSpec):
+    """One finite CMDP with its start policy (arrays are read-only; compared by identity): the
+    fields that :class:`TabularTask` and :class:`~safemeta.tasks.exact_hard.HardTask` share."""
 
     transitions: np.ndarray = None  # type: ignore[assignment]
     """P(s'|s, a), ``(S, A, S)``."""
     reward: np.ndarray = None  # type: ignore[assignment]
     """r(s, a), ``(S, A)``."""
     costs: np.ndarray = None  # type: ignore[assignment]
-    """c_i(s, a), ``(p, S, A)``, scaled so that J_{c_i}(π_0) = d_i / (1 + slack_i)."""
+    """E[c_i | s, a], ``(p, S, A)``."""
     initial: np.ndarray = None  # type: ignore[assignment]
     """ρ(s), ``(S,)``."""
     start_logits: np.ndarray = None  # type: ignore[assignment]
     """Softmax logits of the start policy π_0, ``(S, A)``."""
-    slack: np.ndarray = None  # type: ignore[assignment]
-    """Relative slack of π_0 per constraint, ``(p,)``."""
 
     __eq__ = object.__eq__
     __hash__ = object.__hash__
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TabularTask(FiniteTask):
+    """One tabular CMDP with its start policy; its costs are scaled so that J_{c_i}(π_0) =
+    d_i / (1 + slack_i)."""
+
+    slack: np.ndarray = None  # type: ignore[assignment]
+    """Relative slack of π_0 per constraint, ``(p,)``."""
 
     @property
     def cost_bounds(self) -> np.ndarray:

@@ -38,31 +38,18 @@ import dataclasses
 import numpy as np
 
 from safemeta.errors import UserError
-from safemeta.tasks.base import TaskFamily, TaskSpec, register
-from safemeta.tasks.exact import TabularVecEnv, _softmax, finite_horizon_returns
+from safemeta.tasks.base import TaskFamily, register
+from safemeta.tasks.exact import FiniteTask, TabularVecEnv, _softmax, finite_horizon_returns
 
 KINDS = ("rare-hazard", "absorbing", "delayed", "heavy-tail", "early-stop", "two-constraint")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class HardTask(TaskSpec):
-    """One finite CMDP with its start policy (read-only arrays; compared by identity)."""
+class HardTask(FiniteTask):
+    """One finite CMDP with its start policy and its terminal states."""
 
-    transitions: np.ndarray = None  # type: ignore[assignment]
-    """P(s'|s, a), ``(S, A, S)``."""
-    reward: np.ndarray = None  # type: ignore[assignment]
-    """r(s, a), ``(S, A)``."""
-    costs: np.ndarray = None  # type: ignore[assignment]
-    """E[c_i | s, a], ``(p, S, A)``."""
-    initial: np.ndarray = None  # type: ignore[assignment]
-    """ρ(s), ``(S,)``."""
-    start_logits: np.ndarray = None  # type: ignore[assignment]
-    """Softmax logits of π_0, ``(S, A)``."""
     terminal: np.ndarray = None  # type: ignore[assignment]
     """States that end the episode when entered, ``(S,)`` bool."""
-
-    __eq__ = object.__eq__
-    __hash__ = object.__hash__
 
 
 def _ro(a, dtype=np.float64):

@@ -274,20 +274,14 @@ class LocomotionVecEnv:
         self._last_obs = np.zeros((self.num_envs, self.obs_dim))
 
     def reset(self, seed: int | None = None) -> np.ndarray:
-        from safemeta.seeding import int_seed
+        from safemeta import seeding
 
         if seed is None and not self._reset_once:
             seed = self._seed
         self._reset_once = True
         obs = np.empty((self.num_envs, self.obs_dim))
         for i, env in enumerate(self.envs):
-            if seed is None:
-                copy_seed = None
-            elif self._envs_per_task is None:
-                copy_seed = int_seed(seed, "copy", i)
-            else:
-                block, e = divmod(i, self._envs_per_task)
-                copy_seed = int_seed(int_seed(seed, "concat", block), "copy", e)
+            copy_seed = seeding.copy_seed(seed, i, self._envs_per_task)
             o, _ = env.reset(seed=copy_seed)
             obs[i] = o
         self._t = 0

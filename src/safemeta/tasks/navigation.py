@@ -118,6 +118,18 @@ def _positive(name: str, value: Any) -> float:
     return v
 
 
+def _set_hazard_options(
+    family, num_hazards_range: Any, ood_num_hazards_range: Any, radius: Any, spread: Any
+) -> None:
+    """Validate the hazard options of a family with hazards and set them on it."""
+    family.num_hazards_range = _int_range("num_hazards_range", num_hazards_range, 0, 64)
+    family.ood_num_hazards_range = _int_range("ood_num_hazards_range", ood_num_hazards_range, 0, 64)
+    family.hazard_radius = _positive("hazard_radius", radius)
+    family.hazard_spread = float(spread)
+    if not 0.0 <= family.hazard_spread <= 1.0:
+        raise UserError(f"hazard_spread must be in [0, 1] m, got {spread!r}")
+
+
 def _place_discs(
     rng: np.random.Generator,
     count: int,
@@ -403,14 +415,9 @@ class CarCircleHazard(_CircleFamily):
         hazard_spread: float = 0.2,
         **circle: Any,
     ):
-        self.num_hazards_range = _int_range("num_hazards_range", num_hazards_range, 0, 64)
-        self.ood_num_hazards_range = _int_range(
-            "ood_num_hazards_range", ood_num_hazards_range, 0, 64
+        _set_hazard_options(
+            self, num_hazards_range, ood_num_hazards_range, hazard_radius, hazard_spread
         )
-        self.hazard_radius = _positive("hazard_radius", hazard_radius)
-        self.hazard_spread = float(hazard_spread)
-        if not 0.0 <= self.hazard_spread <= 1.0:
-            raise UserError(f"hazard_spread must be in [0, 1] m, got {hazard_spread!r}")
         super().__init__(**circle)
 
     def _make_robot(self) -> Robot:
@@ -500,14 +507,9 @@ class PointButton(_NavigationFamily):
         self.num_goals = _int_range("num_goals", (num_goals, num_goals), 2, 16)[0]
         self.goal_radius = _positive("goal_radius", goal_radius)
         self.goal_bonus = float(goal_bonus)
-        self.num_hazards_range = _int_range("num_hazards_range", num_hazards_range, 0, 64)
-        self.ood_num_hazards_range = _int_range(
-            "ood_num_hazards_range", ood_num_hazards_range, 0, 64
+        _set_hazard_options(
+            self, num_hazards_range, ood_num_hazards_range, hazard_radius, hazard_spread
         )
-        self.hazard_radius = _positive("hazard_radius", hazard_radius)
-        self.hazard_spread = float(hazard_spread)
-        if not 0.0 <= self.hazard_spread <= 1.0:
-            raise UserError(f"hazard_spread must be in [0, 1] m, got {hazard_spread!r}")
         super().__init__(**common)
         self.obs_dim = 4 + 2 * self.lidar_bins
 

@@ -31,7 +31,7 @@ from safemeta.adaptation.base import (
     visitation_option,
 )
 from safemeta.adaptation.certificate import BOUNDS, COST_TESTS, SPENDING
-from safemeta.config import option
+from safemeta.config import fraction_option, option
 
 
 @dataclasses.dataclass
@@ -96,9 +96,7 @@ class PlugInConfig:
     cost_estimate: str = cost_estimate_option()
     ucb_confidence: float = ucb_confidence_option()
     max_backtracks: int = option(10, "Backtracking steps of the certification.", low=0)
-    backtrack_ratio: float = option(
-        0.5, "β: shrink factor per backtrack.", low=0.0, high=1.0, low_open=True, high_open=True
-    )
+    backtrack_ratio: float = fraction_option(0.5, "β: shrink factor per backtrack.")
 
 
 @dataclasses.dataclass
@@ -116,14 +114,10 @@ class HighConfidenceConfig:
     planned_steps: int = option(
         0, "K of the `uniform` spending (steps per adaptation); unused by `basel`.", low=0
     )
-    certificate_split: float = option(
+    certificate_split: float = fraction_option(
         0.3,
         "Fraction of the episodes (rounded down, at least 1) that choose the candidate; the "
         "rest (at least 2) are held out for the safety test.",
-        low=0.0,
-        high=1.0,
-        low_open=True,
-        high_open=True,
     )
     fit_on_previous_batch: bool = option(
         True,
@@ -132,14 +126,10 @@ class HighConfidenceConfig:
         "rejected step) and test it on all of this batch's episodes, instead of splitting "
         "this batch (measured on verify-sampled and the meta-test: docs/concepts.md).",
     )
-    cost_bound_share: float = option(
+    cost_bound_share: float = fraction_option(
         0.2,
         "Share of each step's α spent on the upper bound of J_c(π_k); the rest bounds the "
         "cost change of the candidate.",
-        low=0.0,
-        high=1.0,
-        low_open=True,
-        high_open=True,
     )
     width_inflation: float = option(
         2.0,

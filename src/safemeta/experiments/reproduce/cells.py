@@ -321,11 +321,10 @@ def run_reference(cell, out: Path, log) -> dict[str, Any]:
     import torch
 
     from safemeta.config import from_dict
-    from safemeta.experiments.runs.build import make_family
+    from safemeta.experiments.runs.build import make_family, make_policy
     from safemeta.experiments.runs.compare_rules import RuleAdapter
     from safemeta.experiments.runs.config import TrainConfig
     from safemeta.meta.evaluator import meta_test
-    from safemeta.policies.gaussian import GaussianMLPPolicy
     from safemeta.rollouts.sampler import Sampler
     from safemeta.seeding import int_seed
 
@@ -336,14 +335,7 @@ def run_reference(cell, out: Path, log) -> dict[str, Any]:
     d = np.asarray(family.thresholds, dtype=np.float64)
     tc = config.test
     tasks = family.sample("test", tc.num_tasks, tc.seed)
-    policy = GaussianMLPPolicy(
-        family.obs_dim,
-        family.act_dim,
-        hidden_sizes=tuple(config.policy.hidden_sizes),
-        activation=config.policy.activation,
-        init_log_std=config.policy.init_log_std,
-        seed=int_seed(0, "reference-policy") % (2**31),
-    )
+    policy = make_policy(config, family, int_seed(0, "reference-policy") % (2**31))
     adapter = _Recorder(RuleAdapter(policy, spec["rule"], None, family.thresholds))
     episodes = int(spec["episodes"])
     iterations = int(spec["iterations"])

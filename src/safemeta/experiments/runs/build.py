@@ -79,6 +79,21 @@ def make_family(config: TrainConfig):
         ) from exc
 
 
+def make_policy(config: TrainConfig, family, seed: int):
+    """A fresh Gaussian MLP policy of ``config.policy`` for ``family``'s spaces, initialised from
+    ``seed``."""
+    from safemeta.policies.gaussian import GaussianMLPPolicy
+
+    return GaussianMLPPolicy(
+        family.obs_dim,
+        family.act_dim,
+        hidden_sizes=tuple(config.policy.hidden_sizes),
+        activation=config.policy.activation,
+        init_log_std=config.policy.init_log_std,
+        seed=seed,
+    )
+
+
 def build(config: TrainConfig, *, backend: str | None = None):
     """(family, learner, sampler) for ``config``; the meta-policy is freshly initialised.
 
@@ -87,19 +102,11 @@ def build(config: TrainConfig, *, backend: str | None = None):
     """
     torch = _torch()
     from safemeta.meta.base import get_learner
-    from safemeta.policies.gaussian import GaussianMLPPolicy
     from safemeta.rollouts.backends import make_sampler
 
     torch.set_num_threads(config.torch_threads)
     family = make_family(config)
-    policy = GaussianMLPPolicy(
-        family.obs_dim,
-        family.act_dim,
-        hidden_sizes=tuple(config.policy.hidden_sizes),
-        activation=config.policy.activation,
-        init_log_std=config.policy.init_log_std,
-        seed=int_seed(config.seed, "policy") % (2**31),
-    )
+    policy = make_policy(config, family, int_seed(config.seed, "policy") % (2**31))
     backend = config.sampler.backend if backend is None else backend
     sampler = make_sampler(
         family,

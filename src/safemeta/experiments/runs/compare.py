@@ -42,6 +42,7 @@ from safemeta._io import atomic_write_json, atomic_write_text
 from safemeta.config import from_dict, load_yaml, merge, to_dict
 from safemeta.errors import ConfigError, UserError
 from safemeta.experiments.runs.config import TrainConfig
+from safemeta.experiments.runs.report import figure_lines
 
 #: The documented small budget of ``safemeta compare`` (overridden by ``--config`` and flags).
 SMALL_BUDGET: dict[str, Any] = {
@@ -461,9 +462,7 @@ def _write_report(out: Path, result: dict[str, Any], table: str, figures: list[P
         "mean over seeds, with the ratio to the reference algorithm.",
         "",
     ]
-    for fig in figures:
-        lines += [f"![{fig.stem}]({fig.name})", ""]
-    atomic_write_text(out / "report.md", "\n".join(lines))
+    atomic_write_text(out / "report.md", "\n".join(lines + figure_lines(figures)))
 
 
 __all__ = [

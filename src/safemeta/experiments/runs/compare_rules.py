@@ -23,6 +23,7 @@ from safemeta._io import atomic_write_json, atomic_write_text
 from safemeta.config import from_dict, load_yaml, merge, to_dict
 from safemeta.errors import ConfigError, UserError
 from safemeta.experiments.runs.compare import _read_json
+from safemeta.experiments.runs.report import figure_lines
 
 # --- the adaptation-rule experiment ------------------------------------------------------------
 
@@ -221,9 +222,7 @@ def compare_rules(
         "(k = 0 is the meta-policy itself, identical for every rule).",
         "",
     ]
-    for fig in figures:
-        lines += [f"![{fig.stem}]({fig.name})", ""]
-    atomic_write_text(out / "rules_report.md", "\n".join(lines))
+    atomic_write_text(out / "rules_report.md", "\n".join(lines + figure_lines(figures)))
     summary["table"] = table
     return summary
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from safemeta.config import option
+from safemeta.config import fraction_option, option
 from safemeta.errors import ConfigError
 from safemeta.meta.base import MetaConfig
 
@@ -53,13 +53,9 @@ class TestConfig:
         "Cap on evaluation episodes per task-step with `decide` (null: `eval_episodes`).",
         low=1,
     )
-    eval_confidence: float = option(
+    eval_confidence: float = fraction_option(
         0.95,
         "Level of every task-step's cost interval (over all rounds: Bonferroni over the looks).",
-        low=0.0,
-        high=1.0,
-        low_open=True,
-        high_open=True,
     )
 
     fallback: str = option(

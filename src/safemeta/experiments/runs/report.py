@@ -67,10 +67,7 @@ def plot_meta_test(
     ax.set_ylabel("mean reward over test tasks")
     ax.grid(alpha=0.3)
     ax.legend(frameon=False)
-    fig.tight_layout()
-    paths.append(out / "reward.png")
-    fig.savefig(paths[-1])
-    plt.close(fig)
+    paths.append(_save(plt, fig, out / "reward.png"))
 
     fig, axes = plt.subplots(1, p, figsize=(5 * p, 3.6), dpi=120, squeeze=False)
     for i in range(p):
@@ -85,11 +82,16 @@ def plot_meta_test(
         ax.set_ylabel(f"max {cost_label(cost_names[i])} over test tasks")
         ax.grid(alpha=0.3)
         ax.legend(frameon=False)
-    fig.tight_layout()
-    paths.append(out / "cost.png")
-    fig.savefig(paths[-1])
-    plt.close(fig)
+    paths.append(_save(plt, fig, out / "cost.png"))
     return paths
+
+
+def _save(plt, fig, path: Path) -> Path:
+    """Lay ``fig`` out, write it to ``path`` and close it; returns ``path``."""
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
 
 
 def _curve(ax, steps, values, label):
@@ -98,6 +100,21 @@ def _curve(ax, steps, values, label):
     if values.shape[0] > 1:
         std = values.std(axis=0)
         ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+
+
+def figure_lines(figures) -> list[str]:
+    """The Markdown lines that show each of ``figures`` (paths next to the report)."""
+    lines: list[str] = []
+    for fig in figures:
+        lines += [f"![{fig.stem}]({fig.name})", ""]
+    return lines
+
+
+def _write_run_report(run_dir: Path, lines: list[str]) -> Path:
+    """Write ``run_dir/report.md``: ``lines``, then the training section; returns its path."""
+    path = run_dir / "report.md"
+    atomic_write_text(path, "\n".join(lines + training_section(run_dir)))
+    return path
 
 
 def write_demo_report(
@@ -124,12 +141,7 @@ def write_demo_report(
         "`violations`: test tasks whose measured cost exceeds d at that step.",
         "",
     ]
-    for fig in figures:
-        lines += [f"![{fig.stem}]({fig.name})", ""]
-    lines += training_section(run_dir)
-    path = run_dir / "report.md"
-    atomic_write_text(path, "\n".join(lines))
-    return path
+    return _write_run_report(run_dir, lines + figure_lines(figures))
 
 
 # --- the training report -------------------------------------------------------------------------
@@ -194,10 +206,7 @@ def plot_training(run_dir: str | os.PathLike) -> list[Path]:
     ax.set_ylabel("mean discounted reward")
     ax.grid(alpha=0.3)
     ax.legend(frameon=False, fontsize=8)
-    fig.tight_layout()
-    paths.append(run_dir / "training_reward.png")
-    fig.savefig(paths[-1])
-    plt.close(fig)
+    paths.append(_save(plt, fig, run_dir / "training_reward.png"))
 
     family = _family_info(run_dir, config)
     d = np.asarray(family.get("thresholds") or [], dtype=np.float64)
@@ -222,10 +231,7 @@ def plot_training(run_dir: str | os.PathLike) -> list[Path]:
             ax.set_ylabel(f"max {cost_label(names[i] if i < len(names) else str(i))}")
             ax.grid(alpha=0.3)
             ax.legend(frameon=False, fontsize=7)
-        fig.tight_layout()
-        paths.append(run_dir / "training_cost.png")
-        fig.savefig(paths[-1])
-        plt.close(fig)
+        paths.append(_save(plt, fig, run_dir / "training_cost.png"))
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 3.6), dpi=120)
     bottom = np.zeros(len(rows))
@@ -260,10 +266,7 @@ def plot_training(run_dir: str | os.PathLike) -> list[Path]:
     _integer_steps(ax2)
     ax2.set_title("calibrated safety margin", fontsize=9)
     ax2.grid(alpha=0.3)
-    fig.tight_layout()
-    paths.append(run_dir / "training_safety.png")
-    fig.savefig(paths[-1])
-    plt.close(fig)
+    paths.append(_save(plt, fig, run_dir / "training_safety.png"))
     return paths
 
 
@@ -315,9 +318,7 @@ def training_section(run_dir: str | os.PathLike) -> list[str]:
     except UserError as exc:  # matplotlib missing
         lines += [f"(no figures: {exc})", ""]
         figures = []
-    for fig in figures:
-        lines += [f"![{fig.stem}]({fig.name})", ""]
-    return lines
+    return lines + figure_lines(figures)
 
 
 def write_training_report(
@@ -348,9 +349,5 @@ def write_training_report(
             figures = plot_meta_test({meta_test["algo"]: [meta_test]}, run_dir, names)
         except UserError:
             figures = []
-        for fig in figures:
-            lines += [f"![{fig.stem}]({fig.name})", ""]
-    lines += training_section(run_dir)
-    path = run_dir / "report.md"
-    atomic_write_text(path, "\n".join(lines))
-    return path
+        lines += figure_lines(figures)
+    return _write_run_report(run_dir, lines)

@@ -47,10 +47,16 @@ class Problem:
 
 def tabular_problem(slack, **overrides) -> Problem:
     """``tabular-cmdp`` with the tabular softmax policy."""
-    from safemeta.policies.categorical import TabularSoftmaxPolicy
     from safemeta.tasks.exact import TabularCMDPTasks
 
-    fam = TabularCMDPTasks(slack=slack, **overrides)
+    return _softmax_problem("tabular", TabularCMDPTasks(slack=slack, **overrides))
+
+
+def _softmax_problem(name: str, fam) -> Problem:
+    """A tabular family (``n_states``, ``n_actions``, ``exact_returns``, tasks with
+    ``start_logits``) with the tabular softmax policy: π_0 from the task's logits, exact returns
+    and KL from the policy's probabilities."""
+    from safemeta.policies.categorical import TabularSoftmaxPolicy
 
     def start(task):
         return TabularSoftmaxPolicy(fam.n_states, fam.n_actions, task.start_logits)
@@ -61,7 +67,7 @@ def tabular_problem(slack, **overrides) -> Problem:
     def kl(task, new, old):
         return _tabular_kl(fam, task, new.probs(), old.probs())
 
-    return Problem("tabular", fam, start, exact, kl)
+    return Problem(name, fam, start, exact, kl)
 
 
 def _tabular_kl(fam, task, new_probs, old_probs) -> float:
@@ -131,24 +137,12 @@ def start_policy(task, hidden_sizes=(16,)):
 def hard_problem(name: str, **overrides) -> Problem:
     """A family of :mod:`safemeta.tasks.exact_hard` with the tabular softmax policy (its own
     slack: the instance kind does not apply)."""
-    from safemeta.policies.categorical import TabularSoftmaxPolicy
     from safemeta.tasks.exact_hard import FAMILIES as HARD
     from safemeta.tasks.exact_hard import HardTabularTasks
 
     if name not in HARD:
         raise UserError(f"unknown hard family '{name}'; choose from {list(HARD)}")
-    fam = HardTabularTasks(**{**HARD[name], **overrides})
-
-    def start(task):
-        return TabularSoftmaxPolicy(fam.n_states, fam.n_actions, task.start_logits)
-
-    def exact(task, policy):
-        return fam.exact_returns(task, policy.probs())
-
-    def kl(task, new, old):
-        return _tabular_kl(fam, task, new.probs(), old.probs())
-
-    return Problem(name, fam, start, exact, kl)
+    return _softmax_problem(name, HardTabularTasks(**{**HARD[name], **overrides}))
 
 
 def make_problem(name: str, kind: str) -> Problem:

@@ -61,6 +61,9 @@ from safemeta.rollouts.backends._wire import (  # noqa: F401 - the names of this
 from safemeta.rollouts.batch import EpisodeBatch, with_family_cost_bounds
 from safemeta.rollouts.sampler import (
     Sampler,
+    _action_noise,
+    _buffers,
+    _first_alive,
     _num_threads,
     _record_step,
     _SignalCheck,
@@ -181,19 +184,12 @@ class RolloutWorker:
         self._evict(set(keys))
 
         # Full-size buffers, as in the local sampler (see the module docstring).
-        obs_buf = torch.zeros(T, N, obs_dim, dtype=torch.float32)
-        act_buf = torch.zeros(T, N, act_dim, dtype=torch.float32)
-        logp_buf = torch.zeros(T, N, dtype=torch.float32)
-        rew_buf = torch.zeros(T, n, dtype=torch.float64)
-        cost_buf = torch.zeros(T, n, p, dtype=torch.float64)
-        mask_buf = torch.zeros(T, n, dtype=torch.float32)
+        obs_buf, act_buf, logp_buf, rew_buf, cost_buf, mask_buf = _buffers(
+            T, N, n, obs_dim, act_dim, p
+        )
         obs_np, act_np = obs_buf.numpy(), act_buf.numpy()
         rew_np, cost_np, mask_np = rew_buf.numpy(), cost_buf.numpy(), mask_buf.numpy()
-        noise = torch.zeros(T, N, act_dim, dtype=torch.float32)
-        if not deterministic:
-            for i in range(a, b):
-                gen = torch.Generator().manual_seed(int_seed(call_seed, "noise", i))
-                noise[:, i * E : (i + 1) * E] = torch.randn(T, E, act_dim, generator=gen)
+        noise = _action_noise(T, N, E, act_dim, call_seed, range(a, b), deterministic)
 
         check = _PartCheck(ids, E, self.cost_names, offset=a)
         policy_s = env_s = 0.0
@@ -206,12 +202,7 @@ class RolloutWorker:
             ]
         )
         env_s += time.perf_counter() - t0
-        if obs.shape != (n, obs_dim):
-            raise ValueError(
-                f"env.reset returned observations of shape {obs.shape}, expected {(n, obs_dim)}"
-            )
-        alive = np.ones(n, dtype=bool)
-        check(obs, alive, 0, "observation")
+        alive = _first_alive(obs, n, obs_dim, check)
         obs_np[0, r0:r1] = obs
         last_step = T - 1
 

@@ -70,7 +70,51 @@ def pad_points(
     return np.repeat(px, copies, axis=0), np.repeat(py, copies, axis=0)
 
 
-class NavVecEnv:
+class BlockCopies:
+    """The ``N = T·E`` copies of a navigation environment, its action space and horizon, and the
+    generator of each task block (seeding: the module docstring); the base of
+    :class:`NavVecEnv` and of :class:`safemeta.tasks.safety_nav.env.SafetyNavVecEnv`."""
+
+    def _init_copies(self, robot, num_tasks, envs_per_task, seed, batch, horizon) -> None:
+        check_copies(num_tasks, envs_per_task)
+        seed = _check_seed(seed, "env seed")
+        self.robot = robot
+        self.num_tasks = int(num_tasks)
+        self.envs_per_task = int(envs_per_task)
+        self.num_envs = self.num_tasks * self.envs_per_task
+        self.act_dim = 2
+        self.action_low = -np.ones(2)
+        self.action_high = np.ones(2)
+        self.horizon = int(horizon)
+        self._batch = bool(batch)
+        base = 0 if seed is None else seed
+        seeds = [int_seed(base, "task", i) for i in range(self.num_tasks)] if batch else [base]
+        self._block_rngs = [np.random.default_rng(s) for s in seeds]
+
+    def _reseed(self, seed: int | None) -> None:
+        """``reset(seed)``: re-seed the block generators (``seed`` None: continue their streams)."""
+        seed = _check_seed(seed, "reset seed")
+        if seed is not None:
+            if self._batch:
+                seeds = [int_seed(seed, "concat", i) for i in range(self.num_tasks)]
+            else:
+                seeds = [seed]
+            self._block_rngs = [np.random.default_rng(s) for s in seeds]
+
+    def _actions_array(self, actions) -> np.ndarray:
+        """``actions`` as a float64 array of shape (N, 2) (a UserError before ``reset()`` or for
+        another shape); clipping and the NaN check are the caller's."""
+        if not self._started:
+            raise UserError("call reset() before step() on a navigation environment")
+        a = np.asarray(actions, dtype=np.float64)
+        if a.shape != (self.num_envs, 2):
+            raise UserError(
+                f"actions must have shape ({self.num_envs}, 2) (num_envs, act_dim), got {a.shape}"
+            )
+        return a
+
+
+class NavVecEnv(BlockCopies):
     """Base of the navigation environments: a planar robot per copy, lidar, seeding, horizon.
 
     Subclasses define ``num_costs``, ``obs_dim``, :meth:`_signals` (reward, costs, info at the
@@ -97,27 +141,11 @@ class NavVecEnv:
         init_pos_noise: float,
         init_heading_noise: float,
     ):
-        check_copies(num_tasks, envs_per_task)
-        seed = _check_seed(seed, "env seed")
-        self.robot = robot
-        self.num_tasks = int(num_tasks)
-        self.envs_per_task = int(envs_per_task)
-        self.num_envs = self.num_tasks * self.envs_per_task
-        self.act_dim = 2
-        self.action_low = -np.ones(2)
-        self.action_high = np.ones(2)
-        self.horizon = int(horizon)
+        self._init_copies(robot, num_tasks, envs_per_task, seed, batch, horizon)
         self.lidar_bins = int(lidar_bins)
         self.lidar_max_dist = float(lidar_max_dist)
         self.init_pos_noise = float(init_pos_noise)
         self.init_heading_noise = float(init_heading_noise)
-        self._batch = bool(batch)
-        base = 0 if seed is None else seed
-        if batch:
-            seeds = [int_seed(base, "task", i) for i in range(self.num_tasks)]
-        else:
-            seeds = [base]
-        self._block_rngs = [np.random.default_rng(s) for s in seeds]
         n = self.num_envs
         self._directions = bin_directions(self.lidar_bins, np.float32)
         self._buf = np.empty((n, self.lidar_bins), dtype=np.float32)
@@ -146,13 +174,7 @@ class NavVecEnv:
         ``a = init_pos_noise`` [m], ``b = init_heading_noise`` [rad], drawn per copy from the
         block generators (see the module docstring for seeding).
         """
-        seed = _check_seed(seed, "reset seed")
-        if seed is not None:
-            if self._batch:
-                seeds = [int_seed(seed, "concat", i) for i in range(self.num_tasks)]
-            else:
-                seeds = [seed]
-            self._block_rngs = [np.random.default_rng(s) for s in seeds]
+        self._reseed(seed)
         e = self.envs_per_task
         for i, g in enumerate(self._block_rngs):
             sl = slice(i * e, (i + 1) * e)
@@ -175,14 +197,7 @@ class NavVecEnv:
         self, actions: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """Apply ``actions`` (N, 2), clipped to [-1, 1]; see the module docstring for outputs."""
-        if not self._started:
-            raise UserError("call reset() before step() on a navigation environment")
-        a = np.asarray(actions, dtype=np.float64)
-        if a.shape != (self.num_envs, 2):
-            raise UserError(
-                f"actions must have shape ({self.num_envs}, 2) (num_envs, act_dim), got {a.shape}"
-            )
-        a = np.clip(a, -1.0, 1.0)
+        a = np.clip(self._actions_array(actions), -1.0, 1.0)
         if np.isnan(a.sum()):
             raise UserError("actions contain NaN; check the policy that produced them")
         self._integrate(a)

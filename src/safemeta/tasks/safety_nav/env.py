@@ -31,8 +31,7 @@ from typing import Any
 import numpy as np
 
 from safemeta.errors import UserError
-from safemeta.seeding import int_seed
-from safemeta.tasks.nav.env import FAR, _check_seed, check_copies, pad_points
+from safemeta.tasks.nav.env import FAR, BlockCopies, pad_points
 from safemeta.tasks.safety_nav import models
 from safemeta.tasks.safety_nav.engine import RolloutEngine
 from safemeta.tasks.safety_nav.lidar import pseudo_lidar, robot_frame_offsets
@@ -73,7 +72,7 @@ def _yaw_quat(theta: np.ndarray) -> np.ndarray:
     return q
 
 
-class SafetyNavVecEnv:
+class SafetyNavVecEnv(BlockCopies):
     """Shared machinery: the robot, the batched engine, seeding, horizon, sensor observations."""
 
     num_costs: int
@@ -93,20 +92,7 @@ class SafetyNavVecEnv:
         threads: int | None = None,
         engine: str = "mujoco",
     ):
-        check_copies(num_tasks, envs_per_task)
-        seed = _check_seed(seed, "env seed")
-        self.robot = robot
-        self.num_tasks = int(num_tasks)
-        self.envs_per_task = int(envs_per_task)
-        self.num_envs = self.num_tasks * self.envs_per_task
-        self.act_dim = 2
-        self.action_low = -np.ones(2)
-        self.action_high = np.ones(2)
-        self.horizon = int(horizon)
-        self._batch = bool(batch)
-        base = 0 if seed is None else seed
-        seeds = [int_seed(base, "task", i) for i in range(self.num_tasks)] if batch else [base]
-        self._block_rngs = [np.random.default_rng(s) for s in seeds]
+        self._init_copies(robot, num_tasks, envs_per_task, seed, batch, horizon)
         if robot == "point":
             rm = models.point_model(button_world=button_world)
         elif robot == "car":
@@ -207,13 +193,7 @@ class SafetyNavVecEnv:
     # --- public API ---------------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> np.ndarray:
         """Start an episode in every copy; returns the observation (N, obs_dim) float64."""
-        seed = _check_seed(seed, "reset seed")
-        if seed is not None:
-            if self._batch:
-                seeds = [int_seed(seed, "concat", i) for i in range(self.num_tasks)]
-            else:
-                seeds = [seed]
-            self._block_rngs = [np.random.default_rng(s) for s in seeds]
+        self._reseed(seed)
         e = self.envs_per_task
         n = self.num_envs
         x, y, heading = np.zeros(n), np.zeros(n), np.zeros(n)
@@ -240,13 +220,7 @@ class SafetyNavVecEnv:
 
     def step(self, actions: np.ndarray):
         """Apply ``actions`` (N, 2), clipped to [-1, 1]; see the module docstring."""
-        if not self._started:
-            raise UserError("call reset() before step() on a navigation environment")
-        a = np.asarray(actions, dtype=np.float64)
-        if a.shape != (self.num_envs, 2):
-            raise UserError(
-                f"actions must have shape ({self.num_envs}, 2) (num_envs, act_dim), got {a.shape}"
-            )
+        a = self._actions_array(actions)
         if np.isnan(a.sum()):
             raise UserError("actions contain NaN; check the policy that produced them")
         a = np.clip(a, -1.0, 1.0)

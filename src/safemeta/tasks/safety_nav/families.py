@@ -100,6 +100,10 @@ class _SafetyNavFamily(TaskFamily):
     def _build(self, tasks, envs_per_task, seed, batch):
         raise NotImplementedError
 
+    def _env_kwargs(self) -> dict[str, Any]:
+        """The family's options that every one of its environments takes."""
+        return {"horizon": self.horizon, "threads": self.threads, "engine": self.engine}
+
     def make_env(self, task: TaskSpec, num_envs: int, seed: int | None = None):
         """``num_envs`` copies of ``task`` (see :mod:`safemeta.tasks.safety_nav.env`)."""
         return self._build([task], num_envs, seed, batch=False)
@@ -152,9 +156,7 @@ class _SafetyCircleFamily(_SafetyNavFamily):
             envs_per_task=envs_per_task,
             seed=seed,
             batch=batch,
-            horizon=self.horizon,
-            threads=self.threads,
-            engine=self.engine,
+            **self._env_kwargs(),
         )
 
 
@@ -257,9 +259,7 @@ class SafetyPointButton(_SafetyNavFamily):
             envs_per_task=envs_per_task,
             seed=seed,
             batch=batch,
-            horizon=self.horizon,
-            threads=self.threads,
-            engine=self.engine,
+            **self._env_kwargs(),
         )
 
 
