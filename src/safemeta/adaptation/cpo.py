@@ -62,10 +62,10 @@ from safemeta.adaptation.base import (
 )
 from safemeta.adaptation.batched import FisherSolve, batched_rule, run_serial
 from safemeta.adaptation.pg import (
+    StepInfo,
     centred_advantages,
     check_costs,
     diagnostics,
-    info_dict,
     log_ratio,
     policy_with,
     sample_weights,
@@ -480,7 +480,7 @@ def cpo_direction_gen(policy, data: AdaptationData, constraints: ConstraintSpec,
 
 
 @dataclasses.dataclass(frozen=True)
-class CPOStepInfo:
+class CPOStepInfo(StepInfo):
     """Diagnostics of one ``cpo`` step.
 
     Attributes:
@@ -507,9 +507,6 @@ class CPOStepInfo:
     cost_returns: np.ndarray
     limits: np.ndarray
     seconds: dict
-
-    def as_dict(self) -> dict:
-        return info_dict(self)
 
 
 def cpo_accept(direction: CPODirection, cfg: CPOConfig):

@@ -47,7 +47,7 @@ from safemeta.adaptation.cpo import (
     within_trust_region,
 )
 from safemeta.adaptation.pg import (
-    info_dict,
+    StepInfo,
     log_ratio,
 )
 from safemeta.config import option
@@ -75,7 +75,7 @@ class CRPOConfig(TrustRegionOptions, _Tolerance):
 
 
 @dataclasses.dataclass(frozen=True)
-class CRPOStepInfo:
+class CRPOStepInfo(StepInfo):
     """Diagnostics of one ``crpo`` step.
 
     ``branch``: ``reward`` or ``cost``; ``constraint``: the index i of the cost step (−1 for a
@@ -94,9 +94,6 @@ class CRPOStepInfo:
     cost_returns: np.ndarray
     limits: np.ndarray
     seconds: dict
-
-    def as_dict(self) -> dict:
-        return info_dict(self)
 
 
 def crpo_branch(cost_returns, limits, tolerance: float) -> int:

@@ -44,10 +44,10 @@ from safemeta.adaptation.base import (
     ucb_confidence_option,
 )
 from safemeta.adaptation.pg import (
+    StepInfo,
     adam_epochs,
     centred_advantages,
     check_costs,
-    info_dict,
     sample_weights,
     shuffle_generator,
     standardise,
@@ -123,7 +123,7 @@ def focops_loss(new, obs, actions, old_log_probs, old_dist, scores, temperature,
 
 
 @dataclasses.dataclass(frozen=True)
-class FOCOPSInfo:
+class FOCOPSInfo(StepInfo):
     """Diagnostics of one ``focops`` step.
 
     ``multipliers`` ν (p,) used (after the update); ``epochs`` run; ``masked_fraction`` of states
@@ -143,9 +143,6 @@ class FOCOPSInfo:
     limits: np.ndarray
     state: FOCOPSState
     seconds: dict
-
-    def as_dict(self) -> dict:
-        return info_dict(self)
 
 
 def focops_step(

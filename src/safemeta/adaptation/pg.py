@@ -203,6 +203,14 @@ def info_dict(info) -> dict:
     return out
 
 
+class StepInfo:
+    """Base of the baseline rules' step infos (frozen dataclasses): :meth:`as_dict`."""
+
+    def as_dict(self) -> dict:
+        """The info as a JSON-ready dict (:func:`info_dict`)."""
+        return info_dict(self)
+
+
 # --- the pg rule ---------------------------------------------------------------------------------
 
 
@@ -228,7 +236,7 @@ class PGConfig:
 
 
 @dataclasses.dataclass(frozen=True)
-class PGStepInfo:
+class PGStepInfo(StepInfo):
     """Diagnostics of one ``pg`` step.
 
     ``grad_norm`` = ‖ĝ‖₂; ``kl`` = E_ν KL(π_{k+1} ‖ π_k); ``predicted_costs`` (p,) the surrogate
@@ -244,9 +252,6 @@ class PGStepInfo:
     cost_returns: np.ndarray
     limits: np.ndarray
     seconds: dict
-
-    def as_dict(self) -> dict:
-        return info_dict(self)
 
 
 def pg_scores(data: AdaptationData, cfg: PGConfig) -> tuple[torch.Tensor, torch.Tensor]:

@@ -38,10 +38,10 @@ from safemeta.adaptation.base import (
     ucb_confidence_option,
 )
 from safemeta.adaptation.pg import (
+    StepInfo,
     adam_epochs,
     centred_advantages,
     check_costs,
-    info_dict,
     sample_weights,
     shuffle_generator,
     standardise,
@@ -114,7 +114,7 @@ def multiplier_update(
 
 
 @dataclasses.dataclass(frozen=True)
-class PPOLagrangianInfo:
+class PPOLagrangianInfo(StepInfo):
     """Diagnostics of one ``ppo-lagrangian`` step.
 
     ``multipliers`` λ (p,) used for this step (after the update); ``epochs`` run; ``kl`` =
@@ -134,9 +134,6 @@ class PPOLagrangianInfo:
     limits: np.ndarray
     state: MultiplierState
     seconds: dict
-
-    def as_dict(self) -> dict:
-        return info_dict(self)
 
 
 def clipped_ppo_epochs(

@@ -163,6 +163,16 @@ def _rule_names() -> list[str]:
     return rules()
 
 
+def _family_module_arg(p, registers: str = "the run's task family") -> None:
+    """``--family-module MODULE``: a module to import first, which registers ``registers``."""
+    p.add_argument(
+        "--family-module",
+        default=None,
+        metavar="MODULE",
+        help=f"import MODULE first (it registers {registers}; for families registered from Python)",
+    )
+
+
 def _import_family_module(args) -> None:
     if getattr(args, "family_module", None):
         from safemeta.tasks.byo import import_family_modules

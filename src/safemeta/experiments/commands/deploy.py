@@ -48,7 +48,7 @@ _TASK_FILE_HELP = (
 
 def add_commands(sub, *, positive_int, nonneg_int) -> None:
     """Add ``adapt`` and ``evaluate`` to the ``safemeta`` parser."""
-    from safemeta.experiments.commands.common import HelpFormatter
+    from safemeta.experiments.commands.common import HelpFormatter, _family_module_arg
 
     p = sub.add_parser(
         "adapt",
@@ -154,16 +154,6 @@ def add_commands(sub, *, positive_int, nonneg_int) -> None:
     p.add_argument("--json", default=None, metavar="FILE", help="also write the result as JSON")
     _family_module_arg(p)
     p.set_defaults(func=cmd_evaluate)
-
-
-def _family_module_arg(p) -> None:
-    p.add_argument(
-        "--family-module",
-        default=None,
-        metavar="MODULE",
-        help="import MODULE first (it registers the run's task family; for families registered "
-        "from Python)",
-    )
 
 
 def read_task_file(path: str | Path, family) -> tuple[Any, dict[str, Any]]:

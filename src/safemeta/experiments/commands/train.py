@@ -10,6 +10,7 @@ from safemeta.errors import UserError
 from safemeta.experiments.commands.common import (
     HelpFormatter,
     _add_sampler_args,
+    _family_module_arg,
     _import_family_module,
     _learner_names,
     _run_errors,
@@ -68,13 +69,7 @@ def add_commands(sub, *, positive_int, nonneg_int) -> None:
         help="also log the metrics for TensorBoard into DIR/tensorboard (the tensorboard extra; "
         "config logging.tensorboard: true)",
     )
-    p.add_argument(
-        "--family-module",
-        default=None,
-        metavar="MODULE",
-        help="import MODULE first (it registers the task family; for families registered from "
-        "Python)",
-    )
+    _family_module_arg(p, "the task family")
     _add_sampler_args(p, positive_int)
     _with_list_in_help(p, "algorithms (--algo)", _learner_names)
     p.set_defaults(func=cmd_train)
@@ -103,13 +98,7 @@ def add_commands(sub, *, positive_int, nonneg_int) -> None:
         metavar="FILE",
         help="result file (default: DIR/meta_test.json, which training also writes)",
     )
-    p.add_argument(
-        "--family-module",
-        default=None,
-        metavar="MODULE",
-        help="import MODULE first (it registers the run's task family; for families registered "
-        "from Python)",
-    )
+    _family_module_arg(p)
     p.add_argument(
         "--episodes",
         type=positive_int,
