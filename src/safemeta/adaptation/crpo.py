@@ -38,7 +38,7 @@ from safemeta.adaptation.base import (
     visitation_option,
 )
 from safemeta.adaptation.batched import FisherSolve, batched_rule, run_serial
-from safemeta.adaptation.cpo import (
+from safemeta.adaptation.line_search import (
     TrustRegionOptions,
     fisher_subsample,
     line_search,
