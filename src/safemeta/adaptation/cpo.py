@@ -53,46 +53,38 @@ from safemeta.adaptation.base import (
     AdaptationData,
     ConstraintSpec,
     batched_option,
-    cost_estimate,
     cost_estimate_option,
-    horizon_factor,
     register_rule,
     ucb_confidence_option,
     visitation_option,
 )
 from safemeta.adaptation.batched import FisherSolve, batched_rule, run_serial
+from safemeta.adaptation.line_search import (  # noqa: F401 (LineSearch: re-exported, as before)
+    LineSearch,
+    TrustRegionOptions,
+    fisher_subsample,
+    line_search,
+    line_search_evaluator,
+    surrogate_inputs,
+    within_trust_region,
+)
 from safemeta.adaptation.pg import (
-    centred_advantages,
-    check_costs,
-    diagnostics,
-    info_dict,
+    StepInfo,
     log_ratio,
     policy_with,
-    sample_weights,
 )
 from safemeta.config import option
-from safemeta.policies.params import flat_grad, flat_params, set_flat_params
+from safemeta.policies.params import flat_grad
 from safemeta.policies.trust_region import weighted_fvp  # re-exported: its old home
 
 _EPS = 1e-12
 
 
 @dataclasses.dataclass
-class CPOConfig:
+class CPOConfig(TrustRegionOptions):
     """Hyperparameters of the ``cpo`` step (Achiam et al. 2017)."""
 
-    max_kl: float = option(
-        0.01, "δ_KL: trust-region radius on E_w KL(π_k ‖ π_θ).", low=0.0, low_open=True
-    )
     cg_iters: int = option(10, "Conjugate-gradient iterations per solve (H⁻¹g, H⁻¹b_i).", low=1)
-    fisher_samples: int = option(
-        1024, "States (evenly spaced) on which the Fisher matrix is estimated.", low=1
-    )
-    fisher_damping: float = option(0.01, "Damping added to the Fisher matrix.", low=0.0)
-    max_backtracks: int = option(10, "Backtracking steps of the line search.", low=0)
-    backtrack_ratio: float = option(
-        0.8, "β: shrink factor per backtrack.", low=0.0, high=1.0, low_open=True, high_open=True
-    )
     require_improvement: bool = option(
         True, "The line search also asks that the objective surrogate improve (when π_k is safe)."
     )
@@ -311,43 +303,6 @@ def dense_cpo_step(H, g, B, c, max_kl: float) -> tuple[np.ndarray, CPOSolution]:
     return sol.step(v, W), sol
 
 
-# --- Fisher-vector products, line search -------------------------------------------------------
-
-
-def fisher_subsample(data: AdaptationData, w: torch.Tensor, samples: int):
-    """Evenly spaced states (at most about ``samples``) and their renormalised weights."""
-    stride = max(1, data.obs.shape[0] // int(samples))
-    ws = w[::stride]
-    return data.obs[::stride], ws / ws.sum()
-
-
-@dataclasses.dataclass(frozen=True)
-class LineSearch:
-    """Outcome of :func:`line_search`: the accepted policy, its diagnostics, what happened."""
-
-    policy: object
-    outcome: str
-    backtracks: int
-    diagnostics: object
-
-
-def line_search(policy, step, accept, evaluate, max_backtracks: int, ratio: float) -> LineSearch:
-    """Try θ_k + β^j·step, j = 0..max_backtracks; the first ``accept(diagnostics)`` wins.
-
-    ``evaluate(candidate) -> diagnostics``; outcome ``accepted`` (j = 0), ``backtracked``
-    (j > 0) or ``rejected`` (π_k kept: a clone with θ_k).
-    """
-    phi = flat_params(policy)
-    new = policy.clone()
-    for j in range(int(max_backtracks) + 1):
-        set_flat_params(new, phi + ratio**j * step)
-        diag = evaluate(new)
-        if accept(diag):
-            return LineSearch(new, "accepted" if j == 0 else "backtracked", j, diag)
-    set_flat_params(new, phi)
-    return LineSearch(new, "rejected", int(max_backtracks) + 1, evaluate(new))
-
-
 # --- the neural step -------------------------------------------------------------------------
 
 
@@ -394,12 +349,7 @@ def cpo_direction(
 def cpo_direction_gen(policy, data: AdaptationData, constraints: ConstraintSpec, cfg: CPOConfig):
     """:func:`cpo_direction` as a step generator (its Fisher solve for g and the columns of B
     yielded; see ``safemeta.adaptation.batched``)."""
-    check_costs(data, constraints)
-    w = sample_weights(data, cfg.visitation)
-    adv, cadv = centred_advantages(data, w)
-    h = horizon_factor(data)
-    jc = cost_estimate(data, cfg.cost_estimate, cfg.ucb_confidence)
-    limits = constraints.limits
+    w, adv, cadv, h, jc, limits = surrogate_inputs(data, constraints, cfg)
     params = list(policy.parameters())
     p = data.num_costs
 
@@ -446,7 +396,7 @@ def cpo_direction_gen(policy, data: AdaptationData, constraints: ConstraintSpec,
 
 
 @dataclasses.dataclass(frozen=True)
-class CPOStepInfo:
+class CPOStepInfo(StepInfo):
     """Diagnostics of one ``cpo`` step.
 
     Attributes:
@@ -474,9 +424,6 @@ class CPOStepInfo:
     limits: np.ndarray
     seconds: dict
 
-    def as_dict(self) -> dict:
-        return info_dict(self)
-
 
 def cpo_accept(direction: CPODirection, cfg: CPOConfig):
     """The line search's acceptance test for a CPO step (see the module docstring)."""
@@ -488,7 +435,7 @@ def cpo_accept(direction: CPODirection, cfg: CPOConfig):
     improve = cfg.require_improvement and not np.any(violated)
 
     def accept(d) -> bool:
-        if not (math.isfinite(d.kl_old_new) and d.kl_old_new <= cfg.max_kl):
+        if not within_trust_region(d, cfg.max_kl):
             return False
         if rec:
             return bool(np.sum(d.costs[violated]) < np.sum(direction.costs[violated]))
@@ -529,21 +476,15 @@ def cpo_step_gen(
     t0 = clock()
     dirn = yield from cpo_direction_gen(policy, data, constraints, cfg)
     t1 = clock()
-    with torch.no_grad():
-        old = policy(data.obs)
-
-    def evaluate(candidate):
-        return diagnostics(
-            candidate,
-            data,
-            dirn.weights,
-            dirn.advantages,
-            dirn.cost_advantages,
-            dirn.cost_returns,
-            dirn.h,
-            old,
-        )
-
+    evaluate = line_search_evaluator(
+        policy,
+        data,
+        dirn.weights,
+        dirn.advantages,
+        dirn.cost_advantages,
+        dirn.cost_returns,
+        dirn.h,
+    )
     ls = line_search(
         policy,
         dirn.step.detach(),
@@ -560,10 +501,8 @@ def cpo_step_gen(
         backtracks=ls.backtracks,
         multipliers=dirn.solution.multipliers.copy(),
         kl_multiplier=float(dirn.solution.kl_multiplier),
-        kl=d.kl,
+        **d.predicted(),
         trust_region_kl=d.kl_old_new,
-        predicted_costs=d.costs,
-        predicted_objective=d.objective,
         cost_returns=dirn.cost_returns,
         limits=dirn.limits,
         seconds={"direction_seconds": t1 - t0, "line_search_seconds": t2 - t1},
@@ -576,6 +515,7 @@ __all__ = [
     "CPODirection",
     "CPOSolution",
     "CPOStepInfo",
+    "TrustRegionOptions",
     "cpo_direction",
     "cpo_direction_gen",
     "cpo_step",

@@ -38,6 +38,7 @@ from safemeta.adaptation.base import (
 from safemeta.config import option
 from safemeta.errors import UserError
 from safemeta.policies.params import flat_grad, flat_params, set_flat_params
+from safemeta.seeding import int_seed
 
 # --- shared helpers ------------------------------------------------------------------------------
 
@@ -125,6 +126,11 @@ class Diagnostics:
     kl: float
     kl_old_new: float
 
+    def predicted(self) -> dict:
+        """The fields every rule's step info takes from its diagnostics of π_{k+1}: ``kl``,
+        ``predicted_costs`` and ``predicted_objective``."""
+        return {"kl": self.kl, "predicted_costs": self.costs, "predicted_objective": self.objective}
+
 
 def diagnostics(
     new, data: AdaptationData, nu: torch.Tensor, adv, cadv, cost_returns, h, old_dist
@@ -141,6 +147,51 @@ def diagnostics(
         return Diagnostics(float(wr @ adv), costs, kl, kl_on)
 
 
+def visitation_diagnostics(new, data: AdaptationData, cost_returns, old_dist) -> Diagnostics:
+    """:func:`diagnostics` of ``new`` on the discounted visitation weights and their centred
+    advantages: what ``pg``, ``ppo-lagrangian`` and ``focops`` report, whatever weights their
+    update used."""
+    nu = sample_weights(data)
+    adv, cadv = centred_advantages(data, nu)
+    return diagnostics(new, data, nu, adv, cadv, cost_returns, horizon_factor(data), old_dist)
+
+
+def shuffle_generator(seed: int, rule: str, data: AdaptationData, steps: int) -> torch.Generator:
+    """The minibatch shuffling generator of one step of ``rule`` on the task of ``data``, from
+    the rule's ``seed`` and the number of steps done on the task (pure: no global RNG)."""
+    return torch.Generator().manual_seed(int_seed(seed, rule, data.task_index, steps) % (2**63))
+
+
+def adam_epochs(
+    new,
+    num_samples: int,
+    cfg,
+    *,
+    generator: torch.Generator,
+    loss: Callable[[torch.Tensor], torch.Tensor],
+    stop: Callable[[], bool],
+) -> int:
+    """Adam on ``new``'s parameters, in place, with the ``lr``, ``epochs`` and ``minibatches`` of
+    the rule config ``cfg``: each epoch one pass over the ``num_samples`` samples in shuffled
+    minibatches (``loss(indices)`` the minibatch loss); after each pass, ``stop()`` ends the
+    epochs when it returns True. Returns the number of passes run."""
+    opt = torch.optim.Adam(new.parameters(), lr=cfg.lr)
+    n = num_samples
+    size = max(1, n // cfg.minibatches)
+    run = 0
+    for _ in range(cfg.epochs):
+        perm = torch.randperm(n, generator=generator)
+        for start in range(0, n, size):
+            value = loss(perm[start : start + size])
+            opt.zero_grad(set_to_none=True)
+            value.backward()
+            opt.step()
+        run += 1
+        if stop():
+            break
+    return run
+
+
 def info_dict(info) -> dict:
     """A frozen info dataclass as a JSON-ready dict (arrays as lists, the rule state dropped)."""
     out = {}
@@ -150,6 +201,14 @@ def info_dict(info) -> dict:
         v = getattr(info, f.name)
         out[f.name] = v.tolist() if isinstance(v, np.ndarray) else v
     return out
+
+
+class StepInfo:
+    """Base of the baseline rules' step infos (frozen dataclasses): :meth:`as_dict`."""
+
+    def as_dict(self) -> dict:
+        """The info as a JSON-ready dict (:func:`info_dict`)."""
+        return info_dict(self)
 
 
 # --- the pg rule ---------------------------------------------------------------------------------
@@ -177,7 +236,7 @@ class PGConfig:
 
 
 @dataclasses.dataclass(frozen=True)
-class PGStepInfo:
+class PGStepInfo(StepInfo):
     """Diagnostics of one ``pg`` step.
 
     ``grad_norm`` = ‖ĝ‖₂; ``kl`` = E_ν KL(π_{k+1} ‖ π_k); ``predicted_costs`` (p,) the surrogate
@@ -193,9 +252,6 @@ class PGStepInfo:
     cost_returns: np.ndarray
     limits: np.ndarray
     seconds: dict
-
-    def as_dict(self) -> dict:
-        return info_dict(self)
 
 
 def pg_scores(data: AdaptationData, cfg: PGConfig) -> tuple[torch.Tensor, torch.Tensor]:
@@ -234,18 +290,14 @@ def pg_step(
     grad = flat_grad(pg_surrogate(policy.log_prob(data.obs, data.actions), data, w, score), params)
     new = policy_with(policy, flat_params(policy) + cfg.lr * grad)
     t1 = time.perf_counter()
-    nu = sample_weights(data)
-    adv, cadv = centred_advantages(data, nu)
     jc = cost_estimate(data)
     with torch.no_grad():
         old = policy(data.obs)
-    diag = diagnostics(new, data, nu, adv, cadv, jc, horizon_factor(data), old)
+    diag = visitation_diagnostics(new, data, jc, old)
     info = PGStepInfo(
         certification="accepted",
         grad_norm=float(grad.norm()),
-        kl=diag.kl,
-        predicted_costs=diag.costs,
-        predicted_objective=diag.objective,
+        **diag.predicted(),
         cost_returns=jc,
         limits=constraints.limits,
         seconds={"gradient_seconds": t1 - t0, "diagnostics_seconds": time.perf_counter() - t1},
