@@ -91,6 +91,7 @@ PATHS = {
             "projection_steps",
             "fisher_samples",
             "fisher_damping",
+            "fisher_solve",
             "require_improvement",
             "visitation",
             "certification",

@@ -60,3 +60,36 @@ def test_batched_cg_equals_the_per_system_cg():
         for m in range(2):
             expect = conjugate_gradient(refs[k], rhs[k][m], iters=10)
             torch.testing.assert_close(x[k, m], expect, rtol=1e-3, atol=1e-5)
+
+
+@pytest.mark.parametrize("one_hot", [True, False])
+def test_tabular_softmax_operator_equals_the_autograd_fvp(one_hot):
+    """The hand-written operator of a table (and of the linear-softmax class: observations that
+    are not one-hot) against double backprop; ``fisher_operator`` keeps ``torch.func`` for
+    tables, ``closed_form_operator`` gives the hand-written one."""
+    from safemeta.policies.batched import _TabularSoftmaxFisher, closed_form_operator
+    from safemeta.policies.categorical import TabularSoftmaxPolicy
+
+    g = torch.Generator().manual_seed(3)
+    pol = TabularSoftmaxPolicy(6, 4, logits=torch.randn(6, 4, generator=g).numpy())
+    states = torch.randint(0, 6, (50,), generator=g)
+    obs = torch.eye(6)[states] if one_hot else torch.rand(50, 6, generator=g)
+    w = torch.rand(50, generator=g)
+    w = w / w.sum()
+    op = closed_form_operator(pol, obs, w, 0.01)
+    assert isinstance(op, _TabularSoftmaxFisher)
+    assert isinstance(fisher_operator(pol, obs, w, 0.01), _FuncFisher)
+    ref = weighted_fvp(pol, obs, w, 0.01)
+    V = torch.randn(3, 24, generator=g)
+    out = op.matmat(V)
+    for m in range(3):
+        torch.testing.assert_close(out[m], ref(V[m]), rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(op(V[0]), ref(V[0]), rtol=1e-4, atol=1e-6)
+
+
+def test_closed_form_operator_is_the_gaussian_operator_or_none():
+    from safemeta.policies.batched import _GaussianMLPFisher, closed_form_operator
+
+    pol, obs, w, _ = _problem("tanh", False)
+    assert type(closed_form_operator(pol, obs, w, 0.0)) is _GaussianMLPFisher
+    assert closed_form_operator(torch.nn.Linear(5, 2), obs, w, 0.0) is None

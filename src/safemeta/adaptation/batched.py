@@ -11,7 +11,11 @@ code. Two drivers run such generators:
   :func:`safemeta.policies.trust_region.fisher_vector_product`, double backprop per product,
   and :func:`~safemeta.policies.trust_region.conjugate_gradient` per right-hand side): the
   rules' per-task functions (``dual_step``, ``cpo_step``, ...) are this driver, bitwise equal
-  to their code before batching.
+  to their code before batching. A request with ``operator="closed-form"`` (rule ``dual``'s
+  natural candidate, option ``fisher_solve``) is solved instead by the policy class's
+  hand-written Fisher operator (:func:`safemeta.policies.batched.closed_form_operator`) and one
+  conjugate gradient over all its right-hand sides in lockstep, as one task of the batched
+  driver (the autograd reference where the class has no closed form).
 - :func:`run_batched`: K tasks in lockstep. Each round collects the pending request of every
   task and solves them together (:func:`solve_batched`: one Fisher operator per task without
   autograd, :func:`safemeta.policies.batched.fisher_operator`, and one conjugate gradient over
@@ -34,6 +38,9 @@ from typing import Any
 
 import torch
 
+#: The values of :attr:`FisherSolve.operator`.
+OPERATORS = ("reference", "closed-form")
+
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class FisherSolve:
@@ -48,6 +55,12 @@ class FisherSolve:
         damping: the damping added to F.
         rhs: the right-hand sides, ``(M, P)``.
         iters: conjugate-gradient iterations.
+        operator: ``reference`` (the per-task driver's autograd kernels, the batched driver's
+            :func:`~safemeta.policies.batched.fisher_operator`) or ``closed-form`` (both
+            drivers: the class's hand-written operator,
+            :func:`~safemeta.policies.batched.closed_form_operator`, and the lockstep conjugate
+            gradient; the reference where the class has none). The same matrix: the solutions
+            differ by float rounding, amplified by the conjugate gradient.
     """
 
     policy: Any
@@ -56,6 +69,11 @@ class FisherSolve:
     damping: float
     rhs: torch.Tensor
     iters: int
+    operator: str = "reference"
+
+    def __post_init__(self):
+        if self.operator not in OPERATORS:
+            raise ValueError(f"operator must be one of {OPERATORS}, got {self.operator!r}")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -99,13 +117,20 @@ class TaskClock:
 
 
 def solve_serial(req: FisherSolve) -> FisherSolution:
-    """The per-task reference: autograd Fisher-vector products and one CG per right-hand side."""
+    """The per-task solve: the reference (autograd Fisher-vector products and one CG per
+    right-hand side) or, for ``operator="closed-form"`` where the class has a closed form, that
+    operator and one lockstep CG over the right-hand sides."""
+    from safemeta.policies.batched import BatchedFisher, batched_conjugate_gradient
     from safemeta.policies.trust_region import (
         conjugate_gradient,
         fisher_vector_product,
         weighted_fvp,
     )
 
+    op = _closed_form(req) if req.operator == "closed-form" else None
+    if op is not None:
+        x = batched_conjugate_gradient(BatchedFisher([op]), req.rhs.detach()[None], req.iters)
+        return FisherSolution(x[0], op)
     if req.weights is None:
         fvp = fisher_vector_product(req.policy, req.obs, damping=req.damping)
     else:
@@ -114,13 +139,25 @@ def solve_serial(req: FisherSolve) -> FisherSolution:
     return FisherSolution(x, fvp)
 
 
+def _weights(req: FisherSolve) -> torch.Tensor:
+    if req.weights is None:  # the mean KL
+        return torch.full((req.obs.shape[0],), 1.0 / req.obs.shape[0], dtype=req.obs.dtype)
+    return req.weights
+
+
+def _closed_form(req: FisherSolve):
+    from safemeta.policies.batched import closed_form_operator
+
+    return closed_form_operator(req.policy, req.obs, _weights(req), req.damping)
+
+
 def _operator(req: FisherSolve):
     from safemeta.policies.batched import fisher_operator
 
-    w = req.weights
-    if w is None:  # the mean KL
-        w = torch.full((req.obs.shape[0],), 1.0 / req.obs.shape[0], dtype=req.obs.dtype)
-    return fisher_operator(req.policy, req.obs, w, req.damping)
+    op = _closed_form(req) if req.operator == "closed-form" else None
+    return (
+        op if op is not None else fisher_operator(req.policy, req.obs, _weights(req), req.damping)
+    )
 
 
 def solve_batched(reqs: Sequence[FisherSolve]) -> list[FisherSolution]:
@@ -214,6 +251,7 @@ def batched_rule(step_generator: Callable[..., StepGenerator]):
 
 
 __all__ = [
+    "OPERATORS",
     "FisherSolution",
     "FisherSolve",
     "StepGenerator",

@@ -23,6 +23,15 @@ without autograd:
 - for any other policy class by ``torch.func``: the Hessian-vector product
   ``jvp(grad(kl), θ, v)`` of the same weighted KL, ``vmap``-ed over the vectors.
 
+:func:`closed_form_operator` gives the hand-written operators only (None for a class without
+one): the Gaussian one above and, for :class:`~safemeta.policies.TabularSoftmaxPolicy`, F v =
+Σ_n w_n x_n ⊗ (diag p_n − p_n p_nᵀ)(Vᵀx_n) (the softmax's Fisher in the logits xᵀΘ). A Fisher
+solve that asks for the closed form (``safemeta.adaptation.batched.FisherSolve.operator``) uses
+it in the per-task driver too, with :func:`batched_conjugate_gradient` over the task's
+right-hand sides, instead of autograd double backprop with one conjugate gradient per
+right-hand side (≈ 2.5× cheaper for a 2×64 Gaussian policy on 500–750 states; on tables the
+``torch.func`` operator is slower than autograd, the hand-written one is not).
+
 Why the tasks' kernels are not stacked into ``bmm``/``vmap`` calls: on the CPU build this library
 pins, one GEMM per task is as fast as one batched GEMM (the work is floating-point bound), and
 ``vmap(functional_call)`` or broadcasting over a task axis measured 1.3–2.5× slower than the
@@ -275,15 +284,59 @@ class _FuncFisher(FisherOperator):
         return out + self.damping * V if self.damping else out
 
 
+class _TabularSoftmaxFisher(FisherOperator):
+    """Fisher operator of a :class:`~safemeta.policies.TabularSoftmaxPolicy`, π(.|s) =
+    softmax(xᵀΘ) with Θ the (S, A) table: the KL's Hessian in the logits z = xᵀΘ at θ = θ_k is
+    diag(p) − ppᵀ, so F V = Σ_n w_n x_n ⊗ (p_n ⊙ (u_n − p_nᵀu_n)), u_n = Vᵀx_n: one GEMM each
+    way (the KL's gradient in z vanishes at equality, so this is the Hessian itself)."""
+
+    def __init__(self, policy, obs: torch.Tensor, weights: torch.Tensor, damping: float):
+        self.damping = float(damping)
+        self.shape = tuple(policy.logits.shape)
+        with torch.no_grad():
+            self.x = obs.to(policy.logits.dtype)  # (N, S), as the policy's forward
+            self.p = torch.exp(policy(obs)[0].detach())  # (N, A)
+            self.wp = weights.to(self.p.dtype)[:, None] * self.p
+
+    def matmat(self, V: torch.Tensor) -> torch.Tensor:
+        M = V.shape[0]
+        u = torch.matmul(self.x, V.reshape((M,) + self.shape))  # (M, N, A)
+        g = self.wp * (u - (self.p * u).sum(-1, keepdim=True))
+        res = torch.matmul(self.x.T, g).reshape(M, -1)  # (M, S·A)
+        return res + self.damping * V if self.damping else res
+
+
+def _gaussian_closed_form(policy) -> bool:
+    from safemeta.policies.gaussian import GaussianMLPPolicy
+
+    return type(policy) is GaussianMLPPolicy and policy.activation in (
+        "tanh",
+        "relu",
+        "elu",
+        "gelu",
+    )
+
+
 def fisher_operator(policy, obs: torch.Tensor, weights: torch.Tensor, damping: float):
     """The damped Fisher operator V ↦ (F + damping·I) V of ``policy`` at its current parameters,
     F = ∇²_θ Σ_n w_n KL(π_θk(.|s_n) ‖ π_θ(.|s_n)) (``weights`` (N,) as given, usually summing to
     1): the operator of ``safemeta.adaptation.cpo.weighted_fvp``, taking (M, P) or (P,)."""
-    from safemeta.policies.gaussian import GaussianMLPPolicy
-
-    if type(policy) is GaussianMLPPolicy and policy.activation in ("tanh", "relu", "elu", "gelu"):
+    if _gaussian_closed_form(policy):
         return _GaussianMLPFisher(policy, obs, weights, damping)
     return _FuncFisher(policy, obs, weights, damping)
+
+
+def closed_form_operator(policy, obs: torch.Tensor, weights: torch.Tensor, damping: float):
+    """The hand-written operator of :func:`fisher_operator`'s matrix for the policy's class
+    (:class:`~safemeta.policies.GaussianMLPPolicy` with a covered activation,
+    :class:`~safemeta.policies.TabularSoftmaxPolicy`), or None when the class has none."""
+    from safemeta.policies.categorical import TabularSoftmaxPolicy
+
+    if _gaussian_closed_form(policy):
+        return _GaussianMLPFisher(policy, obs, weights, damping)
+    if type(policy) is TabularSoftmaxPolicy:
+        return _TabularSoftmaxFisher(policy, obs, weights, damping)
+    return None
 
 
 class BatchedFisher:
@@ -317,6 +370,7 @@ __all__ = [
     "FisherOperator",
     "architecture",
     "batched_conjugate_gradient",
+    "closed_form_operator",
     "fisher_operator",
     "same_architecture",
 ]

@@ -292,6 +292,17 @@ class DualConfig:
         512, "States (evenly spaced) on which the Fisher matrix is estimated.", low=1
     )
     fisher_damping: float = option(0.01, "Damping of the Fisher matrix.", low=0.0)
+    fisher_solve: str = option(
+        "closed-form",
+        "How the natural candidate's Fisher solve (F⁻¹g and F⁻¹B) is computed: `closed-form` "
+        "(the policy class's hand-written Fisher operator, Gaussian MLP or table, with one "
+        "conjugate gradient over all right-hand sides in lockstep, also task after task; "
+        "classes without one as `reference`) or `reference` (task after task: autograd double "
+        "backprop per Fisher-vector product and one conjugate gradient per right-hand side, "
+        "the earlier per-task path). The same matrix, states and iterations: results differ "
+        "by float rounding (amplified by the conjugate gradient).",
+        choices=("closed-form", "reference"),
+    )
     require_improvement: bool = option(
         True, "Certification also asks that the surrogate objective be ≥ 0 (monotonicity)."
     )

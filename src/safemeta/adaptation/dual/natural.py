@@ -49,7 +49,9 @@ class NaturalMoments:
 
 def natural_moments_gen(policy, data, cfg: DualConfig, nu, h):
     """Step generator (``safemeta.adaptation.batched``) of :class:`NaturalMoments`: the
-    gradients at φ, then one Fisher solve for g and the p columns of B."""
+    gradients at φ, then one Fisher solve for g and the p columns of B (computed as
+    ``fisher_solve`` says: by default the closed-form operator and one lockstep conjugate
+    gradient over the 1 + p right-hand sides, also task after task)."""
     dtype = data.obs.dtype
     w = torch.as_tensor(nu, dtype=dtype)
     adv = data.advantages.to(dtype)
@@ -70,7 +72,13 @@ def natural_moments_gen(policy, data, cfg: DualConfig, nu, h):
     ws = w[::stride]
     rhs = torch.stack([g] + [B[:, i] for i in range(p)])
     sol = yield FisherSolve(
-        policy, data.obs[::stride], ws / ws.sum(), cfg.fisher_damping, rhs, cfg.projection_steps
+        policy,
+        data.obs[::stride],
+        ws / ws.sum(),
+        cfg.fisher_damping,
+        rhs,
+        cfg.projection_steps,
+        operator=cfg.fisher_solve,
     )
     v = sol.x[0]
     W = torch.stack([sol.x[1 + i] for i in range(p)], 1)
