@@ -120,7 +120,7 @@ def solve_serial(req: FisherSolve) -> FisherSolution:
     """The per-task solve: the reference (autograd Fisher-vector products and one CG per
     right-hand side) or, for ``operator="closed-form"`` where the class has a closed form, that
     operator and one lockstep CG over the right-hand sides."""
-    from safemeta.policies.batched import BatchedFisher, batched_conjugate_gradient
+    from safemeta.policies.batched import batched_conjugate_gradient
     from safemeta.policies.trust_region import (
         conjugate_gradient,
         fisher_vector_product,
@@ -128,8 +128,12 @@ def solve_serial(req: FisherSolve) -> FisherSolution:
     )
 
     op = _closed_form(req) if req.operator == "closed-form" else None
-    if op is not None:
-        x = batched_conjugate_gradient(BatchedFisher([op]), req.rhs.detach()[None], req.iters)
+    if op is not None:  # one system of K = 1 task; the products of stopped rows are not used
+
+        def apply(V: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
+            return op.matmat(V[0])[None]
+
+        x = batched_conjugate_gradient(apply, req.rhs.detach()[None], req.iters)
         return FisherSolution(x[0], op)
     if req.weights is None:
         fvp = fisher_vector_product(req.policy, req.obs, damping=req.damping)
