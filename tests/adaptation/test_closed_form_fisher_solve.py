@@ -12,8 +12,9 @@ right-hand side. Checked here:
   same matrix summed in another order): ≤ 1e-9 relative in float64, ≤ 2e-2 in float32 (what
   10 float32 CG steps on an ill-conditioned Fisher amplify rounding to; measured ≈ 1e-3 on
   point-circle);
-- the moments of the natural candidate (v = F⁻¹g, W = F⁻¹B, q, r, S) and one whole ``dual`` step
-  with ``fisher_solve: closed-form`` against ``reference``;
+- the moments of the natural candidate (v = F⁻¹g, W = F⁻¹B, q, r, S) on point-circle against
+  float64, and whole ``dual`` steps with ``fisher_solve: closed-form`` against ``reference`` on
+  the exact families;
 - classes without a closed form fall back to the reference, bit for bit.
 """
 
@@ -204,35 +205,39 @@ def test_natural_moments_closed_form_equal_the_reference():
     assert float(x @ a.fvp(x)) == pytest.approx(float(x @ b.fvp(x)), rel=1e-4)
 
 
-def test_dual_step_with_the_closed_form_solve_stays_close_to_the_reference():
-    """One whole step with limits every candidate meets (so a step is taken, accepted at its
-    full scale): the same decision, and the step θ' − θ as close to the reference's as the
-    reference is to itself when θ is scaled by 1 + 1e-7 (its float32 rounding noise; measured:
-    0.9 % and 1.6 % of the step's length)."""
-    import copy
-
+@pytest.mark.parametrize("problem", ["bandit", "tabular"])
+def test_dual_step_with_the_closed_form_solve_stays_close_to_the_reference(problem):
+    """One whole step on the exact families of ``verify-sampled`` (a Gaussian MLP on the
+    context bandit, a table on the tabular CMDP) with limits every candidate meets: the same
+    decision on every task, and the step θ' − θ within 1e-3 of its length (measured: ≤ 2e-5 and
+    ≤ 7e-7). Not on point-circle: there the float32 step itself moves by 1–20 % of its length when
+    θ is scaled by 1 + 1e-7 (10 CG steps on an ill-conditioned Fisher), so the comparison is
+    made on the solve, against float64, above."""
     from safemeta.adaptation.base import ConstraintSpec
     from safemeta.adaptation.dual import DualConfig, dual_step
+    from safemeta.experiments.verify_sampled import make_problem
+    from safemeta.rollouts import Sampler, estimate
 
-    family, policy, data = _point_circle_batch(episodes=40)
-    cons = ConstraintSpec.make(np.asarray(family.thresholds) + 1e3)
-    nudged = copy.deepcopy(policy)
-    with torch.no_grad():
-        for p in nudged.parameters():
-            p.mul_(1 + 1e-7)
-    steps, outcomes = {}, {}
+    prob = make_problem(problem, "loose")
+    fam = prob.family
+    tasks = fam.sample_test(3, seed=0)
+    policies = [prob.start_policy(t) for t in tasks]
+    cons = ConstraintSpec.make(np.asarray(fam.thresholds, np.float64) + 1e3)
+    with Sampler(fam, 100, seed=0) as sampler:
+        datas = [estimate(b) for b in sampler.sample(tasks, policies)]
+    outcomes = []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        for key, pol, solve in (
-            ("closed-form", policy, "closed-form"),
-            ("reference", policy, "reference"),
-            ("nudged reference", nudged, "reference"),
-        ):
-            new, info = dual_step(pol, data, cons, DualConfig(fisher_solve=solve))
-            steps[key] = flat_params(new) - flat_params(pol)
-            outcomes[key] = info.certification
-    assert set(outcomes.values()) == {"accepted"}, outcomes
-    ref = steps["reference"]
-    gap = float(torch.linalg.norm(steps["closed-form"] - ref))
-    noise = float(torch.linalg.norm(steps["nudged reference"] - ref))
-    assert gap <= max(2.0 * noise, 1e-3 * float(torch.linalg.norm(ref))), (gap, noise)
+        for pol, data in zip(policies, datas):
+            out = {
+                solve: dual_step(pol, data, cons, DualConfig(fisher_solve=solve))
+                for solve in ("closed-form", "reference")
+            }
+            (pa, ia), (pb, ib) = out["closed-form"], out["reference"]
+            assert ia.certification == ib.certification
+            outcomes.append(ia.certification)
+            theta = flat_params(pol)
+            ref = flat_params(pb) - theta
+            gap = float(torch.linalg.norm(flat_params(pa) - theta - ref))
+            assert gap <= 1e-3 * float(torch.linalg.norm(ref)) + 1e-9, gap
+    assert "rejected" not in outcomes, outcomes  # steps were taken
