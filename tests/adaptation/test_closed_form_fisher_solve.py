@@ -9,9 +9,8 @@ right-hand side. Checked here:
   weighted KL by ``torch.autograd.functional.hessian``) on tiny policies, in float64 with as
   many CG iterations as parameters (exact up to rounding): relative error ≤ 1e-8;
 - against the reference solve with the rules' 10 iterations (the same Krylov iterates, the
-  same matrix summed in another order): ≤ 1e-9 relative in float64, ≤ 2e-2 in float32 (what
-  10 float32 CG steps on an ill-conditioned Fisher amplify rounding to; measured ≈ 1e-3 on
-  point-circle);
+  same matrix summed in another order), on the tiny policies: ≤ 1e-9 relative in float64,
+  ≤ 1e-3 in float32 (measured ≤ 3e-13 and ≤ 1e-5);
 - the moments of the natural candidate (v = F⁻¹g, W = F⁻¹B, q, r, S) on point-circle against
   float64, and whole ``dual`` steps with ``fisher_solve: closed-form`` against ``reference`` on
   the exact families;
@@ -96,7 +95,7 @@ def test_closed_form_solve_equals_the_dense_fisher_solve(kind):
 
 
 @pytest.mark.parametrize("kind", KINDS)
-@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-9), (torch.float32, 2e-2)])
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-9), (torch.float32, 1e-3)])
 def test_closed_form_solve_equals_the_reference_solve(kind, dtype, tol):
     """The rules' 10 iterations (not converged): the same iterates as the autograd reference."""
     pol, obs, w, g = _tiny(kind, seed=1, dtype=dtype)
@@ -171,9 +170,10 @@ def _as_float64(req: FisherSolve) -> FisherSolve:
 def test_natural_moments_closed_form_equal_the_reference():
     """v = F⁻¹g and W = F⁻¹B of the natural candidate (float32, 10 CG iterations on 556
     states of point-circle) against the same 10 iterations in float64: the closed form is within
-    1e-2 (measured 1.6e-3 and 1.3e-3); so is the float32 reference to 5e-2 (measured 1.2e-3 and
-    2.8e-2: autograd's float32 rounding, amplified by CG, is the larger error). The gradients
-    g, B are the same bits; q, r, S agree to the reference's own error."""
+    1e-2 (measured 1.6e-3 and 1.3e-3), and so are q = gᵀv, r = Bᵀv, S = BᵀW. The float32
+    reference is farther (measured 1.2e-3 and 2.8e-2: autograd's float32 rounding, amplified by
+    CG, is the larger error; checked to 0.2 only, it depends on the machine's rounding). The
+    gradients g, B are the same bits."""
     from safemeta.adaptation.base import horizon_factor, visitation_weights
     from safemeta.adaptation.dual import DualConfig, natural_moments_gen
 
@@ -193,13 +193,16 @@ def test_natural_moments_closed_form_equal_the_reference():
     exact = solve_serial(_as_float64(requests["reference"])).x  # 10 iterations, float64
     a, b = moments["closed-form"], moments["reference"]
     assert torch.equal(a.g, b.g) and torch.equal(a.B, b.B)  # the gradients are untouched
-    for m, tol in ((a, 1e-2), (b, 5e-2)):
+    for m, tol in ((a, 1e-2), (b, 0.2)):
         x = torch.cat([m.v[:, None], m.W], 1).T.double()
         rel = torch.linalg.norm(x - exact, dim=1) / torch.linalg.norm(exact, dim=1)
         assert float(rel.max()) <= tol, rel
-    assert a.q == pytest.approx(b.q, rel=5e-2)
-    np.testing.assert_allclose(a.r, b.r, rtol=5e-2, atol=5e-2 * np.abs(b.r).max())
-    np.testing.assert_allclose(a.S, b.S, rtol=5e-2, atol=5e-2 * np.abs(b.S).max())
+    g, B = a.g.double(), a.B.double()
+    v, W = exact[0], exact[1:].T
+    assert a.q == pytest.approx(float(g @ v), rel=1e-2)
+    r, S = (B.T @ v).numpy(), (B.T @ W).numpy()
+    np.testing.assert_allclose(a.r, r, rtol=1e-2, atol=1e-2 * np.abs(r).max())
+    np.testing.assert_allclose(a.S, S, rtol=1e-2, atol=1e-2 * np.abs(S).max())
     # the remembered operator is the closed-form one: xᵀFx as the reference computes it
     x = a.v / torch.linalg.norm(a.v)
     assert float(x @ a.fvp(x)) == pytest.approx(float(x @ b.fvp(x)), rel=1e-4)
