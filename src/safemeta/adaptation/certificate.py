@@ -427,11 +427,15 @@ def importance_cost_terms(
     Returns:
         ``(X, value_range)``: X ``(n, p)`` float64 and its range ``(p, 2)``.
     """
-    w, cc, disc, hi, lo = _importance_parts(log_ratios, costs, mask, gamma, step_bounds, rho_max)
-    x = _importance_x(w, cc, disc, hi)
+    parts = _importance_parts(log_ratios, costs, mask, gamma, step_bounds, rho_max)
+    return _cost_terms(parts, _importance_x(*parts[:4]), rho_max)
+
+
+def _cost_terms(parts, x, rho_max: float) -> tuple[np.ndarray, np.ndarray]:
+    """X of :func:`importance_cost_terms` (already computed from ``parts``) and its range."""
+    _, _, disc, hi, lo = parts
     h = float(disc.sum())
-    value_range = np.stack([h * (hi - rho_max * (hi - lo)), h * hi], axis=1)
-    return x, value_range
+    return x, np.stack([h * (hi - rho_max * (hi - lo)), h * hi], axis=1)
 
 
 def _importance_parts(log_ratios, costs, mask, gamma: float, step_bounds, rho_max: float):
@@ -505,11 +509,14 @@ def importance_change_terms(
     a range that shrinks with the step (a small step's variable is known to be small, so its
     bound is narrow where the fixed range charges every step the full h (c̄_i − c_i)).
     """
-    w, cc, disc, hi, lo = _importance_parts(log_ratios, costs, mask, gamma, step_bounds, rho_max)
-    x = _importance_x(w, cc, disc, hi)
-    y = np.einsum("t,tnp->np", disc, cc)
-    span = hi - lo
-    h = float(disc.sum())
+    parts = _importance_parts(log_ratios, costs, mask, gamma, step_bounds, rho_max)
+    return _change_terms(parts, _importance_x(*parts[:4]), rho_max, log_ratio_bounds)
+
+
+def _change_terms(parts, x, rho_max: float, log_ratio_bounds=None):
+    """D = X − Y of :func:`importance_change_terms` from ``parts`` and X, and its range."""
+    _, cc, disc, hi, lo = parts
+    y, span, h = np.einsum("t,tnp->np", disc, cc), hi - lo, float(disc.sum())
     if log_ratio_bounds is None:
         value_range = np.stack([-h * (rho_max - 1.0) * span, h * span], axis=1)
         return x - y, value_range
@@ -562,27 +569,24 @@ def importance_test(
     ``change``: :func:`safety_test` of the change variables D (:func:`importance_change_terms`)
     at level ``alpha`` against max(0, ℓ_i − ``cost_bound``_i).
 
-    ``either``: per constraint, pass iff UCB_{α/2}(X_i) ≤ ℓ_i or UCB_{α/2}(D_i) ≤ 0, with X the
-    candidate's own cost variables (:func:`importance_cost_terms`). A candidate with
-    J_{c_i}(π_θ) > max(ℓ_i, J_{c_i}(π_k)) passes only if the first bound falls below its
-    J_{c_i}(π_θ) > ℓ_i (probability ≤ α/2) or the second below its true change > 0 (≤ α/2):
-    the same statement at the same level ``alpha``, and neither test needs the bound on
-    J_{c_i}(π_k). Why: X's range tops out at h·c̄ whatever the step, where D's fixed range
-    (a policy class without ratio bounds) charges h·(c̄ − c) on top of the bound on J_{c_i}(π_k);
-    with slack below ℓ one bound on X pays the range once.
+    ``either``: per constraint, pass iff UCB_{α/2}(X_i) ≤ ℓ_i or UCB_{α/2}(D_i) ≤ 0 (X of
+    :func:`importance_cost_terms`). A candidate with J_{c_i}(π_θ) > max(ℓ_i, J_{c_i}(π_k))
+    passes only if one bound undershoots its mean (≤ α/2 each): the same statement at the same
+    level, without paying the bound on J_{c_i}(π_k) on top of D's range (X's tops at h·c̄).
 
     ``cost_bound`` of the result: an upper bound on J_{c_i}(π_θ) (``change``: UCB J_c(π_k) +
     UCB D; ``either``: the smaller of UCB X and that sum), clipped to ``value_range``.
     """
     if form not in IMPORTANCE_FORMS:
         raise ValueError(f"form must be one of {IMPORTANCE_FORMS}, got {form!r}")
-    d, d_range = importance_change_terms(
-        log_ratios, costs, mask, gamma, step_bounds, rho_max, log_ratio_bounds
-    )
+    # one pass over the episodes for both variables (D = X − Y shares X's weights and sums)
+    parts = _importance_parts(log_ratios, costs, mask, gamma, step_bounds, rho_max)
+    x_raw = _importance_x(*parts[:4])
+    d, d_range = _change_terms(parts, x_raw, rho_max, log_ratio_bounds)
     if form == "change":
         return safety_test(d, cost_bound, limits, alpha, value_range, bound, d_range)
     half = 0.5 * alpha
-    x, x_range = importance_cost_terms(log_ratios, costs, mask, gamma, step_bounds, rho_max)
+    x, x_range = _cost_terms(parts, x_raw, rho_max)
     lim = np.asarray(limits, np.float64)
     change = mean_upper(d, half, bound, d_range)
     own = mean_upper(x, half, bound, x_range)

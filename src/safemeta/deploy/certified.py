@@ -48,12 +48,9 @@ def step_certificate(info: Any) -> dict[str, Any] | None:
         return None
     cert = info.certificate or {}
     if "cost_bound" in cert and "change_bound" in cert:
-        if cert.get("candidate_bound") is not None:  # the step's own bound on J_c(π_{k+1})
-            bound = np.asarray(cert["candidate_bound"], np.float64)
-        else:
-            bound = np.asarray(cert["cost_bound"], np.float64) + np.asarray(
-                cert["change_bound"], np.float64
-            )
+        from safemeta.meta.fallback import certificate_bounds
+
+        _, bound, _ = certificate_bounds(info)  # the evaluator's reading of the same bound
         return {
             "kind": "high-confidence",
             "bound": bound.tolist(),
