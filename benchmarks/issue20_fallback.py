@@ -37,7 +37,12 @@ from safemeta.seeding import int_seed
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from exact_optimum import task_optimum  # noqa: E402
-from safe_pce_exact import clopper_pearson, exact_policy, gap_closed  # noqa: E402
+from safe_pce_exact import (  # noqa: E402
+    add_budget_args,
+    clopper_pearson,
+    exact_policy,
+    gap_closed,
+)
 
 MODES = ("none", "auto")
 
@@ -195,14 +200,7 @@ def table(out) -> str:
 
 def main(argv=None):
     ap = argparse.ArgumentParser()
-    ap.add_argument("--families", default="context-bandit,tabular-cmdp")
-    ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--tasks", type=int, default=40)
-    ap.add_argument("--iterations", type=int, default=20)
-    ap.add_argument("--k", type=int, default=10)
-    ap.add_argument("--e", type=int, default=10)
-    ap.add_argument("--steps", type=int, default=5)
-    ap.add_argument("--explore", type=int, default=10)
+    add_budget_args(ap, steps=5)
     ap.add_argument("--slack", type=float, nargs=2, default=(0.1, 0.3))
     ap.add_argument("--meta", default='{"meta_cost_margin": 0.0}', help="meta.* options (JSON)")
     ap.add_argument("--adaptation", default="{}", help="adaptation.* options (JSON)")

@@ -193,16 +193,23 @@ def run(family_name, algo, seed, args, overrides):
     }
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser()
+def add_budget_args(ap: argparse.ArgumentParser, steps: int) -> None:
+    """The options every exact end-to-end benchmark shares: families, seeds, held-out tasks,
+    meta-training iterations and its K tasks × E episodes, test steps (default ``steps``) and
+    test episodes per step."""
     ap.add_argument("--families", default="context-bandit,tabular-cmdp")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--tasks", type=int, default=40)
     ap.add_argument("--iterations", type=int, default=20)
     ap.add_argument("--k", type=int, default=10)
     ap.add_argument("--e", type=int, default=10)
-    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--steps", type=int, default=steps)
     ap.add_argument("--explore", type=int, default=10)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    add_budget_args(ap, steps=10)
     ap.add_argument("--mode", default="code")
     ap.add_argument("--cover-tasks", type=int, default=400)
     ap.add_argument("--cover-radius", type=float, default=0.5)
