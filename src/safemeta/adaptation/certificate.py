@@ -11,11 +11,9 @@ Pieces (each a pure function, tested on known distributions):
 
 - :func:`spent_alpha`: the level α_k of step k — ``basel``: α_k = α·6/(π² k²), which sums to
   ≤ α over any number of steps; ``uniform``: α/K for a planned number K of steps (0 after K).
-- :func:`student_t_upper` — the one-sided Student-t upper confidence bound of a mean,
-  mean + t_{1−a, n−1} s/√n (exact for normal data, asymptotically valid otherwise);
-  :func:`bernstein_upper` — the empirical Bernstein bound (Maurer & Pontil 2009) for data known
-  to lie in an interval of width R (valid for any distribution; unused by the rule because
-  importance-weighted terms have no known range, offered for bounded per-episode statistics).
+- :func:`student_t_upper`: mean + t_{1−a, n−1} s/√n (exact for normal data only: approximate);
+  :func:`bernstein_upper` (Maurer & Pontil 2009) and :func:`betting_upper` (the default) for
+  values in a known range, valid for any distribution.
 - :func:`safety_test`: for one candidate, per constraint, pass iff
   UCB_{a_Δ}(Δ̂_i) ≤ max(0, ℓ_i − UCB_{a_J}(Ĵ_{c_i}(π_k))), with Δ̂_i the per-episode estimates
   of the candidate's cost change on *held-out* episodes.
@@ -223,6 +221,8 @@ def betting_upper(
     top_ok = log_capital(hi) < log_target
     for _ in range(60):
         mid = 0.5 * (lo + hi)
+        if np.all((mid == lo) | (mid == hi)):
+            break  # float64 resolution reached: every further halving leaves lo, hi as they are
         rejected = log_capital(mid) >= log_target
         hi = np.where(rejected, mid, hi)
         lo = np.where(rejected, lo, mid)

@@ -63,12 +63,24 @@ def change_terms(candidate, data: AdaptationData, cost_kl_coef, h: float, old_di
 
 def _ratio_kl(candidate, data: AdaptationData, old_dist) -> tuple[np.ndarray, np.ndarray]:
     """ρ_θ = π_θ/π_k at the batch's samples and KL(π_θ ‖ π_k) at its states, (N,) float64."""
+    ratio, params = _ratio_dist(candidate, data)
+    return ratio, _kl_from(candidate, params, old_dist)
+
+
+def _ratio_dist(candidate, data: AdaptationData):
+    """ρ_θ at the batch's samples, (N,) float64, and the candidate's distribution parameters at
+    its states (for :func:`_kl_from`: the KL only where it is needed, the same numbers)."""
     with torch.no_grad():
         params = candidate(data.obs)
         logp = candidate.dist_log_prob(params, data.actions)
         ratio = torch.exp(logp - data.log_probs).double().cpu().numpy()
-        kl = candidate.dist_kl(params, old_dist).double().cpu().numpy()
-    return ratio, kl
+    return ratio, params
+
+
+def _kl_from(candidate, params, old_dist) -> np.ndarray:
+    """KL(π_θ ‖ π_k) per state, (N,) float64, from both distributions' parameters."""
+    with torch.no_grad():
+        return candidate.dist_kl(params, old_dist).double().cpu().numpy()
 
 
 def _change_parts(data: AdaptationData):
@@ -374,7 +386,6 @@ def high_confidence_gen(
         moments = yield from natural_moments_gen(policy, fit, cfg, nu_fit, h)
     with torch.no_grad():  # π_k at the fitting states: the moments' forward pass, if made
         old_fit = moments.dist if moments is not None and moments.dist else policy(fit.obs)
-        old_test = policy(test.obs)
     for it in range(hc.margin_iterations + 1):
         lim_fit = jc_fit + pred_allowed - margin
         # a constraint the fitting episodes see violated: aim at the limit itself (the dual
@@ -422,7 +433,22 @@ def high_confidence_gen(
     theta = flat_params(cand).detach()
     scales = step_scales(cfg)
 
-    tested: dict[float, tuple[np.ndarray, np.ndarray]] = {}  # β -> held-out (ratio, KL)
+    # β -> the held-out ratios and the candidate's distribution there (its KL to π_k only
+    # where needed: the importance test reads the ratios alone, and a rejected step then needs
+    # no forward pass of π_k at the held-out states)
+    tested: dict[float, tuple[np.ndarray, tuple]] = {}
+    old_test_dist: list = []
+
+    def old_test():  # π_k at the held-out states, computed once when first needed
+        if not old_test_dist:
+            with torch.no_grad():
+                old_test_dist.append(policy(test.obs))
+        return old_test_dist[0]
+
+    def tested_ratio_kl(beta: float) -> tuple[np.ndarray, np.ndarray]:
+        ratio, params = tested[beta]
+        return ratio, _kl_from(cand, params, old_test())
+
     if importance:  # the held-out episodes' costs and samples' cells, once for every β
         test_costs, test_mask = _episode_costs_on_grid(data.source, n_fit, test.num_episodes)
         test_cells = test.time_steps.detach().cpu().numpy().astype(np.int64), episode_ids(test)
@@ -431,7 +457,7 @@ def high_confidence_gen(
 
     def test_scale(beta: float):
         set_flat_params(cand, phi + beta * (theta - phi))
-        tested[beta] = _ratio_kl(cand, test, old_test)
+        tested[beta] = _ratio_dist(cand, test)
         if importance:  # critic-free: truncated importance sampling of the true change
             log_ratio = _log_ratio_grid(tested[beta][0], test, data.source.horizon, test_cells)
             return importance_test(
@@ -449,14 +475,14 @@ def high_confidence_gen(
                 log_ratio_bounds=log_ratio_bounds(cand, policy) if hc.ratio_range else None,
                 form=hc.importance_form,
             )
-        terms = _change_terms_from(*tested[beta], test, prop.cost_kl_coef, h, test_parts)
+        terms = _change_terms_from(*tested_ratio_kl(beta), test, prop.cost_kl_coef, h, test_parts)
         return safety_test(terms, cost_bound, limits, a_change, cost_range)
 
     def ratio_kl_on_all(beta: float):  # the candidate at β on every sample of ``data``
         set_flat_params(cand, phi + beta * (theta - phi))
         on_fit = _ratio_kl(cand, fit, old_fit)
         out = []
-        for f, t in zip(on_fit, tested[beta]):
+        for f, t in zip(on_fit, tested_ratio_kl(beta)):
             a = np.empty(data.obs.shape[0], dtype=np.float64)
             a[fit_rows] = f
             a[test_rows] = t
