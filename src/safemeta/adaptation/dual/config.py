@@ -199,14 +199,6 @@ class HighConfidenceConfig:
         "max(0, ℓ − UCB J_c(π_k)), the earlier test).",
         choices=IMPORTANCE_FORMS,
     )
-    candidate_prediction: str = option(
-        "surrogate",
-        "How candidate selection predicts the held-out test it aims to pass (the margin "
-        "iterations): `surrogate` (the surrogate change plus inflated Student-t widths) or "
-        "`importance` (the `importance` test itself on the fitting episodes repeated to the "
-        "held-out count). A prediction only: the held-out test alone decides what runs.",
-        choices=("surrogate", "importance"),
-    )
     ratio_range: bool = option(
         True,
         "Narrow the range of the `importance` test's variable with the candidate's per-step "
@@ -254,7 +246,6 @@ MOVED_KEYS: dict[str, str] = {
             "cost_test",
             "rho_max",
             "importance_form",
-            "candidate_prediction",
             "ratio_range",
             "cost_bounds",
             "cost_range",

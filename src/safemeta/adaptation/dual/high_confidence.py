@@ -39,7 +39,6 @@ from safemeta.adaptation.dual.importance_data import (  # noqa: F401 (re-exporte
     NO_COST_BOUNDS,
     _episode_costs_on_grid,
     _log_ratio_grid,
-    predicted_importance_shortfall,
     step_cost_bounds,
 )
 from safemeta.adaptation.dual.interface import Certificate
@@ -411,19 +410,9 @@ def high_confidence_gen(
         if it == hc.margin_iterations:
             break
         ratio, kl_s = _ratio_kl(prop.policy, fit, old_fit)
-        if importance and hc.candidate_prediction == "importance":
-            shortfall = predicted_importance_shortfall(
-                ratio, fit, data.source, n_test, data.gamma, bounds, hc,
-                cost_bound=cost_bound, limits=limits, alpha=a_change, value_range=cost_range,
-                log_ratio_bounds=log_ratio_bounds(prop.policy, policy) if hc.ratio_range else None,
-            )  # fmt: skip
-            width0 = np.abs(shortfall) if width0 is None else width0
-            if np.all(shortfall <= 0):
-                break
-            margin = np.minimum(margin + np.maximum(shortfall, 0.0), 3.0 * width0)
-            continue
-        # by default the candidate is chosen with the surrogate's predicted test (for the
-        # importance test too; the test alone decides what runs)
+        # the candidate is chosen with the surrogate's predicted test (for the importance test
+        # too: predicting its wider bound instead, or testing from β = 1 on, gained less on
+        # verify-sampled — the test alone decides what runs)
         terms = _change_terms_from(ratio, kl_s, fit, prop.cost_kl_coef, h, fit_parts)
         per_sample = disc_fit[:, None] * (
             (ratio - 1.0)[:, None] * fit_parts[1] + (prop.cost_kl_coef / h)[None, :] * kl_s[:, None]

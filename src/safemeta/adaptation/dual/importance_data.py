@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from safemeta.adaptation.base import AdaptationData
-from safemeta.adaptation.certificate import flat_pairs, importance_test
+from safemeta.adaptation.certificate import flat_pairs
 from safemeta.errors import UserError
 from safemeta.rollouts.split import episode_ids
 
@@ -63,25 +63,3 @@ def _episode_costs_on_grid(source, first_episode: int, n: int):
     rows = slice(first_episode, first_episode + n)
     costs = source.costs[:, rows].detach().double().cpu().numpy()
     return costs, source.mask[:, rows].detach().cpu().numpy()
-
-
-def predicted_importance_shortfall(
-    ratio, fit: AdaptationData, source, n_test: int, gamma: float, step_bounds, hc, **test
-) -> np.ndarray:
-    """How far the importance test would miss, per constraint, if its ``n_test`` held-out
-    episodes looked like the fitting ones (``candidate_prediction: importance``): the test of
-    the candidate's ratios ``ratio`` at the fitting samples on the fitting episodes (the first
-    ``fit.num_episodes`` of ``source``) repeated in turn to ``n_test`` episodes. ``either``:
-    min(UCB X − ℓ, UCB D); ``change``: UCB D − the allowed change; ≤ 0 where it would pass.
-    A prediction only (the fitting episodes chose the candidate): the held-out test decides."""
-    n_fit = fit.num_episodes
-    lr = _log_ratio_grid(ratio, fit, source.horizon)
-    costs, mask = _episode_costs_on_grid(source, 0, n_fit)
-    idx = np.arange(int(n_test)) % n_fit
-    res = importance_test(
-        lr[:, idx], costs[:, idx], mask[:, idx], gamma, step_bounds, hc.rho_max,
-        bound=hc.bound, form=hc.importance_form, **test,
-    )  # fmt: skip
-    if hc.importance_form == "either":
-        return np.minimum(res.cost_bound - np.asarray(test["limits"], np.float64), res.change_bound)
-    return res.change_bound - res.allowed
