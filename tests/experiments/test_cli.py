@@ -67,6 +67,14 @@ def test_train_then_test_writes_run_directory(tmp_path, tiny_config, capsys):
         assert 0 <= s["violations"] <= 3
     out = capsys.readouterr().out
     assert "max cost / threshold" in out
+    # another few-shot budget for the same run: recorded in the result and its config
+    other = tmp_path / "e7.json"
+    assert main(["test", "--run", str(run), "--steps", "1", "--explore-episodes", "7",
+                 "--out", str(other)]) == 0  # fmt: skip
+    r7 = json.loads(other.read_text())
+    assert r7["explore_episodes"] == 7 and r7["config"]["test"]["explore_episodes"] == 7
+    assert r7["config"]["test"]["steps"] == 1
+    assert result["explore_episodes"] != 7
 
 
 def test_same_seed_same_metrics(tmp_path, tiny_config):

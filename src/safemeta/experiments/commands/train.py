@@ -106,6 +106,14 @@ def add_commands(sub, *, positive_int, nonneg_int) -> None:
         metavar="E",
         help="episodes that measure each π_k",
     )
+    p.add_argument(
+        "--explore-episodes",
+        type=positive_int,
+        default=None,
+        metavar="E",
+        help="episodes of π_k each adaptation step learns from (the few-shot batch; default: "
+        "the run's test.explore_episodes)",
+    )
     p.add_argument("--seed", type=nonneg_int, default=None, help="seed of the test tasks")
     p.add_argument("--split", default="test", help="task split (test or out-of-range)")
     _add_sampler_args(p, positive_int)
@@ -247,6 +255,7 @@ def cmd_test(args: argparse.Namespace) -> int:
         steps=args.steps,
         num_tasks=args.tasks,
         episodes=args.episodes,
+        explore_episodes=args.explore_episodes,
         seed=args.seed,
         split=args.split,
         out=out,

@@ -22,6 +22,7 @@ def run_meta_test(
     episodes: int | None = None,
     seed: int | None = None,
     split: str = "test",
+    explore_episodes: int | None = None,
     verbose: bool | None = None,
     out: str | os.PathLike | None = None,
     backend: str | None = None,
@@ -33,7 +34,9 @@ def run_meta_test(
     The episodes run on the back-end of the run's ``sampler:`` config, or on ``backend``
     (``workers``, ``address``: as ``safemeta train``'s flags, in place of the config's; a
     ``backend`` other than ``ray`` drops the config's Ray address, an ``address`` alone means
-    ``ray``). The same seed gives the same result on every back-end.
+    ``ray``). ``steps``, ``num_tasks``, ``episodes`` (evaluation), ``explore_episodes`` (the
+    few-shot batch of each step) and ``seed`` replace the run's ``test:`` values. The same seed
+    gives the same result on every back-end.
     """
     from safemeta.meta.evaluator import Decision, meta_test
 
@@ -44,6 +47,7 @@ def run_meta_test(
     steps = tc.steps if steps is None else steps
     num_tasks = tc.num_tasks if num_tasks is None else num_tasks
     episodes = tc.eval_episodes if episodes is None else episodes
+    explore = tc.explore_episodes if explore_episodes is None else int(explore_episodes)
     seed = tc.seed if seed is None else seed
     tasks = family.sample(split, num_tasks, seed)
     if verbose is None:
@@ -68,7 +72,7 @@ def run_meta_test(
         family,
         tasks,
         steps=steps,
-        explore_episodes=tc.explore_episodes,
+        explore_episodes=explore,
         eval_episodes=episodes,
         seed=int_seed(seed, "meta-test-sampler"),
         gae_lambda=config.estimation.gae_lambda,
@@ -85,6 +89,14 @@ def run_meta_test(
     result["seed"] = seed
     result["wall_seconds"] = time.perf_counter() - t0
     result["config"] = to_dict(config)
+    # the test: values this meta-test ran with (the run's own, or the ones passed in)
+    result["config"].setdefault("test", {}).update(
+        steps=steps,
+        num_tasks=num_tasks,
+        eval_episodes=episodes,
+        explore_episodes=explore,
+        seed=seed,
+    )
     atomic_write_json(run_dir / "meta_test.json" if out is None else Path(out), result)
     return result
 
