@@ -46,6 +46,7 @@ DUAL = tuple(
         "candidate",
         "plug_in",
         "high_confidence",
+        "importance_data",
         "step",
     )
 )
@@ -69,6 +70,7 @@ _DUAL_TESTS = [
     _A + "test_batched.py",
     _A + "test_sample_dual_vs_tabular.py",
     _A + "test_certificate*.py",
+    _A + "test_importance*.py",
     _A + "test_dual_high_confidence.py",
     _A + "test_dual_previous_batch.py",
     _A + "test_dual_fixed_natural.py",
@@ -86,7 +88,7 @@ TESTS: dict[str, list[str]] = {
     ],
     "src/safemeta/adaptation/certificate.py": [
         _A + "test_certificate*.py",
-        _A + "test_importance_test.py",
+        _A + "test_importance*.py",
         _A + "test_dual_high_confidence.py",
         _A + "test_dual_step.py",
         _M + "test_dual_step_certificate.py",
