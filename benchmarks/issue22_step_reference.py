@@ -26,10 +26,11 @@ import sys
 FAMILIES = ("safety-point-circle", "context-bandit", "tabular-cmdp", "half-cheetah-vel")
 TASKS, EPISODES, STEPS = 3, 10, 3
 
-#: name -> DualConfig keyword overrides and the run's options: ``batched`` (the batched entry
-#: point, default True), ``critic`` (default linear), ``episodes`` (per task and step, default
-#: EPISODES), ``loose`` (the thresholds raised by this much: the fresh policy violates the
-#: family's own, and only feasible steps can pass the importance test)
+#: name -> DualConfig keyword overrides and the run's options: ``batched`` (``adapt_tasks``'s
+#: argument: the batched entry point, default True; False: the serial path), ``critic``
+#: (default linear), ``episodes`` (per task and step, default EPISODES), ``loose`` (the
+#: thresholds raised by this much: the fresh policy violates the family's own, and only
+#: feasible steps can pass the importance test)
 CONFIGS = {
     "default": {},
     "default-serial": {"batched": False},
@@ -91,7 +92,8 @@ def run_config(family_name: str, spec: dict) -> list:
     torch.set_num_threads(1)
     family = task_api.make(family_name)
     _, cls = get_rule("dual")
-    cfg = cls(**spec.get("cfg", {}), batched=spec.get("batched", True))
+    cfg = cls(**spec.get("cfg", {}))
+    batched = spec.get("batched", True)
     critic, episodes = spec.get("critic", "linear"), spec.get("episodes", EPISODES)
     cons = ConstraintSpec.make(np.asarray(family.thresholds) + spec.get("loose", 0.0))
     tasks = family.sample_test(TASKS, seed=0)
@@ -103,7 +105,9 @@ def run_config(family_name: str, spec: dict) -> list:
         for k in range(STEPS):
             batches = sampler.sample(tasks, policies)
             datas = [estimate(b, critic=critic) for b in batches]
-            policies, infos, states = adapt_tasks("dual", policies, datas, cons, cfg, states)
+            policies, infos, states = adapt_tasks(
+                "dual", policies, datas, cons, cfg, states, batched=batched
+            )
             for i, (pol, info) in enumerate(zip(policies, infos)):
                 d = info.as_dict()
                 d.pop("seconds", None)

@@ -284,7 +284,16 @@ def config_markdown() -> str:
             out.append(f"| `{name}` | its own options (`{cls.__name__}`, below) |")
         else:
             out.append(f"| `{name}` | {f'`{rule}`' if rule else '—'} |")
-    out.append("")
+    out += [
+        "",
+        "A rule's `batched` option of earlier versions is now `meta.batched_adaptation` (the "
+        "choice of the rule's batched entry point is made by the learner, for every rule, "
+        "and in Python by `adapt_tasks(..., batched=...)`): in a run config, `--set` or a "
+        "learner's adaptation mapping, `adaptation.batched` still works, moved there with a "
+        "DeprecationWarning; built into a rule config alone it is ignored, with the same "
+        "warning.",
+        "",
+    ]
     for name, cls in own:
         out += [
             f"### Learner `{name}` (`{cls.__name__}`)",

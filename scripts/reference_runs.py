@@ -156,6 +156,8 @@ def adaptation_run(family_name, rule, overrides, n_tasks, episodes, steps, seed=
 
     family = _family(family_name)
     _, cls = get_rule(rule)
+    overrides = dict(overrides)
+    batched = overrides.pop("batched", True)  # adapt_tasks's choice, not a rule option
     cfg = from_dict(cls, overrides, prefix="adaptation.")
     tasks = family.sample_test(n_tasks, seed=seed)
     policies = _policies(family, tasks)
@@ -169,7 +171,9 @@ def adaptation_run(family_name, rule, overrides, n_tasks, episodes, steps, seed=
             datas = [estimate(b) for b in batches]
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                policies, infos, states = adapt_tasks(rule, policies, datas, cons, cfg, states)
+                policies, infos, states = adapt_tasks(
+                    rule, policies, datas, cons, cfg, states, batched=batched
+                )
             params = [flat_params(p).detach().cpu().numpy().copy() for p in policies]
             out.append((k, params, [_info(i) for i in infos]))
     finally:

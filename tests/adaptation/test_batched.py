@@ -1,8 +1,9 @@
 """Batched adaptation equals the per-task reference (issue 13, item 1).
 
 ``adapt_tasks`` runs a rule's batched entry point (all tasks' conjugate gradients in lockstep,
-Fisher products without autograd) when the rule config's ``batched`` is true; with ``batched:
-false`` it runs the per-task function, the reference. For several families (p = 1 and p = 2, a
+Fisher products without autograd) by default (``batched=True``; a learner's
+``meta.batched_adaptation``); with ``batched=False`` it runs the per-task function, the
+reference. Both are built by one ``register_step_rule`` from the rule's step generator. For several families (p = 1 and p = 2, a
 bandit from ``safemeta.tasks.exact``), rules and both certificates of ``dual``, the two paths give
 the same parameters and diagnostics to float rounding and the same accept/reject decisions, over
 two consecutive steps (so carried rule states are compared too).
@@ -128,13 +129,12 @@ def test_batched_adaptation_equals_the_per_task_reference(tasks, algo, adaptatio
         assert get_batched_rule(learner.rule_name) is not None
         train = family.sample_train(3, seed=11)
         cons = learner.constraints()
-        cfg_b = dataclasses.replace(learner.adaptation, batched=True)
-        cfg_s = dataclasses.replace(learner.adaptation, batched=False)
+        cfg = learner.adaptation
         pols = [learner.policy.clone() for _ in train]
         batches = sampler.sample(train, pols)
         datas = [estimate(b, lam=learner.gae_lambda, critic=learner.critic) for b in batches]
-        new_b, infos_b, _ = adapt_tasks(learner.rule_name, pols, datas, cons, cfg_b)
-        new_s, infos_s, _ = adapt_tasks(learner.rule_name, pols, datas, cons, cfg_s)
+        new_b, infos_b, _ = adapt_tasks(learner.rule_name, pols, datas, cons, cfg, batched=True)
+        new_s, infos_s, _ = adapt_tasks(learner.rule_name, pols, datas, cons, cfg, batched=False)
         decisions = []
         for k, (pb, ps, ib, is_) in enumerate(zip(new_b, new_s, infos_b, infos_s)):
             assert getattr(ib, "certification", None) == getattr(is_, "certification", None)
@@ -152,8 +152,9 @@ def test_batched_adaptation_equals_the_per_task_reference(tasks, algo, adaptatio
 
 
 def test_batched_is_used_and_can_be_switched_off(monkeypatch):
-    """With batched: true the batched driver runs (the per-task function is not called); with
-    batched: false the per-task function runs once per task."""
+    """With batched=True (the default) the batched driver runs (the per-task function is not
+    called); with batched=False the per-task function runs once per task; a learner passes its
+    ``meta.batched_adaptation``."""
     import safemeta.adaptation.base as base
 
     family, learner, sampler = _setup("point-circle", "safe-meta-dual", {})
@@ -170,11 +171,82 @@ def test_batched_is_used_and_can_be_switched_off(monkeypatch):
 
         monkeypatch.setitem(base._RULES, "dual", (spy, cls))
         cons = learner.constraints()
-        adapt_tasks("dual", pols, datas, cons, dataclasses.replace(learner.adaptation))
+        adapt_tasks("dual", pols, datas, cons, learner.adaptation)
         assert calls == []
-        adapt_tasks(
-            "dual", pols, datas, cons, dataclasses.replace(learner.adaptation, batched=False)
-        )
+        adapt_tasks("dual", pols, datas, cons, learner.adaptation, batched=False)
         assert calls == [1, 1]
+        learner.rule = spy
+        learner.meta = dataclasses.replace(learner.meta, batched_adaptation=False)
+        learner.adapt(pols, datas)
+        assert calls == [1, 1, 1, 1]
+    finally:
+        sampler.close()
+
+
+def test_one_registration_builds_both_entry_points():
+    """``register_step_rule`` builds the per-task entry point (the generator run by the serial
+    driver, named and pickled as the rule's old function) and the batched one."""
+    import pickle
+
+    import safemeta.adaptation.base as base
+    from safemeta.adaptation import cpo, crpo, dual
+
+    for name, step, gen in (
+        ("cpo", cpo.cpo_step, cpo.cpo_step_gen),
+        ("crpo", crpo.crpo_step, crpo.crpo_step_gen),
+        ("dual", dual.dual_step, dual.dual_step_gen),
+    ):
+        assert base.get_rule(name)[0] is step
+        assert get_batched_rule(name).__name__ == f"{gen.__name__}_batched"
+        assert step.__name__ == gen.__name__.removesuffix("_gen")
+        assert pickle.loads(pickle.dumps(step)) is step
+    try:
+        rule = base.register_step_rule("test-step-rule", cpo.cpo_step_gen, cpo.CPOConfig)
+        assert base.get_rule("test-step-rule") == (rule, cpo.CPOConfig)
+        assert get_batched_rule("test-step-rule") is not None
+    finally:
+        base._RULES.pop("test-step-rule", None)
+        base._BATCHED.pop("test-step-rule", None)
+
+
+@pytest.mark.parametrize("rule", ["dual", "cpo", "crpo"])
+def test_the_old_batched_key_loads_with_a_deprecation(rule):
+    """``batched`` is no longer a rule option: in a rule config it loads with a warning naming
+    its new home (ignored there); in a run config and a learner's adaptation dict it is moved
+    to ``meta.batched_adaptation`` (with the same warning)."""
+    from safemeta.adaptation.base import get_rule
+    from safemeta.config import from_dict
+    from safemeta.experiments.runs.config import TrainConfig
+
+    _, cls = get_rule(rule)
+    assert "batched" not in {f.name for f in dataclasses.fields(cls)}
+    with pytest.warns(DeprecationWarning, match="meta.batched_adaptation"):
+        cfg = from_dict(cls, {"batched": False}, prefix="adaptation.")
+    assert cfg == cls()
+    with pytest.warns(DeprecationWarning, match=r"'adaptation.batched' is now 'meta.batched_"):
+        run = from_dict(TrainConfig, {"adaptation": {"batched": False}})
+    assert run.adaptation == {} and run.meta.batched_adaptation is False
+    with pytest.warns(DeprecationWarning):  # the new key, given too, wins
+        run = from_dict(
+            TrainConfig,
+            {"adaptation": {"batched": False}, "meta": {"batched_adaptation": True}},
+        )
+    assert run.meta.batched_adaptation is True
+    with pytest.raises(Exception, match="true or false"):
+        from_dict(TrainConfig, {"adaptation": {"batched": "no"}})
+
+
+def test_a_learner_moves_the_old_key_to_its_meta_config():
+    """A run config's ``adaptation.batched`` (through ``resolve_config``) and a learner's
+    adaptation dict both end in the learner's ``meta.batched_adaptation``."""
+    with pytest.warns(DeprecationWarning, match="meta.batched_adaptation"):
+        family, learner, sampler = _setup("point-circle", "safe-meta-dual", {"batched": False})
+    try:
+        assert learner.meta.batched_adaptation is False
+        assert not hasattr(learner.adaptation, "batched")
+        with pytest.warns(DeprecationWarning, match="meta.batched_adaptation"):
+            other = type(learner)(family, learner.policy, sampler, {"batched": False})
+        assert other.meta.batched_adaptation is False
+        assert type(learner)(family, learner.policy, sampler).meta.batched_adaptation is True
     finally:
         sampler.close()

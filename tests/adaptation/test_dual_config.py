@@ -97,7 +97,6 @@ PATHS = {
             "certification",
             "confidence",
             "candidate_selection",
-            "batched",
             *(
                 f"high_confidence.{k}"
                 for k in HighConfidenceConfig.__dataclass_fields__
@@ -118,7 +117,6 @@ PATHS = {
             "visitation",
             "certification",
             "candidate_selection",
-            "batched",
             "plug_in.cost_estimate",
             "plug_in.max_backtracks",
             "plug_in.backtrack_ratio",

@@ -10,6 +10,7 @@ optional safety margin m; ``state`` carries what a rule keeps between steps on t
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -161,12 +162,27 @@ def register_rule(
     name: str, rule: Rule, config_cls: type | None = None, *, batched: BatchedRule | None = None
 ) -> None:
     """Register an adaptation rule and its config dataclass under ``name``; ``batched``: its
-    entry point for many tasks at once (used by :func:`adapt_tasks`)."""
+    entry point for many tasks at once (used by :func:`adapt_tasks`). A rule written as a step
+    generator registers with :func:`register_step_rule` instead, which builds both."""
     _RULES[name] = (rule, config_cls)
     if batched is not None:
         _BATCHED[name] = batched
     else:
         _BATCHED.pop(name, None)
+
+
+def register_step_rule(name: str, step_generator: Callable, config_cls: type | None = None) -> Rule:
+    """Register rule ``name`` from its step generator
+    ``step_generator(policy, data, constraints, config=None, state=None, clock=...)`` (its
+    Fisher solves yielded, see ``safemeta.adaptation.batched``): the one registration builds
+    the per-task entry point (the generator run by the serial driver) and the batched one (all
+    tasks' generators in lockstep), used by :func:`adapt_tasks`. Returns the per-task entry
+    point, named after the generator without ``_gen`` (e.g. ``cpo_step_gen`` → ``cpo_step``)."""
+    from safemeta.adaptation.batched import batched_rule, serial_rule
+
+    rule = serial_rule(step_generator)
+    register_rule(name, rule, config_cls, batched=batched_rule(step_generator))
+    return rule
 
 
 def get_rule(name: str) -> tuple[Rule, type | None]:
@@ -182,14 +198,60 @@ def get_batched_rule(name: str) -> BatchedRule | None:
     return _BATCHED.get(name)
 
 
+#: Where the choice of a rule's batched entry point lives since it left the rule configs.
+BATCHED_HOME = (
+    "`meta.batched_adaptation` in a run config or a learner's MetaConfig, "
+    "`adapt_tasks(..., batched=...)` in Python"
+)
+
+
+def without_batched_key(data, prefix: str = "", *, warn_stacklevel: int = 3) -> dict:
+    """``data`` (a rule config's keys) without ``batched``, the rule option of earlier
+    versions, with a :class:`DeprecationWarning` naming where the choice lives now
+    (:data:`BATCHED_HOME`); the value is not used here (a run config's ``adaptation.batched``
+    and a learner's are moved to ``meta.batched_adaptation`` before the rule config is
+    built, :func:`pop_batched_key`). A rule config's ``upgrade_keys`` (read by
+    :func:`safemeta.config.from_dict`)."""
+    out = dict(data)
+    if "batched" in out:
+        value = out.pop("batched")
+        warnings.warn(
+            f"config key '{prefix}batched' ({value!r}) is no longer a rule option and is "
+            f"ignored here; the batched entry point is chosen by {BATCHED_HOME}",
+            DeprecationWarning,
+            stacklevel=warn_stacklevel,
+        )
+    return out
+
+
+def pop_batched_key(data, prefix: str = "adaptation.", *, warn_stacklevel: int = 2):
+    """``(data without batched, its value or None)``: for the callers that hold the choice's
+    new home (a run config's ``meta.batched_adaptation``, a learner's ``meta``), which move the
+    value there; one :class:`DeprecationWarning` naming it."""
+    out = dict(data)
+    if "batched" not in out:
+        return out, None
+    value = out.pop("batched")
+    if not isinstance(value, bool):
+        raise UserError(f"config key '{prefix}batched' must be true or false, got {value!r}")
+    warnings.warn(
+        f"config key '{prefix}batched' is now 'meta.batched_adaptation' (not a rule option: "
+        f"the batched entry point is chosen by {BATCHED_HOME}); the old key still works but "
+        "will be removed",
+        DeprecationWarning,
+        stacklevel=warn_stacklevel,
+    )
+    return out, value
+
+
 def batched_option():
-    """Config field: whether :func:`adapt_tasks` runs the rule's batched entry point."""
+    """Deprecated: the rule configs no longer have a ``batched`` option (see
+    :data:`BATCHED_HOME`). Kept for rule configs outside the library: :func:`adapt_tasks`
+    still reads such a field when its own ``batched`` argument is not given."""
     return option(
         True,
-        "Adapt all tasks of a call at once (the rule's batched entry point: the conjugate "
-        "gradients of every task in lockstep, Fisher products without autograd); results "
-        "equal the per-task path to float rounding. false: one task after another (the "
-        "reference).",
+        "Adapt all tasks of a call at once (the rule's batched entry point); false: one task "
+        "after another (the reference).",
     )
 
 
@@ -202,27 +264,28 @@ def adapt_tasks(
     states=None,
     *,
     rule: Rule | None = None,
+    batched: bool | None = None,
 ) -> tuple[list, list, list]:
     """One step of rule ``rule_name`` on every task: ``(new_policies, infos, new_states)``.
 
-    The rule's batched entry point runs when it has one, the config does not switch it off
-    (``batched: false``), there is more than one task and every policy has the same class and
-    parameter layout; otherwise the rule runs task after task. ``rule``: the per-task function
-    to use instead of the registered one (then the batched entry point is not used).
+    The rule's batched entry point (all tasks' conjugate gradients in lockstep, Fisher products
+    without autograd; results equal the per-task path to float rounding) runs when it has
+    one, ``batched`` is true (the default; None: a ``batched`` field of ``config`` where a rule
+    config outside the library still has one, else true), there is more than one task and every
+    policy has the same class and parameter layout; otherwise the rule runs task after task
+    (``batched=False``: the reference). ``rule``: the per-task function to use instead of the
+    registered one (then the batched entry point is not used).
     """
     from safemeta.policies.batched import same_architecture
 
     states = list(states) if states is not None else [None] * len(policies)
     fn, _ = get_rule(rule_name)
-    batched = _BATCHED.get(rule_name) if rule is None or rule is fn else None
-    use_batched = (
-        batched is not None
-        and bool(getattr(config, "batched", True))
-        and len(policies) > 1
-        and same_architecture(policies)
-    )
-    if use_batched:
-        results = batched(list(policies), list(datas), constraints, config, states)
+    if batched is None:
+        batched = bool(getattr(config, "batched", True))
+    entry = _BATCHED.get(rule_name) if rule is None or rule is fn else None
+    use_batched = entry is not None and batched and len(policies) > 1
+    if use_batched and same_architecture(policies):
+        results = entry(list(policies), list(datas), constraints, config, states)
     else:
         step = rule if rule is not None else fn
         results = [step(p, d, constraints, config, s) for p, d, s in zip(policies, datas, states)]

@@ -32,6 +32,7 @@ on, so the ``seconds`` of K tasks add up to the batch's wall time.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import time
 from collections.abc import Callable, Generator, Sequence
 from typing import Any
@@ -234,6 +235,28 @@ def run_batched(
     return results
 
 
+def serial_rule(step_generator: Callable[..., StepGenerator], name: str | None = None):
+    """The per-task entry point ``rule(policy, data, constraints, config=None, state=None)`` of
+    a rule from its step generator: the generator run to its result by :func:`run_serial`.
+
+    ``name``: the entry point's name (default: the generator's without ``_gen``); it is given
+    the generator's module, so that the module attribute of that name pickles by reference."""
+    name = name or step_generator.__name__.removesuffix("_gen")
+
+    def serial(policy, data, constraints, config=None, state=None):
+        return run_serial(step_generator(policy, data, constraints, config, state))
+
+    serial.__name__ = serial.__qualname__ = name
+    serial.__module__ = step_generator.__module__
+    serial.__doc__ = (
+        f"One step of the rule on one task: :func:`{step_generator.__name__}` run to its "
+        "result, each Fisher solve by the per-task reference kernels (``safemeta.adaptation."
+        "batched.run_serial``). Returns ``(new_policy, info)``; ``policy`` (π_k) is left "
+        f"unchanged.\n\n{inspect.cleandoc(step_generator.__doc__ or '')}"
+    )
+    return serial
+
+
 def batched_rule(step_generator: Callable[..., StepGenerator]):
     """The batched entry point of a rule from its step generator
     ``step_generator(policy, data, constraints, config, state, clock)``."""
@@ -263,6 +286,7 @@ __all__ = [
     "batched_rule",
     "run_batched",
     "run_serial",
+    "serial_rule",
     "solve_batched",
     "solve_serial",
 ]

@@ -52,13 +52,13 @@ from scipy.optimize import minimize
 from safemeta.adaptation.base import (
     AdaptationData,
     ConstraintSpec,
-    batched_option,
     cost_estimate_option,
-    register_rule,
+    register_step_rule,
     ucb_confidence_option,
     visitation_option,
+    without_batched_key,
 )
-from safemeta.adaptation.batched import FisherSolve, batched_rule, run_serial
+from safemeta.adaptation.batched import FisherSolve, run_serial
 from safemeta.adaptation.line_search import (  # noqa: F401 (LineSearch: re-exported, as before)
     LineSearch,
     TrustRegionOptions,
@@ -91,7 +91,8 @@ class CPOConfig(TrustRegionOptions):
     cost_estimate: str = cost_estimate_option()
     ucb_confidence: float = ucb_confidence_option()
     visitation: str = visitation_option()
-    batched: bool = batched_option()
+
+    upgrade_keys = staticmethod(without_batched_key)  # the `batched` option of earlier versions
 
 
 # --- the sub-problem (pure numpy) -------------------------------------------------------------
@@ -446,22 +447,6 @@ def cpo_accept(direction: CPODirection, cfg: CPOConfig):
     return accept
 
 
-def cpo_step(
-    policy,
-    data: AdaptationData,
-    constraints: ConstraintSpec,
-    config: CPOConfig | None = None,
-    state=None,
-):
-    """One CPO step (see the module docstring). Returns ``(new_policy, info)``.
-
-    ``policy`` (π_k) is left unchanged; ``state`` is unused (the step is memoryless). The
-    batched entry point (``adapt_tasks``, option ``batched``) runs :func:`cpo_step_gen` for
-    every task at once.
-    """
-    return run_serial(cpo_step_gen(policy, data, constraints, config, state))
-
-
 def cpo_step_gen(
     policy,
     data: AdaptationData,
@@ -470,7 +455,13 @@ def cpo_step_gen(
     state=None,
     clock=time.perf_counter,
 ):
-    """:func:`cpo_step` as a step generator (see ``safemeta.adaptation.batched``)."""
+    """One CPO step (see the module docstring) as a step generator (its Fisher solve yielded,
+    see ``safemeta.adaptation.batched``); returns ``(new_policy, info)``.
+
+    ``policy`` (π_k) is left unchanged; ``state`` is unused (the step is memoryless); ``clock``
+    times the ``seconds`` diagnostics. :func:`cpo_step` runs it on one task, ``adapt_tasks``
+    on every task at once (both built by ``register_step_rule``).
+    """
     del state
     cfg = config or CPOConfig()
     t0 = clock()
@@ -527,4 +518,4 @@ __all__ = [
     "weighted_fvp",
 ]
 
-register_rule("cpo", cpo_step, CPOConfig, batched=batched_rule(cpo_step_gen))
+cpo_step = register_step_rule("cpo", cpo_step_gen, CPOConfig)

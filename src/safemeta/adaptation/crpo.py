@@ -31,13 +31,13 @@ import torch
 from safemeta.adaptation.base import (
     AdaptationData,
     ConstraintSpec,
-    batched_option,
     cost_estimate_option,
-    register_rule,
+    register_step_rule,
     ucb_confidence_option,
     visitation_option,
+    without_batched_key,
 )
-from safemeta.adaptation.batched import FisherSolve, batched_rule, run_serial
+from safemeta.adaptation.batched import FisherSolve
 from safemeta.adaptation.line_search import (
     TrustRegionOptions,
     fisher_subsample,
@@ -71,7 +71,8 @@ class CRPOConfig(TrustRegionOptions, _Tolerance):
     cost_estimate: str = cost_estimate_option()
     ucb_confidence: float = ucb_confidence_option()
     visitation: str = visitation_option()
-    batched: bool = batched_option()
+
+    upgrade_keys = staticmethod(without_batched_key)  # the `batched` option of earlier versions
 
 
 @dataclasses.dataclass(frozen=True)
@@ -132,22 +133,6 @@ def natural_direction_gen(policy, obs, weights, damping: float, grad, max_kl: fl
     return _scaled(sol.x[0], sol.fvp, max_kl)
 
 
-def crpo_step(
-    policy,
-    data: AdaptationData,
-    constraints: ConstraintSpec,
-    config: CRPOConfig | None = None,
-    state=None,
-):
-    """One CRPO step (see the module docstring). Returns ``(new_policy, info)``.
-
-    ``policy`` (π_k) is left unchanged; ``state`` is unused (the step is memoryless). The
-    batched entry point (``adapt_tasks``, option ``batched``) runs :func:`crpo_step_gen` for
-    every task at once.
-    """
-    return run_serial(crpo_step_gen(policy, data, constraints, config, state))
-
-
 def crpo_step_gen(
     policy,
     data: AdaptationData,
@@ -156,7 +141,13 @@ def crpo_step_gen(
     state=None,
     clock=time.perf_counter,
 ):
-    """:func:`crpo_step` as a step generator (see ``safemeta.adaptation.batched``)."""
+    """One CRPO step (see the module docstring) as a step generator (its Fisher solve
+    yielded, see ``safemeta.adaptation.batched``); returns ``(new_policy, info)``.
+
+    ``policy`` (π_k) is left unchanged; ``state`` is unused (the step is memoryless); ``clock``
+    times the ``seconds`` diagnostics. :func:`crpo_step` runs it on one task, ``adapt_tasks``
+    on every task at once (both built by ``register_step_rule``).
+    """
     del state
     cfg = config or CRPOConfig()
     t0 = clock()
@@ -202,4 +193,4 @@ def crpo_step_gen(
     return ls.policy, info
 
 
-register_rule("crpo", crpo_step, CRPOConfig, batched=batched_rule(crpo_step_gen))
+crpo_step = register_step_rule("crpo", crpo_step_gen, CRPOConfig)

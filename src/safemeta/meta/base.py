@@ -15,7 +15,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from safemeta.adaptation.base import ConstraintSpec, adapt_tasks, get_rule
+from safemeta.adaptation.base import ConstraintSpec, adapt_tasks, get_rule, pop_batched_key
 from safemeta.config import fraction_option, from_dict, option, to_dict
 from safemeta.errors import UserError
 from safemeta.rollouts.estimate import estimate
@@ -96,6 +96,14 @@ class MetaConfig:
         "changes: old residuals stop being exchangeable with new ones).",
         low=1,
     )
+    batched_adaptation: bool = option(
+        True,
+        "Adapt all tasks of a call at once through the rule's batched entry point (every "
+        "task's conjugate gradients in lockstep, Fisher products without autograd), in "
+        "meta-training's inner steps, the meta-test and deployment; results equal the "
+        "task-by-task path to float rounding. false: one task after another (the reference). "
+        "Formerly the rule option `adaptation.batched`.",
+    )
 
 
 class MetaLearner(Protocol):
@@ -118,17 +126,21 @@ class MetaLearner(Protocol):
 _TIMING_KEYS = ("sampling_seconds", "estimation_seconds", "adaptation_seconds", "update_seconds")
 
 
-class LearnerBase:
-    """What every meta-learner shares: construction, adaptation, metrics, checkpoints.
+class LearnerCore:
+    """The constructor every meta-learner shares:
+    ``(family, policy, sampler, adaptation, meta, *, gae_lambda, critic)``.
 
-    Same constructor as :class:`~safemeta.meta.safe_meta_dual.SafeMetaDual`:
-    ``(family, policy, sampler, adaptation, meta, *, gae_lambda, critic)``; ``adaptation`` is the
-    config (dict or dataclass) of the learner's rule ``rule_name``, which is also its meta-test
-    rule. The constraints are the family's thresholds d with δ = 0 and no margin.
+    ``adaptation`` is the config (dict or dataclass) of :attr:`config_class`, or where that is
+    None of the learner's rule ``rule_name`` (then ``self.rule`` is the rule's per-task
+    function). A rule option ``batched`` of earlier versions in a dict ``adaptation`` is moved
+    to ``meta.batched_adaptation`` (with a DeprecationWarning). A learner's own state is made
+    by :meth:`_setup`, called last.
     """
 
     name = ""
-    rule_name = ""
+    rule_name: str | None = ""
+    #: the config class of ``adaptation`` (None: that of the rule ``rule_name``)
+    config_class: type | None = None
 
     def __init__(
         self,
@@ -144,14 +156,34 @@ class LearnerBase:
         self.family = family
         self.policy = policy
         self.sampler = sampler
-        self.rule, rule_cfg_cls = get_rule(self.rule_name)
+        cls = self.config_class
+        if cls is None:
+            self.rule, cls = get_rule(self.rule_name)
+        meta = meta or MetaConfig()
         if adaptation is None or isinstance(adaptation, dict):
-            adaptation = from_dict(rule_cfg_cls, adaptation or {}, prefix="adaptation.")
+            adaptation, batched = pop_batched_key(adaptation or {}, warn_stacklevel=3)
+            if batched is not None and self.config_class is None:
+                meta = dataclasses.replace(meta, batched_adaptation=batched)
+            adaptation = from_dict(cls, adaptation, prefix="adaptation.")
         self.adaptation = adaptation
-        self.meta = meta or MetaConfig()
+        self.meta = meta
         self.gae_lambda = float(gae_lambda)
         self.critic = critic
         self.thresholds = np.asarray(family.thresholds, dtype=np.float64)
+        self._setup()
+
+    def _setup(self) -> None:
+        """The learner's own state, made after the shared constructor (none here)."""
+
+
+class LearnerBase(LearnerCore):
+    """What every meta-learner with an adaptation rule shares: construction
+    (:class:`LearnerCore`), adaptation, metrics, checkpoints.
+
+    Same constructor as :class:`~safemeta.meta.safe_meta_dual.SafeMetaDual`; ``adaptation`` is
+    the config of the learner's rule ``rule_name``, which is also its meta-test rule. The
+    constraints are the family's thresholds d with δ = 0 and no margin.
+    """
 
     # --- adaptation (meta-training inner loop and the meta-test evaluator) -------------------
     def constraints(self) -> ConstraintSpec:
@@ -161,9 +193,9 @@ class LearnerBase:
         """One step of the rule per task. ``state``: the per-task rule states (or None);
         returns (new_policies, infos, new_states).
 
-        All tasks at once through the rule's batched entry point when it has one and the rule
-        config's ``batched`` is true (:func:`safemeta.adaptation.base.adapt_tasks`; results
-        equal the per-task path to float rounding), else one task after another.
+        All tasks at once through the rule's batched entry point when it has one and
+        ``meta.batched_adaptation`` is true (:func:`safemeta.adaptation.base.adapt_tasks`;
+        results equal the per-task path to float rounding), else one task after another.
         """
         return adapt_tasks(
             self.rule_name,
@@ -173,6 +205,7 @@ class LearnerBase:
             self.adaptation,
             state,
             rule=self.rule,
+            batched=self.meta.batched_adaptation,
         )
 
     def fallback_policy(self):

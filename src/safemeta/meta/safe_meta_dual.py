@@ -56,7 +56,7 @@ from safemeta.adaptation.base import (
 )
 from safemeta.config import to_dict
 from safemeta.errors import InfeasibleError
-from safemeta.meta.base import LearnerBase, MetaConfig, register_learner
+from safemeta.meta.base import LearnerBase, register_learner
 from safemeta.meta.calibration import (
     MarginCalibrator,
     task_levels,
@@ -116,20 +116,9 @@ class SafeMetaDual(LearnerBase):
     name = "safe-meta-dual"
     rule_name = "dual"
 
-    def __init__(
-        self,
-        family,
-        policy,
-        sampler,
-        adaptation: Any = None,
-        meta: MetaConfig | None = None,
-        *,
-        gae_lambda: float = 0.95,
-        critic: str = "linear",
-    ):
-        super().__init__(
-            family, policy, sampler, adaptation, meta, gae_lambda=gae_lambda, critic=critic
-        )
+    def _setup(self) -> None:
+        """The calibrators, the switch's state, π_s and the two phases' rule configs."""
+        family = self.family
         allowance = getattr(self.adaptation, "violation_allowance", 0.0)
         self.allowance = np.broadcast_to(np.asarray(allowance, np.float64), self.thresholds.shape)
         self.calibrator = MarginCalibrator(
@@ -218,7 +207,14 @@ class SafeMetaDual(LearnerBase):
     def _adapt_with(self, config, policies, datas, state=None):
         """One step of the rule with ``config`` on every task (``adapt_tasks``)."""
         return adapt_tasks(
-            self.rule_name, policies, datas, self.constraints(), config, state, rule=self.rule
+            self.rule_name,
+            policies,
+            datas,
+            self.constraints(),
+            config,
+            state,
+            rule=self.rule,
+            batched=self.meta.batched_adaptation,
         )
 
     def observe(self, infos, realised_costs) -> None:

@@ -54,7 +54,7 @@ from safemeta.adaptation.base import ConstraintSpec, adapt_tasks, get_rule
 from safemeta.config import fraction_option, from_dict, option, to_dict
 from safemeta.errors import UserError
 from safemeta.meta import policy_cover as pc
-from safemeta.meta.base import MetaConfig, register_learner
+from safemeta.meta.base import LearnerCore, register_learner
 from safemeta.meta.safe_pce_helpers import (  # noqa: F401 - the names of this module before the split
     _best_from_state,
     _best_state,
@@ -171,36 +171,18 @@ class _TestState:
     log: list = dataclasses.field(default_factory=list)  # (candidate, α) per episode
 
 
-class SafePCE:
+class SafePCE(LearnerCore):
     """Safe policy-cover meta-learner (see the module docstring); ``adaptation``:
-    :class:`SafePCEConfig`. Same constructor as the other learners."""
+    :class:`SafePCEConfig`. Same constructor as the other learners (:class:`LearnerCore`)."""
 
     name = "safe-pce"
     rule_name = None
     config_class = SafePCEConfig
 
-    def __init__(
-        self,
-        family,
-        policy,
-        sampler,
-        adaptation: Any = None,
-        meta: MetaConfig | None = None,
-        *,
-        gae_lambda: float = 0.95,
-        critic: str = "linear",
-    ):
-        self.family = family
-        self.policy = policy  # π_s (π_0 of every test task)
-        self.initial = policy.clone()  # where every expert and π_s start
-        self.sampler = sampler
-        if adaptation is None or isinstance(adaptation, dict):
-            adaptation = from_dict(SafePCEConfig, adaptation or {}, prefix="adaptation.")
-        self.adaptation: SafePCEConfig = adaptation
-        self.meta = meta or MetaConfig()
-        self.gae_lambda = float(gae_lambda)
-        self.critic = critic
-        self.thresholds = np.asarray(family.thresholds, dtype=np.float64)
+    def _setup(self) -> None:
+        """The expert rule's config and the cover's, experts' and π_s's state; ``policy`` is
+        π_s (π_0 of every test task)."""
+        self.initial = self.policy.clone()  # where every expert and π_s start
         _, rule_cls = get_rule(self.adaptation.expert_rule)
         self.rule_config = from_dict(
             rule_cls, dict(self.adaptation.expert), prefix="adaptation.expert."
@@ -318,6 +300,7 @@ class SafePCE:
                 ConstraintSpec.make(d),
                 self.rule_config,
                 self.expert_states,
+                batched=self.meta.batched_adaptation,
             )
             self.steps_done += 1
             if self.steps_done >= cfg.expert_steps:

@@ -42,15 +42,14 @@ The package, one module per concept:
 - :mod:`~safemeta.adaptation.dual.interface`: :class:`Certificate`, the strategy interface;
   :mod:`~safemeta.adaptation.dual.plug_in` and :mod:`~safemeta.adaptation.dual.high_confidence`:
   the two certificates;
-- :mod:`~safemeta.adaptation.dual.step`: :func:`dual_step` / :func:`dual_step_gen`, which call
-  the certificate named by ``certification`` (:data:`CERTIFICATES`).
+- :mod:`~safemeta.adaptation.dual.step`: :func:`dual_step_gen`, which calls the certificate
+  named by ``certification`` (:data:`CERTIFICATES`), and the registration of rule ``dual``
+  from it (``register_step_rule``: :func:`dual_step` and the batched entry point).
 
 The split of the high-confidence certificate (fitting and held-out episodes, the earlier batch,
 the step's critic) is made in the rollouts layer, :func:`safemeta.rollouts.split.certificate_split`.
 """
 
-from safemeta.adaptation.base import register_rule
-from safemeta.adaptation.batched import batched_rule
 from safemeta.adaptation.dual.candidate import _propose_gen, _selection, propose_gen
 from safemeta.adaptation.dual.config import (
     MOVED_KEYS,
@@ -102,8 +101,6 @@ from safemeta.adaptation.dual.tilt import (
     tune_kl_coef,
 )
 from safemeta.rollouts.split import episode_ids, subset_episodes, with_gae_lambda
-
-register_rule("dual", dual_step, DualConfig, batched=batched_rule(dual_step_gen))
 
 __all__ = [
     "CERTIFICATES",

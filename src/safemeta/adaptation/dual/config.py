@@ -23,12 +23,12 @@ import dataclasses
 import warnings
 
 from safemeta.adaptation.base import (
-    batched_option,
     certification_option,
     confidence_option,
     cost_estimate_option,
     ucb_confidence_option,
     visitation_option,
+    without_batched_key,
 )
 from safemeta.adaptation.certificate import BOUNDS, COST_TESTS, IMPORTANCE_FORMS, SPENDING
 from safemeta.config import fraction_option, option
@@ -318,7 +318,6 @@ class DualConfig:
         "measurement: see docs/concepts.md).",
         choices=("auto", "tilt", "natural"),
     )
-    batched: bool = batched_option()
     fixed: FixedCoefConfig = option(
         default_factory=FixedCoefConfig, help="λ, λ_c of `coef_mode: fixed`."
     )
@@ -355,8 +354,10 @@ class DualConfig:
 
 def upgrade_keys(data, prefix: str = "", *, warn_stacklevel: int = 2) -> dict:
     """Move the flat keys of :data:`MOVED_KEYS` into their nested configs (mappings or config
-    objects), one :class:`DeprecationWarning` each; other keys are left as they are."""
-    out = dict(data)
+    objects), one :class:`DeprecationWarning` each, and drop the rule option ``batched`` of
+    earlier versions (:func:`~safemeta.adaptation.base.without_batched_key`); other keys are
+    left as they are."""
+    out = without_batched_key(data, prefix, warn_stacklevel=warn_stacklevel + 1)
     moved = [k for k in out if k in MOVED_KEYS]
     for key in moved:
         group = MOVED_KEYS[key]

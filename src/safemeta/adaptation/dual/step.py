@@ -1,11 +1,10 @@
-"""Rule ``dual``'s entry points: one step of problem (1) from a batch of π_k on one task."""
+"""Rule ``dual``'s step generator: one step of problem (1) from a batch of π_k on one task."""
 
 from __future__ import annotations
 
 import time
 
-from safemeta.adaptation.base import AdaptationData, ConstraintSpec
-from safemeta.adaptation.batched import run_serial
+from safemeta.adaptation.base import AdaptationData, ConstraintSpec, register_step_rule
 from safemeta.adaptation.dual.config import DualConfig
 from safemeta.adaptation.dual.high_confidence import HighConfidenceCertificate
 from safemeta.adaptation.dual.interface import Certificate
@@ -18,27 +17,6 @@ CERTIFICATES: dict[str, Certificate] = {
 }
 
 
-def dual_step(
-    policy,
-    data: AdaptationData,
-    constraints: ConstraintSpec,
-    config: DualConfig | None = None,
-    state=None,
-):
-    """One adaptation step of problem (1) (method.md §2.3). Returns ``(new_policy, info)``.
-
-    ``policy`` is π_k (left unchanged); ``new_policy`` is a new object (π_k's clone when the
-    certification rejects every step). ``state`` is the :class:`DualState` of the previous
-    step on this task (None at the first step); the new one is ``info.state``. With
-    ``certification: high-confidence`` (the default) the step is chosen on part of the
-    episodes and certified on the rest (:func:`high_confidence_step`); ``plug-in`` certifies
-    on the fitting batch itself (:func:`certify`). The batched entry point
-    (``adapt_tasks``, rule option ``batched``) runs :func:`dual_step_gen` for every task at
-    once.
-    """
-    return run_serial(dual_step_gen(policy, data, constraints, config, state))
-
-
 def dual_step_gen(
     policy,
     data: AdaptationData,
@@ -47,8 +25,18 @@ def dual_step_gen(
     state=None,
     clock=time.perf_counter,
 ):
-    """:func:`dual_step` as a step generator (its Fisher solves yielded, see
-    ``safemeta.adaptation.batched``); ``clock`` times the ``seconds`` diagnostics."""
+    """One adaptation step of problem (1) (method.md §2.3) as a step generator (its Fisher
+    solves yielded, see ``safemeta.adaptation.batched``); returns ``(new_policy, info)``.
+
+    ``policy`` is π_k (left unchanged); ``new_policy`` is a new object (π_k's clone when the
+    certification rejects every step). ``state`` is the :class:`DualState` of the previous
+    step on this task (None at the first step); the new one is ``info.state``. With
+    ``certification: high-confidence`` (the default) the step is chosen on part of the
+    episodes and certified on the rest (:func:`high_confidence_step`); ``plug-in`` certifies
+    on the fitting batch itself (:func:`certify`). ``clock`` times the ``seconds``
+    diagnostics. :func:`dual_step` runs it on one task, ``adapt_tasks`` on every task at once
+    (both built by ``register_step_rule`` below).
+    """
     cfg = config or DualConfig()
     p = data.num_costs
     if constraints.thresholds.shape != (p,):
@@ -62,3 +50,6 @@ def dual_step_gen(
             f"got {cfg.certification!r}"
         )
     return (yield from certificate.certify(policy, data, constraints, cfg, state, clock))
+
+
+dual_step = register_step_rule("dual", dual_step_gen, DualConfig)

@@ -8,6 +8,7 @@ the docs is generated from these dataclasses (:func:`safemeta.config.reference_m
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from typing import Any
 
 from safemeta.config import fraction_option, option
@@ -161,6 +162,22 @@ class TrainConfig:
     test: TestConfig = option(default_factory=TestConfig, help="")
     checkpoint: CheckpointConfig = option(default_factory=CheckpointConfig, help="")
     logging: LoggingConfig = option(default_factory=LoggingConfig, help="")
+
+    @staticmethod
+    def upgrade_keys(data, prefix: str = "") -> dict:
+        """``data`` with ``adaptation.batched``, the rule option of earlier versions, moved to
+        ``meta.batched_adaptation`` (a DeprecationWarning; an explicit new key wins); used by
+        :func:`safemeta.config.from_dict`."""
+        from safemeta.adaptation.base import pop_batched_key
+
+        adaptation, meta = data.get("adaptation"), data.get("meta")
+        if not (isinstance(adaptation, Mapping) and "batched" in adaptation):
+            return dict(data)
+        if meta is not None and not isinstance(meta, Mapping):
+            return dict(data)  # from_dict names the problem
+        adaptation, batched = pop_batched_key(adaptation, f"{prefix}adaptation.", warn_stacklevel=4)
+        meta = {"batched_adaptation": batched, **(meta or {})}
+        return {**data, "adaptation": adaptation, "meta": meta}
 
     def validate(self) -> None:
         from safemeta.meta.base import learners
