@@ -3,10 +3,11 @@
 ``adapt_tasks`` runs a rule's batched entry point (all tasks' conjugate gradients in lockstep,
 Fisher products without autograd) by default (``batched=True``; a learner's
 ``meta.batched_adaptation``); with ``batched=False`` it runs the per-task function, the
-reference. Both are built by one ``register_step_rule`` from the rule's step generator. For several families (p = 1 and p = 2, a
-bandit from ``safemeta.tasks.exact``), rules and both certificates of ``dual``, the two paths give
-the same parameters and diagnostics to float rounding and the same accept/reject decisions, over
-two consecutive steps (so carried rule states are compared too).
+reference. Both are built by one ``register_step_rule`` from the rule's step generator. For
+several families (p = 1 and p = 2, a bandit from ``safemeta.tasks.exact``), rules and both
+certificates of ``dual``, the two paths give the same parameters and diagnostics to float
+rounding and the same accept/reject decisions, over two consecutive steps (so carried rule
+states are compared too).
 """
 
 from __future__ import annotations
