@@ -37,14 +37,16 @@ def test_every_algorithm_gets_the_same_budget_and_its_own_knob():
         for algo in plan.ALGORITHMS:  # the default grid's learners
             knob = KNOBS[algo]
             mine = [c for c in train if c.scenario == scenario and c.spec["algo"] == algo]
-            assert sorted({c.spec["knob"]["value"] for c in mine}) == sorted(knob.values)
             main_seeds = [c for c in mine if c.kind == "grid"]
             assert len(main_seeds) == 3 and all(
-                c.spec["knob"]["value"] == knob.default for c in main_seeds
+                c.spec["knob"]["value"] == knob.default and c.spec["knob"]["key"] == knob.key
+                for c in main_seeds
             )
-            # the frontier's other settings get budget.frontier_seeds seeds
-            other = [c for c in mine if c.kind == "frontier"]
-            assert len(other) == (len(knob.values) - 1) * BUDGETS["small"].frontier_seeds
+            for k in plan.LEARNER_KNOBS[algo]:  # every knob: its other settings, one at a time
+                other = [c for c in mine if c.kind == "frontier" and c.spec["knob"]["key"] == k.key]
+                assert {c.spec["knob"]["value"] for c in other} | {k.default} == set(k.values)
+                # the frontier's other settings get budget.frontier_seeds seeds
+                assert len(other) == (len(k.values) - 1) * BUDGETS["small"].frontier_seeds
     # a tightened baseline is *told* (1 - m) d; the nominal d is kept to measure it
     cpo = next(
         c

@@ -34,11 +34,19 @@ def test_safe_pce_cells_have_the_same_budget_and_their_own_knob():
     for key in ("iterations", "tasks_per_iteration", "episodes_per_task", "test", "policy"):
         assert len({json.dumps(c.spec["config"][key], sort_keys=True) for c in train}) == 1, key
     mine = [c for c in train if c.spec["algo"] == "safe-pce"]
-    assert sorted(c.spec["knob"]["value"] for c in mine if c.kind == "frontier") == [0.01, 0.2]
-    for c in mine:  # the knob lands in the learner's own config, validated
+    swept: dict[str, set] = {}
+    for c in mine:
+        if c.kind == "frontier":
+            swept.setdefault(c.spec["knob"]["key"], set()).add(c.spec["knob"]["value"])
+    # both of its knobs, one at a time: the test phase's δ and π_s's Slater margin ξ
+    assert swept == {"adaptation.test_delta": {0.01, 0.2}, "adaptation.slater_margin": {0.0, 0.3}}
+    for c in mine:  # the knob lands in the learner's own config, validated; the other at default
         cfg = from_dict(TrainConfig, c.spec["config"]).rule_config()
         assert isinstance(cfg, SafePCEConfig)
-        assert cfg.test_delta == c.spec["knob"]["value"]
+        name = c.spec["knob"]["key"].removeprefix("adaptation.")
+        assert getattr(cfg, name) == c.spec["knob"]["value"]
+        other = "slater_margin" if name == "test_delta" else "test_delta"
+        assert getattr(cfg, other) == getattr(SafePCEConfig(), other)
     assert KNOBS["safe-pce"].default == SafePCEConfig().test_delta
 
 

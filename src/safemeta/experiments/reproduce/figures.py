@@ -9,18 +9,24 @@ import numpy as np
 
 from safemeta.experiments.reproduce.plan import (
     ALGORITHMS,
-    KNOBS,
+    LEARNERS,
     REFERENCE_ALGO,
 )
 from safemeta.experiments.reproduce.summary import (
     Data,
     _arr,
+    frontier_x,
+    pareto_front,
     per_seed_worst,
     seed_interval,
+    setting_name,
     worst_cost_ratio,
 )
 
-_COLORS = {a: f"C{i}" for i, a in enumerate(ALGORITHMS)}
+_COLORS = {
+    a: f"C{i}"
+    for i, a in enumerate(list(ALGORITHMS) + [x for x in LEARNERS if x not in ALGORITHMS])
+}
 
 
 def _plt():
@@ -131,14 +137,21 @@ def fig_training(data: Data, scenario: str, fig_dir: Path) -> Path | None:
 
 
 def frontier_points(data: Data, scenario: str) -> dict[str, list[dict]]:
+    """Per learner, one point per finished setting (every knob's): reward at K and the worst
+    cost (:func:`~.summary.per_seed_worst`: per seed the max over tasks, steps and
+    constraints, then the mean and 95% interval over seeds), ``on_front`` when no other
+    setting of the same learner dominates it (:func:`~.summary.pareto_front`)."""
     out = {}
     for algo in data.algorithms:
         pts = []
-        for value, results in data.settings(scenario, algo).items():
+        for setting, results in data.setting_results(scenario, algo).items():
             iv = seed_interval(per_seed_worst(results))
             pts.append(
                 {
-                    "knob": value,
+                    "knob": setting[1],
+                    "knob_name": setting[0],
+                    "setting": setting_name(setting),
+                    "default": data.is_default(scenario, algo, setting),
                     "seeds": len(results),
                     "worst_cost_over_d": worst_cost_ratio(results),
                     "worst_cost_over_d_interval": iv,
@@ -151,35 +164,57 @@ def frontier_points(data: Data, scenario: str) -> dict[str, list[dict]]:
                     "reward_K_interval": seed_interval(_arr(results, "reward_mean")[:, -1]),
                 }
             )
+        front = {id(p) for p in pareto_front(pts, "worst_cost_over_d_upper", "reward_K")}
+        for p in pts:
+            p["on_front"] = id(p) in front
         if pts:
             out[algo] = pts
     return out
 
 
 def fig_frontier(frontiers: dict[str, dict], fig_dir: Path) -> Path | None:
+    """Reward at K against the upper end of the worst cost's interval, every setting of every
+    learner as a point (labelled with its setting; the main grid's ringed), each learner's
+    Pareto front as a line."""
     scen = [s for s, f in frontiers.items() if f]
     if not scen:
         return None
     plt = _plt()
     cols = min(3, len(scen))
     rows = math.ceil(len(scen) / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.3 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.6 * rows), squeeze=False)
     for ax in axes.flat[len(scen) :]:
         ax.axis("off")
     for ax, s in zip(axes.flat, scen):
         for algo, pts in frontiers[s].items():
-            x = [p.get("worst_cost_over_d_upper", p["worst_cost_over_d"]) for p in pts]
+            color = _COLORS.get(algo)
+            x = [frontier_x(p) for p in pts]
             y = [p["reward_K"] for p in pts]
-            ax.plot(
-                x, y, marker="o", label=f"{algo} ({KNOBS[algo].label})", color=_COLORS.get(algo)
+            ax.scatter(x, y, s=14, color=color, alpha=0.6)
+            front = sorted(
+                (p for p in pts if p.get("on_front")), key=lambda p: (frontier_x(p), -p["reward_K"])
             )
+            if front:
+                ax.plot(
+                    [frontier_x(p) for p in front],
+                    [p["reward_K"] for p in front],
+                    marker="o",
+                    markersize=4,
+                    color=color,
+                    label=f"{algo} (front: {len(front)} of {len(pts)})",
+                )
             for p in pts:
+                if p.get("default"):
+                    ax.scatter(
+                        [frontier_x(p)], [p["reward_K"]], s=60, facecolors="none", edgecolors=color
+                    )
                 ax.annotate(
-                    f"{p['knob']:g}",
-                    (p.get("worst_cost_over_d_upper", p["worst_cost_over_d"]), p["reward_K"]),
-                    fontsize=6,
+                    p.get("setting", f"{p['knob']:g}"),
+                    (frontier_x(p), p["reward_K"]),
+                    fontsize=5,
                     xytext=(2, 2),
                     textcoords="offset points",
+                    color=color,
                 )
         ax.axvline(1.0, color="k", linestyle="--", linewidth=1)
         ax.set_xlabel("worst cost / d (upper end of the 95% interval over seeds)")

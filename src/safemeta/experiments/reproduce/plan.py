@@ -6,7 +6,11 @@ and changed in one line:
 - :data:`SCENARIOS`: the paper's seven scenarios (three navigation, four locomotion);
 - :data:`BUDGETS`: ``tiny`` (tests, seconds), ``small`` (this machine, hours) and ``paper`` (the
   paper's settings, documented with its cost; not run here);
-- :data:`KNOBS`: each algorithm's own safety knob and the settings of the safety–reward frontier;
+- :data:`LEARNER_KNOBS` (:data:`KNOBS`: the primary ones): each algorithm's own safety knobs and
+  the settings of the safety–reward frontier; :data:`MAIN_TABLE_RULE`: which setting of each
+  learner the main table shows;
+- :data:`THRESHOLDS`, :data:`THRESHOLD_SOURCES`: where every scenario's threshold d comes from
+  (the reproduction's own d where the family's built-in one cannot bind);
 - :data:`RULE_KL_SETTINGS`, :data:`LAMBDA_SETTINGS`, :data:`DELTA_FRACTIONS`: the rule comparison,
   the λ / KL sensitivity and the δ ablation.
 
@@ -25,7 +29,9 @@ from typing import Any
 from safemeta.errors import UserError
 from safemeta.experiments.reproduce.knobs import (  # noqa: F401 - names of this module before the split
     KNOBS,
+    LEARNER_KNOBS,
     Knob,
+    knob_named,
 )
 
 ALGORITHMS = ("safe-meta-dual", "maml", "meta-cpo", "meta-crpo")
@@ -73,6 +79,59 @@ RULE_KL_SETTINGS: dict[str, tuple[str, tuple[float, ...]]] = {
 #: Rule of the per-task reference (single-task constrained optimiser trained long on each test
 #: task, best safe iterate kept): ``cpo`` or ``ppo-lagrangian``.
 REFERENCE_RULE = "cpo"
+
+#: ρ of the recalibration rule of a threshold that cannot bind (issue 23 item 4; see
+#: :data:`THRESHOLD_SOURCES`): d = ρ · J_c of the unconstrained meta-policy (``maml`` with κ = 0,
+#: meta-trained at the small budget) on the training tasks, measured by
+#: ``benchmarks/issue23_thresholds.py``. ρ = 0.6 is the ratio where the paper's d binds: in
+#: docs/results/reproduce (small budget) that meta-policy's max cost over the test tasks at
+#: step 0 was 16.8 on half-cheetah-vel (d = 10: d / J_c = 0.60) and 7.8 on hopper-vel (d = 5:
+#: 0.64); so the unconstrained meta-policy violates by about 1/ρ ≈ 1.7, as it does there.
+RECALIBRATION_FRACTION = 0.6
+#: The thresholds the reproduction uses where they differ from the family's built-in d, passed
+#: to every cell of the scenario as ``task_overrides.thresholds`` (the family's default is not
+#: changed; a cell of a scenario not listed here keeps its spec). Each entry is documented in
+#: :data:`THRESHOLD_SOURCES` and measured by ``benchmarks/issue23_thresholds.py``
+#: (``benchmarks/results/issue23_thresholds.json``).
+THRESHOLDS: dict[str, tuple[float, ...]] = {}
+#: Where every scenario's d comes from (the report's "thresholds" table; docs/tutorials/
+#: reproduce-figures.md). Keys: the paper's scenarios; a stand-in uses its own family's d.
+THRESHOLD_SOURCES: dict[str, str] = {
+    "safety-point-circle": "the family's d = 10 (the project's choice, docstring of "
+    "safemeta.tasks.safety_nav.families: Safety-Gymnasium's SafetyPointCircle1 cost; the paper "
+    "gives no number)",
+    "safety-car-circle-hazard": "the family's d = (10, 3) (wall, hazard; the project's choice, "
+    "docstring of safemeta.tasks.navigation.CarCircleHazard: about three discounted steps "
+    "inside a hazard; the paper gives no number)",
+    "safety-point-button": "the family's d = 10 (the project's choice, as sg-point-button; the "
+    "paper gives no number)",
+    "half-cheetah-vel": "the family's d = 10: the paper's (spec benchmarks.md, as Ni & "
+    "Kamgarpour's code); binds (uniform random actions: J_c ≈ 17)",
+    "hopper-vel": "the family's d = 5: the paper's (spec benchmarks.md); binds (maml κ = 0 at "
+    "1.67·d in docs/results/reproduce, small budget)",
+    "swimmer-vel": "the family's d = 5 (the paper's, spec benchmarks.md) cannot bind: J_c ≤ "
+    "1.73 for every policy (0.01·Σa² ≤ 0.02 per step); not yet recalibrated",
+    "humanoid-dir": "the family's d = 20 (the paper's, spec benchmarks.md) barely binds (J_c ≤ "
+    "23.6 with every joint saturated for 200 steps; every algorithm measured below 0.27·d); "
+    "not recalibrated: the measurement is slow here (see docs/tutorials/reproduce-figures.md)",
+}
+#: The setting of each learner the main table (and the meta-test figure and the words) shows,
+#: one rule for every learner: ``best-within-d`` (the setting with the highest mean reward at
+#: step K among those whose worst cost — the upper end of its 95% interval over seeds — is at
+#: most d; where none is, the setting with the lowest such upper end, flagged) or ``default``
+#: (each learner at its defaults). ``best-within-d`` because the defaults are not comparable
+#: (safe-meta-dual's margin 0.3 is its most conservative setting, meta-crpo's tightening 0 its
+#: least); its caveat, stated in the report: the setting is chosen on the same test tasks it is
+#: reported on.
+MAIN_TABLE_RULE = "best-within-d"
+MAIN_TABLE_RULES = ("best-within-d", "default")
+#: The paper's scenarios whose built-in d cannot bind and that have no d of their own in
+#: :data:`THRESHOLDS` (every algorithm below 0.27·d in docs/results/reproduce): the frontier
+#: leaves them out, the report says so.
+NOT_BINDING = tuple(s for s in ("swimmer-vel", "humanoid-dir") if s not in THRESHOLDS)
+#: The scenarios whose constraint binds: the frontier's (issue 23: "on every scenario whose
+#: constraint binds").
+BINDING_SCENARIOS = tuple(s for s in SCENARIOS if s not in NOT_BINDING)
 
 
 #: The paper's grid is :data:`ALGORITHMS`.
@@ -185,10 +244,10 @@ BUDGETS: dict[str, Budget] = {
         steps=5,
         eval_episodes=20,
         seeds=3,
-        frontier_seeds=1,
-        # the frontier (2 more settings of every algorithm's knob) on three scenarios only: on
-        # all seven it alone would cost about 3 h here
-        frontier_scenarios=("safety-point-circle", "safety-car-circle-hazard", "half-cheetah-vel"),
+        # issue 23: every frontier setting gets the main grid's 3 seeds (the worst cost's
+        # interval over seeds is the frontier's x), on every scenario whose constraint binds
+        frontier_seeds=3,
+        frontier_scenarios=BINDING_SCENARIOS,
         reference_iterations=30,
         reference_episodes=10,
         tabular_instances=200,
@@ -209,6 +268,7 @@ BUDGETS: dict[str, Budget] = {
         eval_episodes=50,
         seeds=5,
         frontier_seeds=3,
+        frontier_scenarios=BINDING_SCENARIOS,
         reference_iterations=300,
         reference_episodes=40,
         tabular_instances=1000,
@@ -266,8 +326,30 @@ class Cell:
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     @property
+    def result_spec(self) -> dict[str, Any]:
+        """:attr:`spec` without what only names the cell's role (whether its setting is the
+        main grid's default): two specs equal here give the same result, so a finished cell
+        whose role changed (maml's κ = 1, a frontier point until issue 23, now the main grid's
+        default) is not run again; see :func:`same_result_spec`."""
+        return result_spec(self.spec)
+
+    @property
     def file_name(self) -> str:
         return self.id.replace("/", "__").replace(" ", "_") + ".json"
+
+
+def result_spec(spec: dict[str, Any]) -> dict[str, Any]:
+    """``spec`` as JSON (what a record holds) without ``knob.default`` (see
+    :attr:`Cell.result_spec`)."""
+    out = json.loads(json.dumps(spec, sort_keys=True, default=str))
+    if isinstance(out.get("knob"), dict):
+        out["knob"].pop("default", None)
+    return out
+
+
+def same_result_spec(record_spec: dict[str, Any] | None, cell: Cell) -> bool:
+    """Whether a record's spec gives ``cell``'s result (equal but for the cell's role)."""
+    return isinstance(record_spec, dict) and result_spec(record_spec) == cell.result_spec
 
 
 def parse_scenarios(text: str | None) -> list[str]:
@@ -304,9 +386,10 @@ def parse_only(text: str | None) -> tuple[str, ...]:
     return tuple(k for k in KINDS if k in names)
 
 
-def knob_key(algo: str) -> tuple[str, str, bool]:
-    """(config key, label, is_fallback) of ``algo``'s knob, as the installed code has it."""
-    knob = KNOBS[algo]
+def knob_key(algo: str, knob: Knob | None = None) -> tuple[str, str, bool]:
+    """(config key, label, is_fallback) of ``algo``'s ``knob`` (default: its primary knob), as
+    the installed code has it."""
+    knob = KNOBS[algo] if knob is None else knob
     if knob.key == "threshold_tightening" or knob.fallback is None:
         return knob.key, knob.label, False
     section, _, name = knob.key.partition(".")
@@ -331,10 +414,11 @@ def _config_has(algo: str, section: str, name: str) -> bool:
     return cls is not None and name in {f.name for f in dataclasses.fields(cls)}
 
 
-def knob_overrides(algo: str, value: float, thresholds) -> dict[str, Any]:
-    """The TrainConfig overrides that set ``algo``'s knob to ``value``."""
-    knob = KNOBS[algo]
-    key, _, fallback = knob_key(algo)
+def knob_overrides(algo: str, value: float, thresholds, knob: Knob | None = None) -> dict[str, Any]:
+    """The TrainConfig overrides that set ``algo``'s ``knob`` (default: its primary knob) to
+    ``value``."""
+    knob = KNOBS[algo] if knob is None else knob
+    key, _, fallback = knob_key(algo, knob)
     if key == "threshold_tightening":
         if not value:
             return {}
@@ -343,6 +427,35 @@ def knob_overrides(algo: str, value: float, thresholds) -> dict[str, Any]:
         value = 1.0 - value
     section, _, name = key.partition(".")
     return {section: {name: round(float(value), 10)}}
+
+
+def frontier_settings(algo: str) -> list[tuple[Knob, float]]:
+    """``algo``'s settings in run order: (primary knob, default) — the main grid's, every knob
+    at its default — then each knob's other values, one knob at a time (the others at their
+    defaults)."""
+    knobs = LEARNER_KNOBS[algo]
+    out = [(knobs[0], knobs[0].default)]
+    for knob in knobs:
+        out += [(knob, v) for v in knob.values if v != knob.default]
+    return out
+
+
+def setting_overrides(algo: str, knob: Knob, value: float, thresholds) -> dict[str, Any]:
+    """The TrainConfig overrides of one setting: the primary knob at its default (what the
+    one-knob grid's cells had), then ``knob`` at ``value``. A secondary knob at its default sets
+    nothing, so its default must be the config's (``tests``: test_reproduce_frontier)."""
+    from safemeta.config import merge
+
+    primary = KNOBS[algo]
+    base = knob_overrides(algo, primary.default, thresholds, primary)
+    if knob is primary:
+        return knob_overrides(algo, value, thresholds, primary)
+    return merge(base, knob_overrides(algo, value, thresholds, knob))
+
+
+def variant_name(knob: Knob, value: float) -> str:
+    """The setting's name in cell ids and run directories, e.g. ``margin=0.1``."""
+    return f"{knob.short}={knob_label(value)}"
 
 
 def knob_label(value: float) -> str:
@@ -380,13 +493,21 @@ def train_config_dict(
     }
     if budget.horizon is not None:
         base["task_overrides"] = {"horizon": budget.horizon}
+    if scenario in THRESHOLDS:  # the reproduction's own d (THRESHOLD_SOURCES says why)
+        base.setdefault("task_overrides", {})["thresholds"] = [
+            float(x) for x in THRESHOLDS[scenario]
+        ]
     base = merge(base, dict(budget.learner_overrides).get(algo, {}))
     return merge(base, overrides)
 
 
 def nominal_thresholds(scenario: str, budget: Budget) -> list[float] | None:
-    """The family's thresholds d (None when the family cannot be made here)."""
+    """The thresholds d every cell of ``scenario`` is measured against: the reproduction's own
+    (:data:`THRESHOLDS`) or the family's (None when the family cannot be made here)."""
     from safemeta import tasks
+
+    if scenario in THRESHOLDS:
+        return [float(x) for x in THRESHOLDS[scenario]]
 
     try:
         kw = {"horizon": budget.horizon} if budget.horizon is not None else {}
@@ -401,7 +522,7 @@ def train_cell_id(scenario: str, algo: str, variant: str, seed: int) -> str:
 
 
 def default_variant(algo: str) -> str:
-    return f"{KNOBS[algo].label.split()[0]}={knob_label(KNOBS[algo].default)}"
+    return variant_name(KNOBS[algo], KNOBS[algo].default)
 
 
 def plan_cells(
@@ -431,16 +552,15 @@ def plan_cells(
         d = nominal_thresholds(scenario, budget)
         d_for_knobs = d if d is not None else [1.0]
         for algo in algorithms:
-            knob = KNOBS[algo]
-            key, label, fallback = knob_key(algo)
-            for value in knob.values:
-                is_default = value == knob.default
+            for knob, value in frontier_settings(algo):
+                key, label, fallback = knob_key(algo, knob)
+                is_default = knob is KNOBS[algo] and value == knob.default
                 kind = "grid" if is_default else "frontier"
                 if not is_default and not _runs_frontier(scenario, budget):
                     continue
                 n = seeds if is_default else min(seeds, budget.frontier_seeds)
-                variant = f"{knob.label.split()[0]}={knob_label(value)}"
-                over = knob_overrides(algo, value, d_for_knobs)
+                variant = variant_name(knob, value)
+                over = setting_overrides(algo, knob, value, d_for_knobs)
                 for s in range(n):
                     cfg = train_config_dict(scenario, algo, s, budget, over)
                     cid = train_cell_id(scenario, algo, variant, s)
@@ -456,6 +576,9 @@ def plan_cells(
                             {
                                 "config": cfg,
                                 "algo": algo,
+                                # the knob this setting varies (the main grid's cell: the
+                                # primary knob; the same fields as the one-knob grid's, so
+                                # unchanged cells keep their spec hash)
                                 "knob": {
                                     "key": key,
                                     "label": label,

@@ -31,9 +31,16 @@ from safemeta.experiments.reproduce.figures import (  # noqa: F401 - the former 
     frontier_points,
 )
 from safemeta.experiments.reproduce.plan import (
+    BUDGETS,
     KNOBS,
+    LEARNER_KNOBS,
+    MAIN_TABLE_RULE,
+    NOT_BINDING,
     REFERENCE_ALGO,
     SCENARIOS,
+    THRESHOLD_SOURCES,
+    THRESHOLDS,
+    knob_key,
     paper_scenario,
 )
 from safemeta.experiments.reproduce.provenance import (
@@ -46,6 +53,7 @@ from safemeta.experiments.reproduce.summary import (  # noqa: F401 - the former 
     Data,
     _arr,
     algo_summary,
+    choose_setting,
     worst_cost_ratio,
 )
 from safemeta.experiments.reproduce.words import (  # noqa: F401 - the former names
@@ -71,7 +79,10 @@ from safemeta.experiments.reproduce.words import (  # noqa: F401 - the former na
 def scenario_table(summaries: dict[str, dict]) -> tuple[list[str], list[list[str]]]:
     first = next(iter(summaries.values()))
     K = len(first["reward_mean"]) - 1
-    head = ["algorithm", "seeds"] + [f"viol. k={k}" for k in range(K + 1)]
+    # the setting column where the summaries name one (main_summaries: the main-table rule)
+    with_setting = any("setting" in s for s in summaries.values())
+    head = ["algorithm"] + (["setting"] if with_setting else []) + ["seeds"]
+    head += [f"viol. k={k}" for k in range(K + 1)]
     head += [
         "reward k=0",
         "reward k=K",
@@ -88,7 +99,9 @@ def scenario_table(summaries: dict[str, dict]) -> tuple[list[str], list[list[str
         rel_tr = f" (×{tr / base['train_seconds_per_iteration']:.2f})" if base else ""
         rel_te = f" (×{te / base['test_seconds_per_step']:.2f})" if base else ""
         rows.append(
-            [algo, str(s["seeds"])]
+            [algo]
+            + ([_setting_cell(s)] if with_setting else [])
+            + [str(s["seeds"])]
             + _violation_cells(s)
             + [
                 _interval_cell(s, s["reward_mean"][0], 0),
@@ -100,6 +113,13 @@ def scenario_table(summaries: dict[str, dict]) -> tuple[list[str], list[list[str
             ]
         )
     return head, rows
+
+
+def _setting_cell(s: dict) -> str:
+    if "setting" not in s:
+        return "–"
+    why = s.get("setting_rule", "")
+    return s["setting"] + (f" ({why})" if why and why != "best within d" else "")
 
 
 def _md_table(head, rows) -> str:
@@ -213,19 +233,24 @@ def _fairness_items(meta) -> list[str]:
         "Every π_k is measured by the shared evaluator (`safemeta.meta.evaluator.meta_test`, not "
         "forked), which samples the few-shot batch that adapts π_k apart from the evaluation "
         "episodes that measure it; the evaluation never reaches any algorithm's adaptation.",
-        "Safety–reward frontier: each algorithm at several settings of its own safety knob "
-        "(table below); the main grid uses the default setting with every seed, the other "
-        f"settings {b['frontier_seeds']} seed(s).",
+        "Safety–reward frontier: each algorithm at ≥ 3 settings of each of its own safety "
+        "knobs, one knob at a time, the others at their defaults (table below): the meta-policy "
+        "margin `meta.meta_cost_margin` for safe-meta-dual and meta-cpo (the learners that read "
+        "it), threshold tightening for meta-crpo (no margin) and meta-cpo, the penalty κ for "
+        "maml; the main grid's cell (every knob at its default) has every seed, the other "
+        f"settings {b['frontier_seeds']} seed(s); on the scenarios whose constraint binds "
+        f"({', '.join(b.get('frontier_scenarios') or ['all'])}).",
+        main_table_rule_words(),
         "Threshold tightening: a baseline told (1 − m)·d is still measured against the real d.",
-        "`meta.meta_cost_margin` (the meta-policy's own constraint) is the library default for "
-        "every algorithm; safe-meta-dual and meta-cpo use it (their meta-policy constraint), maml "
-        "and meta-crpo have no meta-policy constraint by design.",
+        "MAML in the main grid is the paper's MAML with penalty at κ = 1 (the unit-weight "
+        "Lagrangian r − Σ c, not tuned on the test tasks); κ = 0 (reward only) is a frontier "
+        "point.",
         "Meta-CPO's paper constrains the mean cost over tasks; here its meta-step constrains the "
         "mean (as its paper) but every algorithm is judged per task (a violation is any test task "
         "above d), which is the method's guarantee.",
         "Meta-CRPO's within-task solver is truncated at the same two batches per task and "
         "iteration as the others (its paper runs CRPO to convergence); MAML's inner step is the "
-        "plain policy gradient on the reward (κ = 0) unless its penalty knob is set.",
+        "policy gradient on Â − κ Σ Â_c (κ its penalty knob).",
         "Near-optimality: per scenario, a single-task constrained optimiser (`"
         + "cpo` from a fresh policy) trained on each test task; per task the best iterate with "
         "measured cost ≤ d, re-measured on fresh episodes; `unsafe`/`unconverged` flagged.",
@@ -235,26 +260,85 @@ def _fairness_items(meta) -> list[str]:
     return items
 
 
+def main_table_rule_words(rule: str = MAIN_TABLE_RULE) -> str:
+    """The main table's rule, in words (the same for every learner)."""
+    if rule == "default":
+        return (
+            "Main table rule: every learner at its default setting (the main grid's cell), the "
+            "same rule for every learner."
+        )
+    return (
+        "Main table rule: every learner at its **best setting within d**: among its finished "
+        "settings (every knob's, table below), the one with the highest mean reward at step K "
+        "whose worst cost (per seed the max over test tasks, steps and constraints ÷ d; the "
+        "upper end of its 95% interval over seeds) is at most 1; where no setting is within d, "
+        "the one with the lowest such upper end, marked `none within d`. The same rule for "
+        "every learner; the setting is chosen on the test tasks it is reported on, which "
+        "favours every learner alike (a selection, not a held-out estimate)."
+    )
+
+
 def _knob_rows(data: Data) -> list[list[str]]:
+    """One row per (learner, knob) of the grid: its config key, settings and default."""
     rows = []
     seen = set()
     for c in data.cells:
         if c.kind in ("grid", "frontier") and c.spec["algo"] not in seen:
-            seen.add(c.spec["algo"])
-            k = c.spec["knob"]
-            note = "fallback until adaptation.confidence exists (issue 10)" if k["fallback"] else ""
             algo = c.spec["algo"]
-            rows.append(
-                [
-                    algo,
-                    k["key"],
-                    KNOBS[algo].label,
-                    ", ".join(f"{v:g}" for v in KNOBS[algo].values),
-                    f"{KNOBS[algo].default:g}",
-                    note,
-                ]
-            )
+            seen.add(algo)
+            for knob in LEARNER_KNOBS.get(algo, ()):
+                key, _, fallback = knob_key(algo, knob)
+                note = f"fallback: {knob.key} does not exist here" if fallback else ""
+                if knob is not KNOBS[algo]:
+                    note = (note + "; " if note else "") + "default: the library's"
+                rows.append(
+                    [
+                        algo,
+                        key,
+                        knob.label,
+                        ", ".join(f"{v:g}" for v in knob.values),
+                        f"{knob.default:g}",
+                        note,
+                    ]
+                )
     return rows
+
+
+def threshold_rows(scenarios, budget) -> list[list[str]]:
+    """Per scenario of the grid: d and where it comes from (plan.THRESHOLD_SOURCES)."""
+    from safemeta.experiments.reproduce.plan import nominal_thresholds
+
+    rows = []
+    for sc in scenarios:
+        d = nominal_thresholds(sc, budget)
+        own = " (the reproduction's own: task_overrides.thresholds)" if sc in THRESHOLDS else ""
+        source = THRESHOLD_SOURCES.get(paper_scenario(sc), "the family's built-in d")
+        if paper_scenario(sc) != sc:
+            source = f"the stand-in's built-in d (for {paper_scenario(sc)}: {source})"
+        rows.append([sc, ("–" if d is None else ", ".join(f"{x:g}" for x in d)) + own, source])
+    return rows
+
+
+def main_summaries(data: Data, scenario: str, frontier: dict[str, list[dict]], ref):
+    """Per learner the summary the main table shows (:data:`~.plan.MAIN_TABLE_RULE`), with
+    ``setting`` (its name), ``setting_rule`` (why: best within d, none within d, default) and
+    ``settings_considered``."""
+    out = {}
+    for algo in data.algorithms:
+        pts = frontier.get(algo, [])
+        point, why = choose_setting(pts, MAIN_TABLE_RULE)
+        if point is None:
+            continue
+        results = data.setting_results(scenario, algo).get((point["knob_name"], point["knob"]))
+        if not results:
+            continue
+        out[algo] = {
+            **algo_summary(results, ref),
+            "setting": point["setting"],
+            "setting_rule": why,
+            "settings_considered": len(pts),
+        }
+    return out
 
 
 def write_report(cells, records: dict[str, dict | None], meta: dict, out_dir: Path, log) -> Path:
@@ -325,25 +409,38 @@ def write_report(cells, records: dict[str, dict | None], meta: dict, out_dir: Pa
         ["algorithm", "config key", "knob", "frontier settings", "main grid", "note"],
         _knob_rows(data),
     )
+    page.p("Where every scenario's threshold d comes from:")
+    th_rows = threshold_rows(data.scenarios, BUDGETS.get(meta["budget"], BUDGETS["small"]))
+    page.table(["scenario", "d", "source"], th_rows)
+    summary["thresholds"] = {r[0]: {"d": r[1], "source": r[2]} for r in th_rows}
+    if NOT_BINDING:
+        page.p(
+            f"Constraints that do not bind: {', '.join(NOT_BINDING)} (the built-in d is not "
+            "reached by any policy measured); the frontier leaves them out and their tables "
+            "test nothing."
+        )
 
     frontiers: dict[str, dict] = {}
     timing: dict[str, dict] = {}
     for scenario in data.scenarios:
         ref = data.reference(scenario)
-        summaries = {}
+        # timings: every learner at its defaults (the main grid's cells, all seeds)
+        defaults = {}
         for algo in data.algorithms:
             runs = data.runs(scenario, algo)
             if runs:
-                summaries[algo] = algo_summary(runs, ref)
+                defaults[algo] = algo_summary(runs, ref)
         frontiers[scenario] = frontier_points(data, scenario)
-        base = summaries.get(REFERENCE_ALGO)
+        # the main table: every learner at the setting MAIN_TABLE_RULE picks
+        summaries = main_summaries(data, scenario, frontiers[scenario], ref)
+        base = defaults.get(REFERENCE_ALGO)
         timing[scenario] = (
             {
                 a: {
                     "train": s["train_seconds_per_iteration"] / base["train_seconds_per_iteration"],
                     "test": s["test_seconds_per_step"] / base["test_seconds_per_step"],
                 }
-                for a, s in summaries.items()
+                for a, s in defaults.items()
             }
             if base
             else {}
@@ -356,6 +453,8 @@ def write_report(cells, records: dict[str, dict | None], meta: dict, out_dir: Pa
         summary["scenarios"][scenario] = {
             "paper_scenario": paper_scenario(scenario),
             "algorithms": summaries,
+            "main_table_rule": MAIN_TABLE_RULE,
+            "defaults": defaults,
             "frontier": frontiers[scenario],
             "timing_relative": timing[scenario],
             "reference": None
@@ -373,6 +472,8 @@ def write_report(cells, records: dict[str, dict | None], meta: dict, out_dir: Pa
         if summaries:
             page.table(*scenario_table(summaries))
             page.p(
+                "`setting`: the learner's setting by the main table rule (above; `none within "
+                "d`: no setting within d, its least costly shown); "
                 "`viol. k`: task-steps (test tasks × seeds) at step k whose 95% cost interval "
                 "lies above d, with the undecided ones (interval containing d) in parentheses "
                 "(`(means)`: records without intervals, counting measured means above d); "

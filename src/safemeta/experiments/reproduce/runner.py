@@ -9,7 +9,8 @@ Layout of ``OUT`` (``--out``):
   checkpoints make an interrupted training resume where it stopped);
 - ``.reproduce.lock``: one ``reproduce`` at a time per ``OUT``.
 
-A cell whose record says ``ok`` with the same ``spec_hash`` is skipped; a failed cell is tried
+A cell whose record says ``ok`` with the same ``spec_hash`` (or a spec that differs only in
+the cell's role, :func:`~.plan.same_result_spec`) is skipped; a failed cell is tried
 again on the next invocation; a cell whose spec changed (another budget, a knob key that now
 exists) runs again. The report (``index.html``, ``report.md``, figures, ``summary.json``) is
 rebuilt from the records at the end of every invocation, listing every cell that did not finish.
@@ -30,7 +31,14 @@ from safemeta._io import atomic_write_json
 from safemeta.errors import UserError
 from safemeta.experiments.reproduce import estimate as est
 from safemeta.experiments.reproduce.cells import failure_fields
-from safemeta.experiments.reproduce.plan import ALGORITHMS, BUDGETS, KINDS, Cell, plan_cells
+from safemeta.experiments.reproduce.plan import (
+    ALGORITHMS,
+    BUDGETS,
+    KINDS,
+    Cell,
+    plan_cells,
+    same_result_spec,
+)
 
 
 def _stderr(msg: str) -> None:
@@ -52,9 +60,12 @@ def read_record(out: Path, cell: Cell) -> dict[str, Any] | None:
 
 
 def is_done(record: dict[str, Any] | None, cell: Cell) -> bool:
-    return (
-        bool(record) and record.get("status") == "ok" and record.get("spec_hash") == cell.spec_hash
-    )
+    """A finished cell: its record is ``ok`` with the cell's spec hash, or with a spec that
+    differs only in the cell's role (:func:`~.plan.same_result_spec`: e.g. a frontier setting
+    that became the main grid's default keeps its result)."""
+    if not record or record.get("status") != "ok":
+        return False
+    return record.get("spec_hash") == cell.spec_hash or same_result_spec(record.get("spec"), cell)
 
 
 def format_seconds(s: float) -> str:

@@ -4,11 +4,19 @@ algorithm's numbers (pure functions of the records).
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 
-from safemeta.experiments.reproduce.plan import ALGORITHMS
+from safemeta.experiments.reproduce.plan import (
+    ALGORITHMS,
+    KNOBS,
+    LEARNER_KNOBS,
+    MAIN_TABLE_RULE,
+    MAIN_TABLE_RULES,
+    knob_label,
+)
 
 PAPER = {
     "meta_test": "The method's max cost over test tasks stays below the threshold at every "
@@ -17,8 +25,8 @@ PAPER = {
     "training": "Meta-training curves are not a claim of the paper; they show whether the "
     "budget trained the meta-policies at all and whether the meta-policy stayed below d.",
     "frontier": "Not in the paper (the comparison the reviewers asked for): with every "
-    "algorithm at several settings of its own safety knob, the method should reach a higher "
-    "reward at the same worst cost.",
+    "algorithm at several settings of each of its own safety knobs, the method should reach a "
+    "higher reward at the same worst cost, i.e. its Pareto front should lie above the others'.",
     "timing": "Up to 70% faster meta-training and 50% faster meta-testing than the baselines; "
     "Meta-CPO is the slowest (over 10× on Humanoid).",
     "delta": "Larger δ gives a higher reward, and the violation stays within δ (the paper's "
@@ -73,17 +81,95 @@ class Data:
         return out
 
     def settings(self, scenario: str, algo: str) -> dict[float, list[dict]]:
-        """knob value → results over seeds (grid and frontier cells)."""
-        out: dict[float, list[dict]] = {}
-        for kind in ("grid", "frontier"):
-            for c, r in self.of(kind, scenario):
-                if c.spec["algo"] == algo:
-                    out.setdefault(float(c.spec["knob"]["value"]), []).append(r)
+        """Primary knob value → results over seeds (grid and frontier cells of the primary
+        knob; the one-knob grid's reading, see :meth:`setting_results` for every knob)."""
+        primary = KNOBS[algo].short if algo in KNOBS else None
+        out = {
+            value: rs
+            for (name, value), rs in self.setting_results(scenario, algo).items()
+            if name == primary or primary is None
+        }
         return dict(sorted(out.items()))
+
+    def setting_results(self, scenario: str, algo: str) -> dict[tuple[str, float], list[dict]]:
+        """(knob name, value) → results over seeds, the main grid's cell (every knob at its
+        default) under its primary knob; in the order of the plan."""
+        out: dict[tuple[str, float], list[dict]] = {}
+        for c in self.cells:
+            if c.kind in ("grid", "frontier") and c.scenario == scenario and c.id in self.ok:
+                if c.spec["algo"] == algo:
+                    out.setdefault(setting_of(c), []).append(self.ok[c.id]["result"])
+        return out
+
+    def is_default(self, scenario: str, algo: str, setting: tuple[str, float]) -> bool:
+        return any(
+            c.kind == "grid" and c.scenario == scenario and c.spec["algo"] == algo
+            and setting_of(c) == setting
+            for c in self.cells
+        )  # fmt: skip
 
     def reference(self, scenario: str) -> dict | None:
         refs = self.of("reference", scenario)
         return refs[0][1] if refs else None
+
+
+def setting_of(cell) -> tuple[str, float]:
+    """(knob name, value) of a grid or frontier cell, from its spec's knob (key or fallback)."""
+    k = cell.spec["knob"]
+    for knob in LEARNER_KNOBS.get(cell.spec["algo"], ()):
+        if k["key"] in (knob.key, knob.fallback):
+            return knob.short, float(k["value"])
+    return str(k.get("label", k["key"])).split()[0], float(k["value"])
+
+
+def setting_name(setting: tuple[str, float]) -> str:
+    """``margin=0.1`` (as in the cell ids)."""
+    return f"{setting[0]}={knob_label(setting[1])}"
+
+
+def pareto_front(points: list[dict], x: str = "x", y: str = "y") -> list[dict]:
+    """The points no other point dominates — another point dominates p when its ``x`` (worst
+    cost: lower is better) is ≤ p's and its ``y`` (reward: higher is better) is ≥ p's, one of
+    them strictly — sorted by ``x`` (ties: higher ``y`` first). Points with a missing or
+    non-finite coordinate are left out; equal points are all kept."""
+    ok = [
+        p
+        for p in points
+        if p.get(x) is not None
+        and p.get(y) is not None
+        and math.isfinite(p[x])
+        and math.isfinite(p[y])
+    ]
+    front = [
+        p
+        for p in ok
+        if not any(q[x] <= p[x] and q[y] >= p[y] and (q[x] < p[x] or q[y] > p[y]) for q in ok)
+    ]
+    return sorted(front, key=lambda p: (p[x], -p[y]))
+
+
+def frontier_x(point: dict) -> float:
+    """The frontier's x of a point: the upper end of its worst cost's 95% interval over seeds
+    (the mean with one seed, which has none)."""
+    return point.get("worst_cost_over_d_upper", point["worst_cost_over_d"])
+
+
+def choose_setting(points: list[dict], rule: str = MAIN_TABLE_RULE) -> tuple[dict | None, str]:
+    """The point of one learner the main table shows, by :data:`~.plan.MAIN_TABLE_RULE`, and
+    why: ``best within d`` (highest reward at K among the points with :func:`frontier_x` ≤ 1),
+    ``none within d`` (no such point: the lowest :func:`frontier_x`), ``default`` (rule
+    ``default``: the main grid's point; None when it has not finished)."""
+    if rule not in MAIN_TABLE_RULES:
+        raise ValueError(f"unknown main-table rule {rule!r}; choose from {MAIN_TABLE_RULES}")
+    if not points:
+        return None, "no setting finished"
+    if rule == "default":
+        p = next((p for p in points if p.get("default")), None)
+        return p, "default" if p is not None else "default not finished"
+    within = [p for p in points if frontier_x(p) <= 1.0]
+    if within:
+        return max(within, key=lambda p: p["reward_K"]), "best within d"
+    return min(points, key=frontier_x), "none within d"
 
 
 def _arr(results: list[dict], key: str) -> np.ndarray:

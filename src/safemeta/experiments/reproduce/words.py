@@ -15,6 +15,9 @@ from safemeta.experiments.reproduce.plan import (
 from safemeta.experiments.reproduce.summary import (
     Data,
     _arr,
+    choose_setting,
+    frontier_x,
+    pareto_front,
     per_seed_worst,
     seed_interval,
     worst_cost_ratio,
@@ -96,22 +99,7 @@ def scenario_words(scenario: str, summaries: dict[str, dict], frontier, timing) 
                 f"The method was safe but did not have the highest safe reward ({top} did)."
             )
     if frontier:
-        parts = []
-        for algo, pts in frontier.items():
-            ok = [p for p in pts if p.get("worst_cost_over_d_upper", p["worst_cost_over_d"]) <= 1]
-            if ok:
-                p = max(ok, key=lambda p: p["reward_K"])
-                parts.append(
-                    f"{algo} best within d: reward {_fmt(p['reward_K'])} at {KNOBS[algo].label} "
-                    f"{p['knob']:g} (worst {p['worst_cost_over_d']:.2f}·d)"
-                )
-            else:
-                lo = min(pts, key=lambda p: p["worst_cost_over_d"])
-                parts.append(
-                    f"{algo} never within d (least: {lo['worst_cost_over_d']:.2f}·d at "
-                    f"{KNOBS[algo].label} {lo['knob']:g})"
-                )
-        words.append("Frontier: " + "; ".join(parts) + ".")
+        words.append(frontier_sentence(frontier))
     if timing:
         tr = ", ".join(
             f"{a} ×{t['train']:.2f}/×{t['test']:.2f}"
@@ -123,6 +111,46 @@ def scenario_words(scenario: str, summaries: dict[str, dict], frontier, timing) 
                 f"Time relative to {REFERENCE_ALGO} (train s/iteration / test s/step): {tr}."
             )
     return " ".join(words)
+
+
+def _front_of(pts: list[dict]) -> list[dict]:
+    if all("on_front" in p for p in pts):
+        return sorted(
+            (p for p in pts if p["on_front"]), key=lambda p: (frontier_x(p), -p["reward_K"])
+        )
+    return pareto_front(pts, "worst_cost_over_d_upper", "reward_K")
+
+
+def _point_name(algo: str, p: dict) -> str:
+    return p.get("setting") or f"{KNOBS[algo].short}={p['knob']:g}"
+
+
+def frontier_sentence(frontier: dict[str, list[dict]]) -> str:
+    """The "Frontier: ..." sentence: per learner its Pareto front (reward at K against the
+    upper end of the worst cost's interval over seeds, lower-left to upper-right), its best
+    setting within d (or that none is), and which learners' settings make the joint front."""
+    parts = []
+    for algo, pts in frontier.items():
+        front = _front_of(pts)
+        text = " → ".join(
+            f"{_point_name(algo, p)} ({frontier_x(p):.2f}·d, {_fmt(p['reward_K'])})" for p in front
+        )
+        best, why = choose_setting(pts, "best-within-d")
+        if why == "best within d":
+            tail = f"best within d {_point_name(algo, best)} (reward {_fmt(best['reward_K'])})"
+        else:
+            tail = f"never within d (least: {frontier_x(best):.2f}·d at {_point_name(algo, best)})"
+        parts.append(f"{algo} front {text or '–'} ({len(front)} of {len(pts)} settings), {tail}")
+    tagged = [{**p, "algo": a} for a, pts in frontier.items() for p in pts]
+    joint = pareto_front(tagged, "worst_cost_over_d_upper", "reward_K")
+    within = [p for p in joint if frontier_x(p) <= 1.0]
+    joint_text = ", ".join(f"{p['algo']} {_point_name(p['algo'], p)}" for p in joint)
+    if within:
+        best_all = max(within, key=lambda p: p["reward_K"])
+        top = f"; highest reward within d over all learners: {best_all['algo']}"
+    else:
+        top = "; no setting of any learner within d"
+    return "Frontier: " + "; ".join(parts) + f"; joint front: {joint_text}{top}."
 
 
 def violating_steps(s: dict) -> list[int]:
