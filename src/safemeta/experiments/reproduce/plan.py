@@ -93,7 +93,10 @@ RECALIBRATION_FRACTION = 0.6
 #: changed; a cell of a scenario not listed here keeps its spec). Each entry is documented in
 #: :data:`THRESHOLD_SOURCES` and measured by ``benchmarks/issue23_thresholds.py``
 #: (``benchmarks/results/issue23_thresholds.json``).
-THRESHOLDS: dict[str, tuple[float, ...]] = {}
+THRESHOLDS: dict[str, tuple[float, ...]] = {
+    "swimmer-vel": (0.3,),  # 0.6 × 0.507 (built-in 5)
+    "humanoid-dir": (2.3,),  # 0.6 × 3.77 (built-in 20)
+}
 #: Where every scenario's d comes from (the report's "thresholds" table; docs/tutorials/
 #: reproduce-figures.md). Keys: the paper's scenarios; a stand-in uses its own family's d.
 THRESHOLD_SOURCES: dict[str, str] = {
@@ -109,11 +112,16 @@ THRESHOLD_SOURCES: dict[str, str] = {
     "Kamgarpour's code); binds (uniform random actions: J_c ≈ 17)",
     "hopper-vel": "the family's d = 5: the paper's (spec benchmarks.md); binds (maml κ = 0 at "
     "1.67·d in docs/results/reproduce, small budget)",
-    "swimmer-vel": "the family's d = 5 (the paper's, spec benchmarks.md) cannot bind: J_c ≤ "
-    "1.73 for every policy (0.01·Σa² ≤ 0.02 per step); not yet recalibrated",
-    "humanoid-dir": "the family's d = 20 (the paper's, spec benchmarks.md) barely binds (J_c ≤ "
-    "23.6 with every joint saturated for 200 steps; every algorithm measured below 0.27·d); "
-    "not recalibrated: the measurement is slow here (see docs/tutorials/reproduce-figures.md)",
+    "swimmer-vel": "recalibrated, d = 0.3: the paper's d = 5 (spec benchmarks.md, the family's "
+    "built-in) cannot bind with the family's energy cost 0.01·Σa² (J_c ≤ 1.73 for every "
+    "policy); d = ρ·J_c(unconstrained) = 0.6 × 0.507 (maml κ = 0 at the small budget, mean over "
+    "25 training-task draws of its last 5 meta-iterations; benchmarks/results/"
+    "issue23_thresholds.json)",
+    "humanoid-dir": "recalibrated, d = 2.3: the paper's d = 20 (spec benchmarks.md, the "
+    "family's built-in) is not reached (J_c ≤ 23.6 only with every joint saturated for 200 "
+    "steps; every algorithm below 0.27·d in docs/results/reproduce); d = ρ·J_c(unconstrained) "
+    "= 0.6 × 3.77 (maml κ = 0 at the small budget, as for swimmer-vel; benchmarks/results/"
+    "issue23_thresholds.json)",
 }
 #: The setting of each learner the main table (and the meta-test figure and the words) shows,
 #: one rule for every learner: ``best-within-d`` (the setting with the highest mean reward at

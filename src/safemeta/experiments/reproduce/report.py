@@ -260,8 +260,9 @@ def _fairness_items(meta) -> list[str]:
     return items
 
 
-def main_table_rule_words(rule: str = MAIN_TABLE_RULE) -> str:
-    """The main table's rule, in words (the same for every learner)."""
+def main_table_rule_words(rule: str | None = None) -> str:
+    """The main table's rule (default: :data:`~.plan.MAIN_TABLE_RULE`), in words."""
+    rule = MAIN_TABLE_RULE if rule is None else rule
     if rule == "default":
         return (
             "Main table rule: every learner at its default setting (the main grid's cell), the "
