@@ -38,10 +38,18 @@ import numpy as np
 
 
 def _commit() -> str:
+    """HEAD, marked when tracked files have uncommitted changes."""
     try:
-        return subprocess.run(
+        head = subprocess.run(
             ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
         ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+        return head + (" (with uncommitted changes)" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
 
@@ -121,7 +129,10 @@ def measure(family: str, budget_name: str, seed: int, out: Path) -> dict:
         "budget": budget_name,
         "seed": seed,
         "run_status": status,
-        "run_seconds": seconds,
+        "seconds_this_invocation": seconds,
+        # the run's own compute (also when this invocation reused a finished run)
+        "train_seconds": float(sum(m.get("iteration_seconds") or 0.0 for m in metrics)),
+        "meta_test_wall_seconds": float(meta.get("wall_seconds", float("nan"))),
         "built_in_threshold": built_in,
         "cost_names": list(fam.cost_names),
         "horizon": int(fam.horizon),

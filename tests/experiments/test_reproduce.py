@@ -214,7 +214,7 @@ def test_grid_resumes_after_interruption_reports_failures_and_skips_finished(
 
     # every π_k of every algorithm was measured on the same test tasks
     grid = [v for v in ok.values() if v["kind"] in ("grid", "frontier")]
-    assert len(grid) == 12
+    assert len(grid) == 16  # 4 main cells + 12 other settings (every knob of each learner)
     assert len({v["result"]["num_tasks"] for v in grid}) == 1
     for v in grid:
         assert len(v["result"]["steps"]) == BUDGETS["tiny"].steps + 1

@@ -27,12 +27,15 @@ ray = pytest.importorskip("ray")
 
 
 def strip(x):
-    """A record or result without its timings (and without where it ran)."""
+    """A record or result without its timings (and without where, when and under what load
+    it ran)."""
     if isinstance(x, dict):
         return {
             k: strip(v)
             for k, v in x.items()
-            if "seconds" not in k and k not in ("ray", "traceback")
+            if "seconds" not in k
+            and k not in ("ray", "traceback", "started_utc")
+            and not k.startswith("load_average")
         }
     if isinstance(x, list):
         return [strip(v) for v in x]
