@@ -370,6 +370,7 @@ def test_report_names_the_fronts_and_states_the_main_table_rule(tmp_path):
     words = sc["words"]
     assert "Frontier: safe-meta-dual front " in words
     assert "best within d margin=0 (reward 3" in words
+    assert "step: **safe-meta-dual** (at margin=0: 3" in words
     assert "maml front penalty=5" in words and "never within d (least: " in words
     assert "highest reward within d over all learners: meta-crpo" in words or (
         "highest reward within d over all learners: safe-meta-dual" in words

@@ -78,7 +78,8 @@ def scenario_words(scenario: str, summaries: dict[str, dict], frontier, timing) 
             )
         words.append(
             f"Highest reward at step K among the algorithms with no violating task-step at any "
-            f"step: **{best}** ({_fmt(s['reward_mean'][-1])}{gap}{_undecided_words(s)})."
+            f"step: **{best}** ({_setting_words(s)}{_fmt(s['reward_mean'][-1])}{gap}"
+            f"{_undecided_words(s)})."
         )
     else:
         words.append("Every algorithm violated a threshold at some step.")
@@ -151,6 +152,11 @@ def frontier_sentence(frontier: dict[str, list[dict]]) -> str:
     else:
         top = "; no setting of any learner within d"
     return "Frontier: " + "; ".join(parts) + f"; joint front: {joint_text}{top}."
+
+
+def _setting_words(s: dict) -> str:
+    """``at margin=0: `` where the main table names the learner's setting (issue 23)."""
+    return f"at {s['setting']}: " if s.get("setting") else ""
 
 
 def violating_steps(s: dict) -> list[int]:
