@@ -32,7 +32,8 @@ def table(path: str) -> str:
         f"**{path}** — {n} tasks, E = {d['explore_episodes']} episodes per step, "
         f"{d['eval_episodes']} evaluation episodes per π_k, d = {d['thresholds']}",
         "",
-        "| k | mean reward | max cost | max upper 95% | violating / safe / undecided | ran | certified below d (the policy that ran) |",
+        "| k | mean reward | max cost | max upper 95% | violating / safe / undecided | ran "
+        "| certified below d (the policy that ran) |",
         "|---|---|---|---|---|---|---|",
     ]
     for s in steps:
