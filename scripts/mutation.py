@@ -231,7 +231,14 @@ def _all_mutant_names(work: Path, file: str, mutmut: str, env: dict, log) -> lis
     return sorted(json.loads(meta.read_text()).get("exit_code_by_key", {}))
 
 
-def run_file(file: str, max_children: int, keep: bool, sample: int = 0, seed: int = 0) -> dict:
+def run_file(
+    file: str,
+    max_children: int,
+    keep: bool,
+    sample: int = 0,
+    seed: int = 0,
+    functions: tuple[str, ...] = (),
+) -> dict:
     tests = tests_for(file)
     work = WORK / _slug(file)
     if work.exists():
@@ -251,11 +258,15 @@ def run_file(file: str, max_children: int, keep: bool, sample: int = 0, seed: in
     names: list[str] = []
     every: list[str] = []
     with open(log, "w", encoding="utf-8") as fh:
-        if sample:
+        if sample or functions:
             import random
 
             every = _all_mutant_names(work, file, mutmut, env, fh)
-            names = sorted(random.Random(seed).sample(every, min(sample, len(every))))
+            if functions:  # mutmut names a mutant of f as ...x_<f>__mutmut_<i>
+                every = [n for n in every if any(f"x_{f}__mutmut_" in n for f in functions)]
+            names = every
+            if sample:
+                names = sorted(random.Random(seed).sample(every, min(sample, len(every))))
         proc = subprocess.run(
             [mutmut, "run", "--max-children", str(max_children), *names],
             cwd=work,
@@ -270,13 +281,14 @@ def run_file(file: str, max_children: int, keep: bool, sample: int = 0, seed: in
         and "failed to collect stats" in log.read_text(encoding="utf-8", errors="replace")
     ):
         res = {"error": "mutmut's clean run failed: a selected test fails on the unmutated code"}
-    if sample and "error" not in res:
+    if (sample or functions) and "error" not in res:
         # counts over the sampled mutants only, with a 95% interval for the whole file
         meta = json.loads((work / "mutants" / (file + ".meta")).read_text())["exit_code_by_key"]
         picked = {k: meta.get(k) for k in names}
         killed = sum(c in (1, 3, 36, 24, -24, 152, 255) for c in picked.values())
         res.update(
             {
+                "functions": list(functions),
                 "mutants_in_file": len(every),
                 "sampled": len(names),
                 "killed": killed,
@@ -316,6 +328,13 @@ def main(argv=None) -> int:
         "estimate with a 95%% interval",
     )
     ap.add_argument("--seed", type=int, default=0, help="seed of --sample")
+    ap.add_argument(
+        "--functions",
+        default="",
+        metavar="F,G,...",
+        help="mutate only these functions of the file (names as in the source, comma-separated; "
+        "e.g. the code a change added)",
+    )
     args = ap.parse_args(argv)
     files = [str(Path(f)) for f in args.files] or targets()
     for f in files:
@@ -336,7 +355,8 @@ def main(argv=None) -> int:
     results = dict(previous)
     for f in files:
         print(f"mutation: {f} ({', '.join(tests_for(f)) or 'no tests'}) ...", flush=True)
-        r = run_file(f, args.max_children, args.keep, args.sample, args.seed)
+        funcs = tuple(x for x in args.functions.split(",") if x)
+        r = run_file(f, args.max_children, args.keep, args.sample, args.seed, funcs)
         results[f] = r
         Path(args.json).write_text(json.dumps({"files": list(results.values())}, indent=1))
         if "error" in r:
