@@ -24,7 +24,7 @@ import collections
 import contextlib
 import time
 from collections.abc import Sequence
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -253,15 +253,8 @@ class Sampler:
         if K == 0:
             raise UserError("sample() needs at least one task")
         plist = self._policy_list(policies, K)
-        stacked = self._stacked_actor(plist)
-        groups = [] if stacked is not None else self._groups(plist, E)
-        if seed is None:
-            call_seed = int_seed(self.seed, "sample", self.calls)
-            self.calls += 1
-        else:
-            if not isinstance(seed, (int, np.integer)) or seed < 0:
-                raise UserError(f"seed must be a non-negative integer, got {seed!r}")
-            call_seed = int(seed)
+        stacked, groups = self._actors(plist, E)
+        call_seed = self._call_seed(seed)
         begin_call(plist, call_seed)
 
         fam = self.family
@@ -275,41 +268,23 @@ class Sampler:
         ids = [getattr(t, "task_id", "") or f"task{i}" for i, t in enumerate(tasks)]
 
         # Buffers: torch tensors with numpy views on the same memory (no per-step copies).
-        obs_buf, act_buf, logp_buf, rew_buf, cost_buf, mask_buf = _buffers(
-            T, N, N, obs_dim, act_dim, p
-        )
-        obs_np, act_np, rew_np, cost_np, mask_np = (
-            b.numpy() for b in (obs_buf, act_buf, rew_buf, cost_buf, mask_buf)
-        )
+        buffers = _buffers(T, N, N, obs_dim, act_dim, p)
+        obs_buf, act_buf, logp_buf, rew_buf, cost_buf, mask_buf = buffers
         noise = _action_noise(T, N, E, act_dim, call_seed, range(K), deterministic)
 
-        policy_s = env_s = 0.0
-        check = _SignalCheck(ids, E, self.cost_names)
-        t0 = time.perf_counter()
-        obs = np.asarray(env.reset(seed=int_seed(call_seed, "reset")))
-        env_s += time.perf_counter() - t0
-        alive = _first_alive(obs, N, obs_dim, check)
-        obs_np[0] = obs
+        def step(actions: np.ndarray):
+            # a copy: an environment that clips in place must not change the stored actions
+            obs, rew, cost, term, trunc, _ = env.step(actions.copy())
+            return np.asarray(obs), np.asarray(rew), np.asarray(cost), term, trunc
 
-        with torch.no_grad():
-            for t in range(T):
-                mask_np[t] = alive
-                t0 = time.perf_counter()
-                forward(stacked, groups, obs_buf[t], noise[t], act_buf[t], logp_buf[t], K, E)
-                t1 = time.perf_counter()
-                # a copy: an environment that clips in place must not change the stored actions
-                obs, rew, cost, term, trunc, _ = env.step(act_np[t].copy())
-                t2 = time.perf_counter()
-                policy_s += t1 - t0
-                env_s += t2 - t1
-                obs, rew, cost = np.asarray(obs), np.asarray(rew), np.asarray(cost)
-                alive = _record_step(
-                    t, obs, rew, cost, term, trunc, alive, rew_np, cost_np, N, obs_dim, p, check
-                )
-                if t + 1 == T or not alive.any():
-                    break
-                check(obs, alive, t + 1, "observation")
-                np.copyto(obs_np[t + 1], obs, where=alive[:, None])
+        loop = run_episodes(
+            lambda: np.asarray(env.reset(seed=int_seed(call_seed, "reset"))),
+            step,
+            lambda t: forward(stacked, groups, obs_buf[t], noise[t], act_buf[t], logp_buf[t], K, E),
+            buffers,
+            slice(0, N),
+            _SignalCheck(ids, E, self.cost_names),
+        )
 
         batches = []
         for i, task in enumerate(tasks):
@@ -330,17 +305,28 @@ class Sampler:
                 )
             )
         total = time.perf_counter() - t_start
-        agent_steps = float(mask_np.sum())
+        agent_steps = float(mask_buf.numpy().sum())
         self.last_timings = {
             "sampling_seconds": total,
-            "policy_seconds": policy_s,
-            "env_seconds": env_s,
+            "policy_seconds": loop.policy_seconds,
+            "env_seconds": loop.env_seconds,
             "agent_steps": agent_steps,
             "agent_steps_per_second": agent_steps / total if total > 0 else float("inf"),
         }
         return batches
 
     # --- helpers --------------------------------------------------------------------------
+    def _call_seed(self, seed: int | None) -> int:
+        """The seed of a call: ``seed``, validated, or else one derived from (sampler seed, call
+        counter), after which the counter advances (even if the call then fails)."""
+        if seed is None:
+            call_seed = int_seed(self.seed, "sample", self.calls)
+            self.calls += 1
+            return call_seed
+        if not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise UserError(f"seed must be a non-negative integer, got {seed!r}")
+        return int(seed)
+
     def _policy_list(self, policies, K: int) -> list[Actor]:
         """The policy of each task, validated."""
         if callable(getattr(policies, "act", None)):
@@ -370,6 +356,13 @@ class Sampler:
                         f"policy {attr}={have} does not match the task family's {attr}={want}"
                     )
         return plist
+
+    @staticmethod
+    def _actors(plist: list[Actor], E: int) -> tuple[Any, list]:
+        """What :func:`forward` takes for the policies ``plist`` of a call: the stacked actor and
+        no groups, or ``None`` and the policy groups."""
+        stacked = Sampler._stacked_actor(plist)
+        return stacked, [] if stacked is not None else Sampler._groups(plist, E)
 
     @staticmethod
     def _stacked_actor(plist: list[Actor]):
@@ -457,6 +450,67 @@ def forward(stacked, groups, obs_t, noise_t, act_t, logp_t, K: int, E: int) -> N
             out_a, out_lp = policy.act(obs_t.index_select(0, rows), noise_t.index_select(0, rows))
             act_t.index_copy_(0, rows, out_a)
             logp_t.index_copy_(0, rows, out_lp)
+
+
+class LoopResult(NamedTuple):
+    """What :func:`run_episodes` returns besides the filled buffers."""
+
+    last_step: int
+    """The last step index at which a copy stepped here was alive (``T - 1`` at the most)."""
+    policy_seconds: float
+    env_seconds: float
+
+
+def run_episodes(reset, step, act, buffers: tuple, rows: slice, check) -> LoopResult:
+    """The time-step loop of every back-end: the local sampler runs it on all ``N = K·E``
+    copies of a call, a process or Ray worker on the rows ``[r0, r1)`` of its tasks.
+
+    Args:
+        reset: ``() -> obs``, the observations ``(n, obs_dim)`` of the copies stepped here.
+        step: ``actions -> (obs, rewards, costs, terminated, truncated)`` for those copies;
+            ``actions`` ``(n, act_dim)`` is a view of the action buffer (copy it before an
+            environment may change it).
+        act: ``t -> None``, step t's policy forward on all N rows (see :func:`forward`): it
+            writes ``buffers[1][t]`` and ``buffers[2][t]`` from ``buffers[0][t]``.
+        buffers: from :func:`_buffers` (N rows of observations, actions and log-probabilities,
+            n rows of rewards, costs and mask), filled in place.
+        rows: the copies stepped here among the N rows (``slice(0, N)`` locally).
+        check: a :class:`_SignalCheck` of the copies stepped here.
+
+    The loop stops after the last step, or once every copy stepped here has finished; the
+    observations of finished copies stay zero and their actions are still computed (masked out).
+    """
+    obs_buf, act_buf, _, rew_buf, cost_buf, mask_buf = buffers
+    T, _, obs_dim = obs_buf.shape
+    n, p = cost_buf.shape[1], cost_buf.shape[2]
+    obs_np, act_np = obs_buf.numpy(), act_buf.numpy()
+    rew_np, cost_np, mask_np = rew_buf.numpy(), cost_buf.numpy(), mask_buf.numpy()
+    policy_s = env_s = 0.0
+    t0 = time.perf_counter()
+    obs = reset()
+    env_s += time.perf_counter() - t0
+    alive = _first_alive(obs, n, obs_dim, check)
+    obs_np[0, rows] = obs
+    last_step = T - 1
+    with torch.no_grad():
+        for t in range(T):
+            mask_np[t] = alive
+            t0 = time.perf_counter()
+            act(t)
+            t1 = time.perf_counter()
+            obs, rew, cost, term, trunc = step(act_np[t, rows])
+            t2 = time.perf_counter()
+            policy_s += t1 - t0
+            env_s += t2 - t1
+            alive = _record_step(
+                t, obs, rew, cost, term, trunc, alive, rew_np, cost_np, n, obs_dim, p, check
+            )
+            if t + 1 == T or not alive.any():
+                last_step = t
+                break
+            check(obs, alive, t + 1, "observation")
+            np.copyto(obs_np[t + 1, rows], obs, where=alive[:, None])
+    return LoopResult(last_step, policy_s, env_s)
 
 
 def begin_call(plist: Sequence[Actor], call_seed: int) -> None:

@@ -63,13 +63,12 @@ from safemeta.rollouts.sampler import (
     Sampler,
     _action_noise,
     _buffers,
-    _first_alive,
     _num_threads,
-    _record_step,
     _SignalCheck,
     actor_draws,
     begin_call,
     forward,
+    run_episodes,
 )
 from safemeta.seeding import int_seed
 
@@ -173,8 +172,7 @@ class RolloutWorker:
         N, r0, r1 = K * E, a * E, b * E
         n = r1 - r0
         plist = [unique[j] for j in req["policy_index"]]
-        stacked = Sampler._stacked_actor(plist)
-        groups = [] if stacked is not None else Sampler._groups(plist, E)
+        stacked, groups = Sampler._actors(plist, E)
 
         keys, envs = [], []
         for pos, task in zip(range(a, b), tasks):
@@ -184,65 +182,45 @@ class RolloutWorker:
         self._evict(set(keys))
 
         # Full-size buffers, as in the local sampler (see the module docstring).
-        obs_buf, act_buf, logp_buf, rew_buf, cost_buf, mask_buf = _buffers(
-            T, N, n, obs_dim, act_dim, p
-        )
-        obs_np, act_np = obs_buf.numpy(), act_buf.numpy()
-        rew_np, cost_np, mask_np = rew_buf.numpy(), cost_buf.numpy(), mask_buf.numpy()
+        buffers = _buffers(T, N, n, obs_dim, act_dim, p)
+        obs_buf, act_buf, logp_buf, rew_buf, cost_buf, mask_buf = buffers
         noise = _action_noise(T, N, E, act_dim, call_seed, range(a, b), deterministic)
-
-        check = _PartCheck(ids, E, self.cost_names, offset=a)
-        policy_s = env_s = 0.0
         reset_seed = int_seed(call_seed, "reset")
-        t0 = time.perf_counter()
-        obs = np.concatenate(
-            [
-                np.asarray(env.reset(seed=int_seed(reset_seed, "concat", pos)))
-                for pos, env in zip(range(a, b), envs)
-            ]
-        )
-        env_s += time.perf_counter() - t0
-        alive = _first_alive(obs, n, obs_dim, check)
-        obs_np[0, r0:r1] = obs
-        last_step = T - 1
 
-        with torch.no_grad():
-            for t in range(T):
-                mask_np[t] = alive
-                t0 = time.perf_counter()
-                forward(stacked, groups, obs_buf[t], noise[t], act_buf[t], logp_buf[t], K, E)
-                t1 = time.perf_counter()
-                policy_s += t1 - t0
-                outs = [
-                    env.step(act_np[t, r0 + k * E : r0 + (k + 1) * E].copy())
-                    for k, env in enumerate(envs)
+        def reset() -> np.ndarray:
+            return np.concatenate(
+                [
+                    np.asarray(env.reset(seed=int_seed(reset_seed, "concat", pos)))
+                    for pos, env in zip(range(a, b), envs)
                 ]
-                env_s += time.perf_counter() - t1
-                obs, rew, cost, term, trunc = (
-                    np.concatenate([np.asarray(o[j]) for o in outs]) for j in range(5)
-                )
-                alive = _record_step(
-                    t, obs, rew, cost, term, trunc, alive, rew_np, cost_np, n, obs_dim, p, check
-                )
-                if t + 1 == T or not alive.any():
-                    last_step = t
-                    break
-                check(obs, alive, t + 1, "observation")
-                np.copyto(obs_np[t + 1, r0:r1], obs, where=alive[:, None])
+            )
 
+        def step(actions: np.ndarray):
+            outs = [env.step(actions[k * E : (k + 1) * E].copy()) for k, env in enumerate(envs)]
+            return tuple(np.concatenate([np.asarray(o[j]) for o in outs]) for j in range(5))
+
+        loop = run_episodes(
+            reset,
+            step,
+            lambda t: forward(stacked, groups, obs_buf[t], noise[t], act_buf[t], logp_buf[t], K, E),
+            buffers,
+            slice(r0, r1),
+            _PartCheck(ids, E, self.cost_names, offset=a),
+        )
+        last_step = loop.last_step
         L = last_step + 1  # steps after L are zeros (the driver fills finished copies' actions)
         return {
             "a": a,
             "b": b,
-            "obs": obs_np[:L, r0:r1].copy(),
-            "actions": act_np[:L, r0:r1].copy(),
+            "obs": obs_buf.numpy()[:L, r0:r1].copy(),
+            "actions": act_buf.numpy()[:L, r0:r1].copy(),
             "log_probs": logp_buf.numpy()[:L, r0:r1].copy(),
-            "rewards": rew_np[:L].copy(),
-            "costs": cost_np[:L].copy(),
-            "mask": mask_np[:L].copy(),
+            "rewards": rew_buf.numpy()[:L].copy(),
+            "costs": cost_buf.numpy()[:L].copy(),
+            "mask": mask_buf.numpy()[:L].copy(),
             "last_step": last_step,
-            "policy_seconds": policy_s,
-            "env_seconds": env_s,
+            "policy_seconds": loop.policy_seconds,
+            "env_seconds": loop.env_seconds,
             "worker_seconds": time.perf_counter() - t_start,
             "pid": self.pid,
         }
@@ -360,13 +338,7 @@ class DistributedSampler(Sampler):
         if K == 0:
             raise UserError("sample() needs at least one task")
         plist = self._policy_list(policies, K)
-        if seed is None:
-            call_seed = int_seed(self.seed, "sample", self.calls)
-            self.calls += 1  # as the local sampler: the counter advances even if the call fails
-        else:
-            if not isinstance(seed, (int, np.integer)) or seed < 0:
-                raise UserError(f"seed must be a non-negative integer, got {seed!r}")
-            call_seed = int(seed)
+        call_seed = self._call_seed(seed)
         begin_call(plist, call_seed)  # before pickling: the workers' copies carry the call's draws
         unique, index = _dedupe(plist)
         payload = dumps(unique)
@@ -440,18 +412,11 @@ class DistributedSampler(Sampler):
         T, N = self.horizon, K * E
         obs_dim, act_dim = int(self.family.obs_dim), int(self.family.act_dim)
         first = min(r["last_step"] for r in late) + 1
+        blocks = [i for r in late for i in range(r["a"], r["b"])]
         with _num_threads(1), torch.no_grad():
-            stacked = Sampler._stacked_actor(plist)
-            groups = [] if stacked is not None else Sampler._groups(plist, E)
-            obs_buf = torch.zeros(T, N, obs_dim, dtype=torch.float32)
-            act_buf = torch.zeros(T, N, act_dim, dtype=torch.float32)
-            logp_buf = torch.zeros(T, N, dtype=torch.float32)
-            noise = torch.zeros(T, N, act_dim, dtype=torch.float32)
-            if not deterministic:
-                for r in late:
-                    for i in range(r["a"], r["b"]):
-                        gen = torch.Generator().manual_seed(int_seed(call_seed, "noise", i))
-                        noise[:, i * E : (i + 1) * E] = torch.randn(T, E, act_dim, generator=gen)
+            stacked, groups = Sampler._actors(plist, E)
+            obs_buf, act_buf, logp_buf, *_ = _buffers(T, N, 0, obs_dim, act_dim, 0)
+            noise = _action_noise(T, N, E, act_dim, call_seed, blocks, deterministic)
             for t in range(first, last + 1):
                 forward(stacked, groups, obs_buf[t], noise[t], act_buf[t], logp_buf[t], K, E)
         return act_buf, logp_buf
