@@ -64,18 +64,26 @@ def t_quantile(p: float, df: int) -> float:
     return float(stdtrit(int(df), float(p)))
 
 
+def _two_or_more(values, alpha: float, bound: str) -> tuple[np.ndarray, int, np.ndarray | None]:
+    """``values`` as float64 ``x``, their number n ≥ 2 (else ``ValueError`` naming ``bound``),
+    and the bound's value when nothing is certified (``alpha <= 0``: +∞ per column), else
+    ``None``."""
+    x = np.asarray(values, dtype=np.float64)
+    n = x.shape[0]
+    if n < 2:
+        raise ValueError(f"{bound} needs at least 2 values")
+    return x, n, np.full(x.shape[1:], np.inf) if alpha <= 0.0 else None
+
+
 def student_t_upper(values: np.ndarray, alpha: float) -> np.ndarray:
     """One-sided (1 − α) upper bound on the mean of iid ``values`` (n, ...) along axis 0.
 
     mean + t_{1−α, n−1} · s / √n with s the sample standard deviation (ddof 1). Needs n ≥ 2;
     ``alpha == 0`` gives +∞ (nothing certified).
     """
-    x = np.asarray(values, dtype=np.float64)
-    n = x.shape[0]
-    if n < 2:
-        raise ValueError("a Student-t bound needs at least 2 values")
-    if alpha <= 0.0:
-        return np.full(x.shape[1:], np.inf)
+    x, n, nothing = _two_or_more(values, alpha, "a Student-t bound")
+    if nothing is not None:
+        return nothing
     q = t_quantile(1.0 - alpha, n - 1)
     return x.mean(axis=0) + q * x.std(axis=0, ddof=1) / math.sqrt(n)
 
@@ -88,12 +96,9 @@ def bernstein_upper(values: np.ndarray, alpha: float, value_range: float) -> np.
 
     ``value_range`` R is one width or one per column of ``values``.
     """
-    x = np.asarray(values, dtype=np.float64)
-    n = x.shape[0]
-    if n < 2:
-        raise ValueError("an empirical Bernstein bound needs at least 2 values")
-    if alpha <= 0.0:
-        return np.full(x.shape[1:], np.inf)
+    x, n, nothing = _two_or_more(values, alpha, "an empirical Bernstein bound")
+    if nothing is not None:
+        return nothing
     log_term = math.log(2.0 / alpha)
     var = x.var(axis=0, ddof=1)
     return (

@@ -59,6 +59,7 @@ from safemeta.adaptation.base import (
     without_batched_key,
 )
 from safemeta.adaptation.batched import FisherSolve, run_serial
+from safemeta.adaptation.dual_math import minimize_on_box
 from safemeta.adaptation.line_search import (  # noqa: F401 (LineSearch: re-exported, as before)
     LineSearch,
     TrustRegionOptions,
@@ -251,16 +252,7 @@ def _dual_many(q, r, S, c, delta) -> np.ndarray:
         sq = math.sqrt(Q)
         return root * sq - nu @ c, root * (Snu - r) / sq - c
 
-    p = len(c)
-    res = minimize(
-        neg,
-        np.zeros(p),
-        jac=True,
-        method="L-BFGS-B",
-        bounds=[(0.0, None)] * p,
-        options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 500},
-    )
-    nu = np.maximum(res.x, 0.0)
+    nu = np.maximum(minimize_on_box(neg, np.zeros(len(c)), None, 500).x, 0.0)
     return _polish(nu, q, r, S, c, delta)
 
 

@@ -378,14 +378,7 @@ def solve_dual(
         u = x * 1.0
         return problem.value(u) * scale, problem.gradient(u) * scale
 
-    res = minimize(
-        fun,
-        np.ones(p),
-        jac=True,
-        method="L-BFGS-B",
-        bounds=[(0.0, u_max)] * p,
-        options={"maxiter": max_iter, "ftol": 1e-15, "gtol": 1e-12},
-    )
+    res = minimize_on_box(fun, np.ones(p), u_max, max_iter)
     u = np.clip(res.x, 0.0, u_max)
     over = problem.surrogate_costs(u) > problem.limits
     if np.any(over):
@@ -447,15 +440,22 @@ def fixed_coef_natural_multipliers(
         grad = (su - r) / big_l - num * lam_c / (2.0 * big_l * big_l) - c
         return val, grad
 
-    x0 = np.zeros_like(c)
-    res = minimize(
-        dual,
-        x0,
-        jac=True,
-        method="L-BFGS-B",
-        bounds=[(0.0, bound)] * len(c),
-        options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 2000},
-    )
+    res = minimize_on_box(dual, np.zeros_like(c), bound, 2000)
     u = np.clip(np.asarray(res.x, dtype=np.float64), 0.0, bound)
     feasible = bool(np.all(u < 0.5 * bound))
     return u, feasible
+
+
+def minimize_on_box(fun, x0, upper: float | None, max_iter: int):
+    """Minimise ``fun`` (returning value and gradient) over the box [0, upper]^p (``upper=None``:
+    the non-negative orthant) by L-BFGS-B with the tight tolerances the duals here need (ftol
+    1e-15, gtol 1e-12) and at most ``max_iter`` iterations; scipy's result (the caller clips
+    ``.x``)."""
+    return minimize(
+        fun,
+        x0,
+        jac=True,
+        method="L-BFGS-B",
+        bounds=[(0.0, upper)] * len(x0),
+        options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": max_iter},
+    )

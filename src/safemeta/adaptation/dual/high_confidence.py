@@ -162,7 +162,7 @@ def _too_few_episodes(policy, data, constraints, k: int, alpha: float):
         predicted_objective=0.0,
         cost_returns=jc,
         limits=constraints.limits,
-        seconds={"dual_seconds": 0.0, "projection_seconds": 0.0, "certification_seconds": 0.0},
+        seconds=DualStepInfo.step_seconds(),
         state=DualState(k),
         certificate={"step": k, "alpha": alpha, "reason": TOO_FEW_EPISODES},
     )
@@ -532,11 +532,7 @@ def high_confidence_gen(
         predicted_objective=float(objective),
         cost_returns=jc_all,
         limits=limits,
-        seconds={
-            "dual_seconds": t1 - t0,
-            "projection_seconds": 0.0,
-            "certification_seconds": t2 - t1,
-        },
+        seconds=DualStepInfo.step_seconds(t1 - t0, t2 - t1),
         state=DualState(k, own_source, previous_data=own_data),
         certificate={
             "step": k,

@@ -183,11 +183,7 @@ class PlugInCertificate(Certificate):
             predicted_objective=cert.predicted_objective,
             cost_returns=jc,
             limits=limits,
-            seconds={
-                "dual_seconds": t1 - t0,
-                "projection_seconds": 0.0,
-                "certification_seconds": t2 - t1,
-            },
+            seconds=DualStepInfo.step_seconds(t1 - t0, t2 - t1),
             state=DualState(steps + 1),
         )
         return cert.policy, info

@@ -105,6 +105,16 @@ class DualStepInfo:
     state: DualState | None = None
     certificate: dict = dataclasses.field(default_factory=dict)
 
+    @staticmethod
+    def step_seconds(dual: float = 0.0, certification: float = 0.0) -> dict:
+        """The ``seconds`` of a step: its dual and certification parts (the projection, part of
+        the candidate's dual, is 0)."""
+        return {
+            "dual_seconds": dual,
+            "projection_seconds": 0.0,
+            "certification_seconds": certification,
+        }
+
     def as_dict(self) -> dict:
         out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         for k, v in out.items():
