@@ -166,6 +166,23 @@ def test_ray_backend_without_ray_names_the_extra(monkeypatch):
     [
         ("point-circle", {"horizon": 30}, 2),  # native batch env vs per-task envs
         ("car-circle-hazard", {"horizon": 30}, 3),  # two costs; uneven parts
+        # known bug (found at stop 28): the exact families' native batch envs (TabularVecEnv,
+        # BanditVecEnv) draw from one generator across all tasks instead of the per-task
+        # seeding the workers use, so the process back-end's batches differ from the local
+        # ones; fixing it changes these families' local batches (and every published number
+        # measured on them), so it waits for its own decision. Strict: it fails once fixed.
+        pytest.param(
+            "tabular-cmdp",
+            {},
+            2,
+            marks=pytest.mark.xfail(strict=True, reason="native batch env not per-task seeded"),
+        ),
+        pytest.param(
+            "context-bandit",
+            {},
+            2,
+            marks=pytest.mark.xfail(strict=True, reason="native batch env not per-task seeded"),
+        ),
         pytest.param(
             "humanoid-dir",
             {"horizon": 40},
