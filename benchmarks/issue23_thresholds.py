@@ -29,7 +29,6 @@ import argparse
 import json
 import math
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -38,20 +37,10 @@ import numpy as np
 
 
 def _commit() -> str:
-    """HEAD, marked when tracked files have uncommitted changes."""
-    try:
-        head = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout.strip()
-        return head + (" (with uncommitted changes)" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
+    """HEAD, marked when tracked files have uncommitted changes (the reproduce runner's)."""
+    from safemeta.experiments.reproduce.runner import _commit as commit
+
+    return commit()
 
 
 def round_significant(x: float, digits: int = 2) -> float:
