@@ -364,8 +364,9 @@ def main(argv=None) -> int:
         else:
             if "sampled" in r:
                 lo, hi = r["interval95"]
+                only = f" (only {', '.join(r['functions'])})" if r.get("functions") else ""
                 print(
-                    f"  a sample of {r['sampled']} of {r['mutants_in_file']} mutants: "
+                    f"  {r['sampled']} of {r['mutants_in_file']} mutants{only}: "
                     f"95% interval {100 * lo:.0f}-{100 * hi:.0f}%",
                     flush=True,
                 )
@@ -388,6 +389,8 @@ def main(argv=None) -> int:
             goal = "met" if score >= TARGET_SCORE else f"NOT met (< {TARGET_SCORE:.0%})"
             worst |= score < TARGET_SCORE
         note = f"  (a sample of {r['mutants_in_file']})" if "sampled" in r else ""
+        if r.get("functions"):
+            note = f"  (only {', '.join(r['functions'])})"
         print(f"{f:<44} {r['killed']:>6}/{r['total']:<6} {100 * score:>6.1f}%  {goal}{note}")
     print(f"\nwrote {args.json}")
     return 0
