@@ -111,3 +111,90 @@ def test_unknown_forms_are_refused():
     with pytest.raises(ValueError, match="form must be one of"):
         _test(lr, c, m, 0.5, "both")
     assert DualConfig().high_confidence.importance_form in cert.IMPORTANCE_FORMS
+
+
+OUTCOMES: set = set()  # (passed, per-constraint) seen over the random instances
+
+
+def _reference_either(lr, c, m, gamma, bounds, rho_max, cost_bound, limits, alpha, rng_, lrb):
+    """The either form recomputed from its documented pieces (an independent reading)."""
+    x, xr = cert.importance_cost_terms(lr, c, m, gamma, bounds, rho_max)
+    d, dr = cert.importance_change_terms(lr, c, m, gamma, bounds, rho_max, lrb)
+    own = cert.mean_upper(x, alpha / 2, "betting", xr)
+    change = cert.mean_upper(d, alpha / 2, "betting", dr)
+    per = (own <= limits) | (change <= 0.0) | (rng_[:, 1] <= limits)
+    cand = np.clip(np.minimum(own, cost_bound + change), rng_[:, 0], rng_[:, 1])
+    return bool(per.all()), per, change, cand, np.maximum(limits - cost_bound, 0.0)
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_either_equals_its_definition_on_random_instances_with_two_costs(seed):
+    """Exact fields of the either form (two constraints, several steps, episodes ending early,
+    with and without ratio bounds) against the definition: pass iff for *every* constraint the
+    own-cost bound is ≤ ℓ_i or the change bound ≤ 0 (or the range's top ≤ ℓ_i), each bound at
+    α/2; candidate bound min(UCB X, UCB J + UCB D) clipped to the range; allowed
+    max(0, ℓ − UCB J)."""
+    rng = np.random.default_rng(seed)
+    T, n, p, gamma, rho_max = 4, 60, 2, 0.9, 2.0
+    m = np.ones((T, n))
+    ends = rng.integers(1, T + 1, n)
+    m[np.arange(T)[:, None] >= ends[None, :]] = 0.0
+    step = rng.uniform(0.05, 0.6)
+    lr = rng.uniform(-step, step, (T, n)) * m
+    bounds = np.array([[0.0, 1.0], [0.0, 2.0]])
+    c = rng.uniform(0.0, 1.0, (T, n, p)) * bounds[None, None, :, 1] * (rng.random((T, n, p)) < 0.4)
+    h = float(np.sum(gamma ** np.arange(T)))
+    rng_ = np.stack([np.zeros(p), h * bounds[:, 1]], axis=1)
+    y = np.einsum("t,tnp->np", gamma ** np.arange(T), c * m[:, :, None])
+    cost_bound = cert.mean_upper(y, 0.01, "betting", rng_)
+    lrb = (-step - 1e-9, step + 1e-9) if seed % 2 else None
+    # limits around the measured costs so that both branches and both outcomes occur
+    limits = y.mean(axis=0) * rng.uniform(0.8, 1.6, p)
+    alpha = 0.1
+    got = cert.importance_test(
+        lr, c, m, gamma, bounds, rho_max, cost_bound=cost_bound, limits=limits, alpha=alpha,
+        bound="betting", value_range=rng_, log_ratio_bounds=lrb, form="either",
+    )  # fmt: skip
+    passed, per, change, cand, allowed = _reference_either(
+        lr, c, m, gamma, bounds, rho_max, cost_bound, limits, alpha, rng_, lrb
+    )
+    assert got.passed == passed
+    OUTCOMES.add((passed, tuple(per)))
+    np.testing.assert_array_equal(got.change_bound, change)
+    np.testing.assert_array_equal(got.cost_bound, cand)
+    np.testing.assert_allclose(got.allowed, allowed, rtol=0, atol=0)
+
+
+def test_the_random_instances_saw_both_outcomes():
+    """The instances above are not all passes or all failures (else they test little); runs
+    after them in file order."""
+    if not OUTCOMES:
+        pytest.skip("run with the random-instance test")
+    assert {o[0] for o in OUTCOMES} == {True, False}
+    assert any(not all(o[1]) and any(o[1]) for o in OUTCOMES)  # one constraint passing alone
+
+
+def test_either_needs_every_constraint_and_each_may_pass_by_its_own_branch():
+    """Constraint 1 passes only by its own cost (a raised, small cost), constraint 2 only by its
+    change (a cost that falls): the test passes; tighten either limit below what its branch
+    certifies and it fails."""
+    n = 800
+    a = np.tile([0, 1], n // 2)
+    # π_k: P(a=1) = 0.5; π_θ: P(a=1) = 0.3. Cost 1 is paid on a = 0 (small), cost 2 on a = 1.
+    lr = np.where(a == 1, np.log(0.3 / 0.5), np.log(0.7 / 0.5))[None, :]
+    c = np.stack([0.1 * (a == 0), 1.0 * (a == 1)], axis=1).astype(float)[None, :, :]
+    m = np.ones((1, n))
+    rng_ = np.array([[0.0, 1.0], [0.0, 1.0]])
+
+    def run(limits):
+        return cert.importance_test(
+            lr, c, m, 1.0, [[0.0, 1.0], [0.0, 1.0]], 2.0, cost_bound=np.array([0.06, 0.55]),
+            limits=np.asarray(limits, float), alpha=0.1, bound="betting", value_range=rng_,
+            form="either",
+        )  # fmt: skip
+
+    ok = run([0.5, 0.2])  # cost 1: J ≈ 0.07 ≪ 0.5 by X; cost 2: J falls 0.5 → 0.3, by D
+    assert ok.passed
+    assert ok.cost_bound[0] < 0.5 and ok.change_bound[1] < 0.0
+    assert not run([0.01, 0.2]).passed  # constraint 1 no longer certified by either branch
+    assert run([0.5, 0.9]).passed
