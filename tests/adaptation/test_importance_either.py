@@ -198,3 +198,36 @@ def test_either_needs_every_constraint_and_each_may_pass_by_its_own_branch():
     assert ok.cost_bound[0] < 0.5 and ok.change_bound[1] < 0.0
     assert not run([0.01, 0.2]).passed  # constraint 1 no longer certified by either branch
     assert run([0.5, 0.9]).passed
+
+
+def test_the_default_form_is_change_and_the_change_form_uses_the_episode_range():
+    """``form`` defaults to ``change`` (the earlier test); that form hands the episode range to
+    the safety test, so a limit at the range's top passes whatever the change bound."""
+    rng = np.random.default_rng(5)
+    lr, c, m = _one_step(200, rng, 0.5, 0.8, (0.1, 0.9))  # a large cost-raising step
+    kw = dict(
+        cost_bound=np.array([0.9]), limits=np.array([1.0]), alpha=0.1, bound="betting",
+        value_range=np.array([[0.0, 1.0]]),
+    )  # fmt: skip
+    default = cert.importance_test(lr, c, m, 1.0, (0.0, 1.0), 2.0, **kw)
+    change = cert.importance_test(lr, c, m, 1.0, (0.0, 1.0), 2.0, form="change", **kw)
+    assert default.passed == change.passed
+    np.testing.assert_array_equal(default.cost_bound, change.cost_bound)
+    assert change.passed  # ℓ = top of the range: J_c cannot exceed it
+    no_range = cert.importance_test(
+        lr, c, m, 1.0, (0.0, 1.0), 2.0, form="change", **{**kw, "value_range": None}
+    )
+    assert not no_range.passed  # without the range the change bound alone decides
+
+
+def test_the_either_bound_is_clipped_to_the_range():
+    """A certified fall in cost from a known-low J_c(π_k): UCB J + UCB D is below the range's
+    low end, and the candidate's bound is clipped to it (never a negative bound on a
+    non-negative cost)."""
+    n = 400
+    a = np.tile([0, 0, 1, 1], n // 4)
+    cost = (a == 1).astype(float)[None, :, None]
+    lr = np.where(a == 1, np.log(0.2 / 0.5), np.log(0.8 / 0.5))[None, :]
+    res = _test(lr, cost, np.ones((1, n)), 0.1, "either", cost_bound=0.0)
+    assert res.change_bound[0] < 0.0
+    assert res.cost_bound[0] == 0.0
