@@ -511,3 +511,6 @@ __all__ = [
 ]
 
 cpo_step = register_step_rule("cpo", cpo_step_gen, CPOConfig)
+"""Rule ``cpo``, one task: ``cpo_step(policy, data, constraints, config=None, state=None)
+-> (new_policy, info)``, the step generator :func:`cpo_step_gen` run to its end (its Fisher solves
+solved task after task; ``adapt_tasks`` runs many tasks in lockstep)."""

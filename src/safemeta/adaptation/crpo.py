@@ -194,3 +194,6 @@ def crpo_step_gen(
 
 
 crpo_step = register_step_rule("crpo", crpo_step_gen, CRPOConfig)
+"""Rule ``crpo``, one task: ``crpo_step(policy, data, constraints, config=None, state=None)
+-> (new_policy, info)``, the step generator :func:`crpo_step_gen` run to its end (its Fisher solves
+solved task after task; ``adapt_tasks`` runs many tasks in lockstep)."""

@@ -53,3 +53,6 @@ def dual_step_gen(
 
 
 dual_step = register_step_rule("dual", dual_step_gen, DualConfig)
+"""Rule ``dual``, one task: ``dual_step(policy, data, constraints, config=None, state=None)
+-> (new_policy, info)``, the step generator :func:`dual_step_gen` run to its end (its Fisher solves
+solved task after task; ``adapt_tasks`` runs many tasks in lockstep)."""
