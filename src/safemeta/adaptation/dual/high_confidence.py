@@ -437,17 +437,18 @@ def high_confidence_gen(
     # where needed: the importance test reads the ratios alone, and a rejected step then needs
     # no forward pass of π_k at the held-out states)
     tested: dict[float, tuple[np.ndarray, tuple]] = {}
-    old_test_dist: list = []
-
-    def old_test():  # π_k at the held-out states, computed once when first needed
-        if not old_test_dist:
-            with torch.no_grad():
-                old_test_dist.append(policy(test.obs))
-        return old_test_dist[0]
+    tested_kl: dict[float, np.ndarray] = {}  # β -> held-out KL, once per β
+    old_test = None  # π_k at the held-out states, computed when first needed
 
     def tested_ratio_kl(beta: float) -> tuple[np.ndarray, np.ndarray]:
+        nonlocal old_test
         ratio, params = tested[beta]
-        return ratio, _kl_from(cand, params, old_test())
+        if beta not in tested_kl:
+            if old_test is None:
+                with torch.no_grad():
+                    old_test = policy(test.obs)
+            tested_kl[beta] = _kl_from(cand, params, old_test)
+        return ratio, tested_kl[beta]
 
     if importance:  # the held-out episodes' costs and samples' cells, once for every β
         test_costs, test_mask = _episode_costs_on_grid(data.source, n_fit, test.num_episodes)
